@@ -1,0 +1,201 @@
+"""Reading the cart-pole MJCF: physical constants and task geometry, by name, with clear errors.
+
+The MJCF (``models/cartpole.xml``) is the single source of truth. Nothing in Python repeats a physical
+constant: :func:`load` reads every one of them from the compiled ``mujoco.MjModel`` and fails with a
+:class:`ModelError` naming the problem when the file is missing, malformed or lacks a required element.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import re
+from pathlib import Path
+from typing import NamedTuple
+
+import mujoco
+import numpy as np
+
+MODELS_DIR = Path(__file__).resolve().parent.parent / "models"
+DEFAULT_MODEL = MODELS_DIR / "cartpole.xml"
+RIGID_POLE_MODEL = MODELS_DIR / "cartpole_rigid_pole.xml"
+
+# Names the code looks up in the MJCF (the only "addresses" in Python).
+CART_BODY, POLE_BODY = "cart", "pole"
+SLIDER_JOINT, HINGE_JOINT = "slider", "hinge"
+GOAL_SITE, TIP_SITE = "goal", "tip"
+OBSTACLE_SITE_PATTERN = re.compile(r"^obstacle\d+$")
+TASK_NUMERICS = ("eps_safe", "kappa", "beta")
+
+# A pole body whose rotational inertia about the hinge is below this fraction of m L^2 is a point mass.
+_POINT_MASS_RTOL = 1e-9
+
+
+class ModelError(ValueError):
+    """The MJCF cannot be used: the message names the file and the element at fault."""
+
+
+class PhysParams(NamedTuple):
+    """Physical parameters of the analytic input-affine cart-pole, SI units (all scalars).
+
+    ``cart_mass`` M [kg], ``pole_mass`` m [kg] (point mass at the tip), ``pole_length`` L [m] (hinge to
+    point mass), ``damping`` b [N s/m] (viscous, slider), ``gravity`` g [m/s^2], ``gear`` [N per unit u].
+    A NamedTuple of arrays is a pytree, so variants vmap.
+    """
+
+    cart_mass: float
+    pole_mass: float
+    pole_length: float
+    damping: float
+    gravity: float
+    gear: float
+
+
+class Task(NamedTuple):
+    """Task geometry of Section 4 in the x-z plane (metres).
+
+    ``obstacles``: shape ``(n_obs, 2)`` centres c_i; ``radius`` R; ``eps_safe``, ``kappa``, ``beta`` of the
+    penalty phi; ``goal``: shape ``(2,)``, the tip target; ``tip_length``: hinge-to-tip distance that the tip
+    position (p + L sin th, L cos th) uses.
+    """
+
+    obstacles: np.ndarray
+    radius: float
+    eps_safe: float
+    kappa: float
+    beta: float
+    goal: np.ndarray
+    tip_length: float
+
+
+@dataclasses.dataclass(frozen=True)
+class CartPole:
+    """A loaded, validated cart-pole MJCF.
+
+    ``mj``: the compiled model (the MJX plant is built from it); ``phys``: the parameters the analytic model
+    uses, read from ``mj``; ``task``: the task geometry; ``dt``: the MJCF timestep [s]; ``qpos_adr``/
+    ``qvel_adr``: addresses of (slider, hinge) so that x = (p, p_dot, th, th_dot) is mapped by joint name;
+    ``point_mass``: whether the pole is a point mass at the tip (the analytic model is exact only then).
+    """
+
+    path: Path
+    mj: mujoco.MjModel
+    phys: PhysParams
+    task: Task
+    dt: float
+    qpos_adr: tuple[int, int]
+    qvel_adr: tuple[int, int]
+    actuator_id: int
+    body_ids: dict
+    point_mass: bool
+
+
+def compile_mjcf(path: str | Path) -> mujoco.MjModel:
+    """Compile an MJCF file, turning MuJoCo's compiler errors into :class:`ModelError`."""
+    path = Path(path)
+    if not path.exists():
+        raise ModelError(f"model file not found: {path}")
+    if not path.is_file():
+        raise ModelError(f"model path is not a file: {path}")
+    try:
+        return mujoco.MjModel.from_xml_path(str(path))
+    except ValueError as err:  # MuJoCo reports XML and compiler errors as ValueError
+        msg = " ".join(str(err).split())
+        raise ModelError(f"cannot compile MJCF {path}: {msg}") from None
+
+
+def _id(mj, obj, name, path, what):
+    i = mujoco.mj_name2id(mj, obj, name)
+    if i < 0:
+        raise ModelError(f"{path}: missing {what} named '{name}'")
+    return i
+
+
+def from_mjmodel(mj: mujoco.MjModel, path: str | Path = "<MjModel>") -> CartPole:
+    """Validate a compiled model and read the cart-pole parameters and task geometry from it by name."""
+    path = Path(path)
+    J, B, S, A, N = (mujoco.mjtObj.mjOBJ_JOINT, mujoco.mjtObj.mjOBJ_BODY, mujoco.mjtObj.mjOBJ_SITE,
+                     mujoco.mjtObj.mjOBJ_ACTUATOR, mujoco.mjtObj.mjOBJ_NUMERIC)
+    slider = _id(mj, J, SLIDER_JOINT, path, "joint")
+    hinge = _id(mj, J, HINGE_JOINT, path, "joint")
+    if mj.jnt_type[slider] != mujoco.mjtJoint.mjJNT_SLIDE:
+        raise ModelError(f"{path}: joint '{SLIDER_JOINT}' must be a slide joint")
+    if mj.jnt_type[hinge] != mujoco.mjtJoint.mjJNT_HINGE:
+        raise ModelError(f"{path}: joint '{HINGE_JOINT}' must be a hinge joint")
+    if not np.allclose(mj.jnt_axis[slider], [1, 0, 0]):
+        raise ModelError(f"{path}: joint '{SLIDER_JOINT}' must slide along +x, got axis {mj.jnt_axis[slider]}")
+    if not np.allclose(mj.jnt_axis[hinge], [0, 1, 0]):
+        raise ModelError(f"{path}: joint '{HINGE_JOINT}' must turn about +y, got axis {mj.jnt_axis[hinge]}")
+    cart = _id(mj, B, CART_BODY, path, "body")
+    pole = _id(mj, B, POLE_BODY, path, "body")
+    if mj.jnt_bodyid[slider] != cart or mj.jnt_bodyid[hinge] != pole or mj.body_parentid[pole] != cart:
+        raise ModelError(f"{path}: expected joint '{SLIDER_JOINT}' on body '{CART_BODY}' and joint "
+                         f"'{HINGE_JOINT}' on its child body '{POLE_BODY}'")
+    if mj.nu != 1:
+        raise ModelError(f"{path}: expected exactly one actuator (a motor on '{SLIDER_JOINT}'), found {mj.nu}")
+    if (mj.actuator_trntype[0] != mujoco.mjtTrn.mjTRN_JOINT or mj.actuator_trnid[0, 0] != slider):
+        raise ModelError(f"{path}: the actuator must drive joint '{SLIDER_JOINT}'")
+    goal = _id(mj, S, GOAL_SITE, path, "site")
+    tip = _id(mj, S, TIP_SITE, path, "site")
+    obstacle_names = sorted((mj.site(i).name for i in range(mj.nsite)
+                             if OBSTACLE_SITE_PATTERN.match(mj.site(i).name)), key=lambda s: int(s[8:]))
+    if not obstacle_names:
+        raise ModelError(f"{path}: missing obstacle sites (named 'obstacle1', 'obstacle2', ...)")
+    obs_ids = [_id(mj, S, n, path, "site") for n in obstacle_names]
+    radii = mj.site_size[obs_ids, 0]
+    if not np.allclose(radii, radii[0]):
+        raise ModelError(f"{path}: obstacle sites must share one radius (size[0]), got {radii.tolist()}")
+    numerics = {}
+    for name in TASK_NUMERICS:
+        i = _id(mj, N, name, path, "custom numeric")
+        numerics[name] = float(mj.numeric_data[mj.numeric_adr[i]])
+
+    m = float(mj.body_mass[pole])
+    L = float(mj.body_ipos[pole][2])
+    tip_length = float(mj.site_pos[tip][2])
+    if not m > 0:
+        raise ModelError(f"{path}: body '{POLE_BODY}' must have positive mass, got {m}")
+    if not L > 0 or not tip_length > 0:
+        raise ModelError(f"{path}: the pole must have positive length (inertial pos z = {L}, "
+                         f"site '{TIP_SITE}' z = {tip_length})")
+    if not np.allclose(mj.body_ipos[pole][:2], 0) or not np.allclose(mj.site_pos[tip][:2], 0):
+        raise ModelError(f"{path}: the pole's mass and site '{TIP_SITE}' must lie on the pole axis (+z)")
+    M = float(mj.body_mass[cart])
+    if not M > 0:
+        raise ModelError(f"{path}: body '{CART_BODY}' must have positive mass, got {M}")
+    if mj.body_mass[0] != 0 or mj.nbody != 3:
+        raise ModelError(f"{path}: expected exactly the bodies '{CART_BODY}' and '{POLE_BODY}'")
+    gravity = float(-mj.opt.gravity[2])
+    if not np.allclose(mj.opt.gravity[:2], 0):
+        raise ModelError(f"{path}: gravity must point along -z, got {mj.opt.gravity}")
+    point_mass = bool(np.max(mj.body_inertia[pole]) <= _POINT_MASS_RTOL * m * L * L
+                      and np.isclose(L, tip_length))
+    phys = PhysParams(
+        cart_mass=M, pole_mass=m, pole_length=L, damping=float(mj.dof_damping[mj.jnt_dofadr[slider]]),
+        gravity=gravity, gear=float(mj.actuator_gear[0, 0]))
+    if mj.dof_damping[mj.jnt_dofadr[hinge]] != 0 or np.any(mj.dof_armature != 0) or np.any(
+            mj.dof_frictionloss != 0):
+        raise ModelError(f"{path}: hinge damping, armature and friction loss must be zero "
+                         "(the analytic model has none)")
+    if mj.jnt_limited[slider] or mj.jnt_limited[hinge]:
+        raise ModelError(f"{path}: joints must be unlimited (the analytic model has no limits)")
+    if mj.actuator_ctrllimited[0] or mj.actuator_forcelimited[0]:
+        raise ModelError(f"{path}: the actuator must be unlimited (u enters the analytic model linearly)")
+    task = Task(
+        obstacles=np.array([[mj.site_pos[i][0], mj.site_pos[i][2]] for i in obs_ids]),
+        radius=float(radii[0]), eps_safe=numerics["eps_safe"], kappa=numerics["kappa"],
+        beta=numerics["beta"], goal=np.array([mj.site_pos[goal][0], mj.site_pos[goal][2]]),
+        tip_length=tip_length)
+    if not (task.radius > 0 and task.eps_safe > 0 and task.kappa > 0 and task.beta >= 0):
+        raise ModelError(f"{path}: need obstacle radius > 0, eps_safe > 0, kappa > 0, beta >= 0, got "
+                         f"R={task.radius}, eps_safe={task.eps_safe}, kappa={task.kappa}, beta={task.beta}")
+    return CartPole(
+        path=path, mj=mj, phys=phys, task=task, dt=float(mj.opt.timestep),
+        qpos_adr=(int(mj.jnt_qposadr[slider]), int(mj.jnt_qposadr[hinge])),
+        qvel_adr=(int(mj.jnt_dofadr[slider]), int(mj.jnt_dofadr[hinge])),
+        actuator_id=0, body_ids={"cart": cart, "pole": pole, "tip_site": tip}, point_mass=point_mass)
+
+
+def load(path: str | Path | None = None) -> CartPole:
+    """Load and validate a cart-pole MJCF (default ``models/cartpole.xml``)."""
+    path = Path(path) if path is not None else DEFAULT_MODEL
+    return from_mjmodel(compile_mjcf(path), path)
