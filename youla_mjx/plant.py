@@ -68,11 +68,8 @@ def scale_mjmodel(cartpole: CartPole, scales: Mapping[str, float]) -> mujoco.MjM
         m.body_ipos[pole] *= s
         m.body_inertia[pole] *= s * s
         m.site_pos[tip] *= s
-        for g in range(m.ngeom):  # the rod: visual only, kept consistent with the edited length
-            if m.geom_bodyid[g] == pole:
-                m.geom_pos[g] *= s
-                if m.geom_type[g] in (mujoco.mjtGeom.mjGEOM_CAPSULE, mujoco.mjtGeom.mjGEOM_CYLINDER):
-                    m.geom_size[g][1] *= s
+        # The rod geom (massless, contacts off) is left as it is: geom sizes are static metadata of the
+        # mjx.Model pytree, so variants that differ there could not be stacked and vmapped.
     if "cart_mass" in scales:
         m.body_mass[cart] *= scales["cart_mass"]
         m.body_inertia[cart] *= scales["cart_mass"]

@@ -1,0 +1,25 @@
+"""Shared test set-up: float64 everywhere, and the cart-pole models loaded once per session.
+
+float64 is switched on at import, before any test module builds an ``mjx.Model`` or traces a function:
+the agreement checks (MuJoCo C vs MJX vs the analytic model to ~1e-14) are meaningless in float32.
+"""
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+import pytest  # noqa: E402
+
+from youla_mjx import model  # noqa: E402
+
+
+@pytest.fixture(scope="session")
+def cartpole() -> model.CartPole:
+    """The nominal point-mass cart-pole, ``models/cartpole.xml``."""
+    return model.load()
+
+
+@pytest.fixture(scope="session")
+def rigid_cartpole() -> model.CartPole:
+    """The structural-mismatch variant with a uniform rigid pole, ``models/cartpole_rigid_pole.xml``."""
+    return model.load(model.RIGID_POLE_MODEL)

@@ -1,0 +1,189 @@
+"""Stability certificate: linearize the whole closed loop at the origin with ``jax.jacfwd``.
+
+The loop is the one the rollout simulates (:func:`youla_mjx.rollout.closed_loop_step`): plant state x, the
+controller's continuous state ``cont`` and its LSTM state ``disc``; the plant is the *true* plant (analytic
+with any parameters, or MJX with any ``mjx.Model``) and the controller's observer keeps the nominal model.
+
+* continuous time (analytic plant, no LSTM in the loop): Jacobian of the vector field of (x, cont);
+  verdict max Re(lambda) < 0;
+* sampled data / hybrid (MJX plant, or an LSTM state in the loop): Jacobian of the one-step map;
+  verdict spectral radius < 1.
+
+``margin`` is a continuous-time rate in both cases (max Re(lambda), or log(rho)/dt), negative when stable,
+and ``decay_rate = -margin`` is the implied exponential decay rate [1/s].
+
+Which state enters the verdict: for the Youla classes (x, x_hat, q). The MAD gate's LSTM is exogenous
+(Theorem 1: D may depend on external signals with ||D|| <= 1); because h_q(0) = 0 its state does not move
+(x, x_hat, q) at the origin, so the Jacobian is block triangular and the LSTM block's spectrum is reported
+apart (``exo_margin``), not in the verdict. For ``residual_lstm`` and ``lstm`` the LSTM state drives u and is
+part of the verdict, linearized at the cell's fixed point for x = 0.
+
+The origin must also be an *equilibrium* of the loop: a residual that is not zero there (a biased MLP)
+pushes the plant off the target whatever the Jacobian says, so ``certified`` requires
+``equilibrium_residual <= EQUILIBRIUM_TOL`` too.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from youla_mjx.policies import Context, Policy
+from youla_mjx.rollout import closed_loop_step
+
+EQUILIBRIUM_TOL = 1e-6
+_FIXED_POINT_ITERS = 500
+
+
+class Certificate(NamedTuple):
+    certified: bool
+    margin: float            # max Re(lambda) [1/s] (continuous) or log(rho)/dt (discrete); < 0 is stable
+    decay_rate: float        # -margin
+    equilibrium_residual: float
+    form: str                # "continuous" or "sampled"
+    eigenvalues: np.ndarray  # spectrum of the verdict block (continuous or one-step map)
+    exo_margin: float        # margin of the exogenous (MAD LSTM) block, nan if none
+
+
+def _fixed_point_disc(policy: Policy, x, n_disc, dtype):
+    disc = jnp.zeros((n_disc,), dtype)
+    if n_disc == 0:
+        return disc
+    return jax.lax.fori_loop(0, _FIXED_POINT_ITERS, lambda _, d: policy.update_disc(d, x), disc)
+
+
+def resolve_form(policy: Policy, plant, form: str | None = None) -> str:
+    """``continuous`` for the analytic plant without an LSTM in the loop, else ``sampled``."""
+    if form is None:
+        return "continuous" if (plant.continuous and not (policy.disc_in_loop and policy.n_disc)) else "sampled"
+    if form not in ("continuous", "sampled"):
+        raise ValueError(f"unknown certificate form '{form}' (allowed: continuous, sampled)")
+    if form == "continuous" and policy.disc_in_loop and policy.n_disc:
+        raise ValueError(f"policy '{policy.name}' has a discrete LSTM state in the loop: use form='sampled'")
+    return form
+
+
+def jacobians(policy: Policy, ctx: Context, plant, params, form: str):
+    """Pure-JAX (jit/vmap-able) Jacobian pieces at the origin for a resolved ``form``.
+
+    Returns ``(J, residual, exo_J)``: ``J`` the verdict block (n_z, n_z); ``residual`` F(z*) (continuous) or
+    z+ - z* (sampled) on the verdict block; ``exo_J`` the exogenous LSTM block's Jacobian ((0, 0) if none).
+    """
+    dtype = ctx.K.dtype
+    x0 = jnp.zeros((4,), dtype)
+    nc, nd = policy.n_cont, policy.n_disc
+    in_loop = policy.disc_in_loop and nd > 0
+    disc_star = (_fixed_point_disc(policy, x0, nd, dtype) if policy.disc_in_loop
+                 else jnp.zeros((nd,), dtype))
+    no_exo = jnp.zeros((0, 0), dtype)
+    if form == "continuous":
+        disc = policy.update_disc(disc_star, x0) if nd else disc_star
+
+        def F(z):
+            x, c = z[:4], z[4:]
+            u = policy.action(c, disc, x, ctx)
+            return jnp.concatenate([plant.vector_field(params, x, u), policy.cont_field(c, disc, x, u, ctx)])
+
+        z_star = jnp.zeros((4 + nc,), dtype)
+        exo = jax.jacfwd(lambda d: policy.update_disc(d, x0))(disc_star) if nd else no_exo
+        return jax.jacfwd(F)(z_star), F(z_star), exo
+
+    def step(z, d_exo):
+        x, c = z[:4], z[4:4 + nc]
+        d = z[4 + nc:] if in_loop else d_exo
+        (x1, c1, d1), _ = closed_loop_step(policy, ctx, plant, params, (x, c, d))
+        return jnp.concatenate([x1, c1] + ([d1] if in_loop else [])), d1
+
+    z_star = jnp.concatenate([x0, jnp.zeros((nc,), dtype)] + ([disc_star] if in_loop else []))
+    J = jax.jacfwd(lambda z: step(z, disc_star)[0])(z_star)
+    exo = jax.jacfwd(lambda d: step(z_star, d)[1])(disc_star) if (nd and not in_loop) else no_exo
+    return J, step(z_star, disc_star)[0] - z_star, exo
+
+
+_jacobians_jit = eqx.filter_jit(jacobians)
+
+
+def linearize(policy: Policy, ctx: Context, plant, params, *, form: str | None = None):
+    """:func:`jacobians` as float64 numpy arrays, plus the resolved form: ``(J, residual, exo_J, form)``."""
+    form = resolve_form(policy, plant, form)
+    J, res, exo = _jacobians_jit(policy, ctx, plant, params, form)
+    return np.asarray(J, np.float64), np.asarray(res, np.float64), np.asarray(exo, np.float64), form
+
+
+def _margin(eig, form, dt):
+    if eig.size == 0:
+        return float("nan")
+    if form == "continuous":
+        return float(np.max(eig.real))
+    rho = float(np.max(np.abs(eig)))
+    return float(np.log(rho) / dt) if rho > 0 else float("-inf")
+
+
+def certify(policy: Policy, ctx: Context, plant, params, *, form: str | None = None) -> Certificate:
+    """Certificate of local exponential stability of the origin of the closed loop (see module docstring)."""
+    J, res, exo, form = linearize(policy, ctx, plant, params, form=form)
+    dt = plant.dt
+    if not np.all(np.isfinite(J)):
+        return Certificate(False, float("nan"), float("nan"), float(np.linalg.norm(res)), form,
+                           np.full(J.shape[0], np.nan), float("nan"))
+    eig = np.linalg.eigvals(J)
+    margin = _margin(eig, form, dt)
+    exo_margin = _margin(np.linalg.eigvals(exo) if exo.size else np.zeros(0), "sampled", dt) if exo.size else float("nan")
+    residual = float(np.linalg.norm(res))
+    ok = bool(margin < 0 and residual <= EQUILIBRIUM_TOL)
+    return Certificate(ok, margin, -margin, residual, form, eig, exo_margin)
+
+
+def margin_fn(policy_static, ctx: Context, plant, *, form: str):
+    """A jit/vmap-able ``(policy_arrays, plant_params) -> (margin, equilibrium_residual)``.
+
+    ``policy_static`` is the non-array part of an ``eqx.partition``-ed policy; ``form`` as :func:`resolve_form`.
+    """
+    def f(arrays, params):
+        policy = eqx.combine(arrays, policy_static)
+        J, res, _ = jacobians(policy, ctx, plant, params, form)
+        ev = jnp.linalg.eigvals(J)
+        if form == "continuous":
+            margin = jnp.max(jnp.real(ev))
+        else:
+            margin = jnp.log(jnp.max(jnp.abs(ev))) / plant.dt
+        return margin, jnp.linalg.norm(res)
+
+    return f
+
+
+def empirical_decay_rate(policy: Policy, ctx: Context, plant, params, *, key, n_steps=400, scale=1e-6,
+                         n_trials=4):
+    """Fit the decay rate [1/s] of ||z(t) - z*|| from small random perturbations of the origin.
+
+    Simulates the closed loop (same step as the rollout) from z* + delta with ||delta|| ~ ``scale`` and fits
+    the slope of log||z - z*|| over the second half of the horizon; returns the slowest rate of the trials.
+    """
+    dtype = ctx.K.dtype
+    nc, nd = policy.n_cont, policy.n_disc
+    in_loop = policy.disc_in_loop and nd > 0
+    x0 = jnp.zeros((4,), dtype)
+    disc_star = _fixed_point_disc(policy, x0, nd, dtype) if policy.disc_in_loop else jnp.zeros((nd,), dtype)
+    n_z = 4 + nc + (nd if in_loop else 0)
+
+    def simulate(delta):
+        carry = (delta[:4], delta[4:4 + nc], disc_star + (delta[4 + nc:] if in_loop else 0.0))
+
+        def body(c, _):
+            c1, _ = closed_loop_step(policy, ctx, plant, params, c)
+            z = jnp.concatenate([c1[0], c1[1]] + ([c1[2] - disc_star] if in_loop else []))
+            return c1, jnp.linalg.norm(z)
+
+        _, norms = jax.lax.scan(body, carry, None, length=n_steps)
+        return norms
+
+    deltas = scale * jax.random.normal(key, (n_trials, n_z), dtype)
+    norms = np.asarray(jax.jit(jax.vmap(simulate))(deltas), np.float64)
+    t = plant.dt * np.arange(1, n_steps + 1)
+    half = n_steps // 2
+    rates = [-np.polyfit(t[half:], np.log(n[half:]), 1)[0] for n in norms]
+    return float(np.min(rates))

@@ -1,0 +1,76 @@
+"""Task cost of Section 4: obstacle penalty phi(d), stage cost (eq. (stage_experiment)), terminal cost,
+and the held-out metrics (collision, goal). Geometry comes from the MJCF (``youla_mjx.model.Task``)."""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax.numpy as jnp
+
+from youla_mjx import dynamics
+from youla_mjx.model import Task
+
+
+class CostWeights(NamedTuple):
+    """gamma_1 ||x||^2 + gamma_2 sum_i phi_i + gamma_3 u^2 per unit time; terminal gamma_T ||x(T)||^2."""
+
+    state: float = 0.1
+    obstacle: float = 50.0
+    control: float = 0.01
+    terminal: float = 10.0
+
+
+PRESETS = {
+    # Section 4 of the paper, fresh initial states every epoch.
+    "paper": CostWeights(0.1, 50.0, 0.01, 10.0),
+    # The paper's public code: no control or terminal cost, one fixed batch of initial states.
+    "reference": CostWeights(0.1, 50.0, 0.0, 0.0),
+}
+
+# Goal ball (held-out metric): ||x||_2 <= GOAL_RADIUS over the whole last GOAL_WINDOW_S seconds of a rollout
+# four times longer than the training horizon, so that a policy that settles away from the equilibrium fails.
+GOAL_RADIUS = 0.05
+GOAL_WINDOW_S = 1.0
+
+
+def safe_norm(v, axis=-1):
+    """Euclidean norm with a finite (zero) gradient at v = 0 (plain sqrt gives NaN there)."""
+    sq = jnp.sum(v * v, axis=axis)
+    pos = sq > 0
+    return jnp.where(pos, jnp.sqrt(jnp.where(pos, sq, 1.0)), 0.0)
+
+
+def obstacle_penalty(d, task: Task):
+    """phi(d) of Section 4, piecewise: 0 outside R + eps_safe, quadratic in the safety ring, exponential inside."""
+    R, eps, kappa, beta = task.radius, task.eps_safe, task.kappa, task.beta
+    ring = (R + eps - d) ** 2
+    inside = eps ** 2 + beta * (jnp.exp(kappa * (R - jnp.minimum(d, R))) - 1.0)
+    return jnp.where(d >= R + eps, 0.0, jnp.where(d >= R, ring, inside))
+
+
+def obstacle_distances(x, task: Task, tip_length):
+    """d_i = ||p_tip(x) - c_i||, shape ``x.shape[:-1] + (n_obs,)``."""
+    tip = dynamics.tip_position(x, tip_length)
+    return safe_norm(tip[..., None, :] - jnp.asarray(task.obstacles), axis=-1)
+
+
+def stage_cost(x, u, task: Task, tip_length, w: CostWeights):
+    """l(x, u), eq. (stage_experiment); ``x`` (..., 4), ``u`` (..., 1) -> (...)."""
+    phi = obstacle_penalty(obstacle_distances(x, task, tip_length), task).sum(-1)
+    return w.state * jnp.sum(x * x, -1) + w.obstacle * phi + w.control * jnp.sum(u * u, -1)
+
+
+def trajectory_cost(xs, us, dt, task: Task, tip_length, w: CostWeights):
+    """sum_{k<N} l(x_k, u_k) dt + gamma_T ||x_N||^2 for ``xs`` (N+1, 4), ``us`` (N, 1) (one rollout)."""
+    return jnp.sum(stage_cost(xs[:-1], us, task, tip_length, w)) * dt + w.terminal * jnp.sum(xs[-1] ** 2)
+
+
+def collided(xs, task: Task, tip_length):
+    """Whether the tip is inside an obstacle (d < R) at any sample of ``xs`` (N+1, 4)."""
+    return jnp.any(obstacle_distances(xs, task, tip_length) < task.radius)
+
+
+def reached_goal(xs, dt):
+    """Whether ||x|| <= GOAL_RADIUS at every sample of the last GOAL_WINDOW_S seconds of ``xs``."""
+    n = max(1, int(round(GOAL_WINDOW_S / dt)))
+    return jnp.all(jnp.linalg.norm(xs[-n:], axis=-1) <= GOAL_RADIUS) & jnp.all(jnp.isfinite(xs))

@@ -1,0 +1,367 @@
+"""Policy classes: residual Youla (+ MAD) of Proposition 1 and baselines of matched size.
+
+Every policy is an immutable ``equinox.Module`` whose array leaves are exactly its trainable parameters
+(``K`` and the observer's nominal model travel in a :class:`Context`, never in the parameters). A policy
+has internal state in two parts:
+
+* ``cont``: shape ``(n_cont,)``, the *continuous-time* controller state (for the Youla classes
+  ``(x_hat, Re q, Im q)``), integrated by RK4 together with the plant in the paper's neural ODE
+  (:meth:`Policy.cont_field`) or advanced over one sample in sampled-data form (:meth:`Policy.cont_step`);
+* ``disc``: shape ``(n_disc,)``, the *discrete* state of an LSTM cell, ``(h, c)``, updated once per control
+  step from the measured x (:meth:`Policy.update_disc`), never inside RK stages.
+
+One control step k of either closed loop (``youla_mjx.rollout``) is::
+
+    disc_k = update_disc(disc_{k-1}, x_k)
+    u      = action(cont, disc_k, x)                           # evaluated at each RK stage (continuous)
+    continuous:   d(x, cont)/dt = (f(x) + g(x) u, cont_field(cont, disc_k, x, u))   integrated by RK4
+    sampled data: x_{k+1} = plant.step(x_k, u_k);  cont_{k+1} = cont_step(cont_k, disc_k, x_k, u_k, dt)
+
+Sampled-data discretization of the Youla controller (documented choice). With F_dt the *nominal analytic*
+model's RK4 one-step prediction from the measured x_k and the held u_k, and e = x - x_hat,
+
+    x_hat_{k+1} = F_dt(x_k, u_k) + exp(Lambda_x dt) (x_hat_k - x_k),
+    q_{k+1}     = exp(Lambda_q dt) q_k + (exp(Lambda_q dt) - 1) / Lambda_q * Gamma B_q e_k   (zero-order hold),
+
+so that e_{k+1} = exp(Lambda_x dt) e_k exactly whenever the plant equals the model (the Youla structure of
+Theorem 1 holds step by step), and the diagonal q-modes are the exact ZOH discretization of eq. (LRU_b).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Callable, ClassVar, NamedTuple
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from youla_mjx import dynamics
+from youla_mjx.model import PhysParams
+
+N_X = 4
+TARGET_PARAMS = 7300
+
+
+class Context(NamedTuple):
+    """What a policy needs besides its parameters: ``K`` shape ``(1, 4)`` (u = K x stabilizes the
+    linearization) and ``phys``, the observer's *nominal* analytic model (never the true plant's)."""
+
+    K: jnp.ndarray
+    phys: PhysParams
+
+
+def make_context(cartpole, dtype=None) -> Context:
+    """Context for a loaded cart-pole: LQR gain of Section 4 on the nominal model."""
+    dtype = dtype or jnp.zeros(()).dtype
+    K = jnp.asarray(dynamics.lqr_gain(cartpole.phys), dtype)
+    phys = PhysParams(*(jnp.asarray(v, dtype) for v in cartpole.phys))
+    return Context(K=K, phys=phys)
+
+
+class PolicyState(NamedTuple):
+    cont: jnp.ndarray  # (n_cont,)
+    disc: jnp.ndarray  # (n_disc,)
+
+
+def _inv_softplus(y):
+    return y + np.log(-np.expm1(-y))
+
+
+def softplus(x):
+    return jax.nn.softplus(x)
+
+
+class Policy(eqx.Module):
+    """Abstract policy. Subclasses set the class attributes and override what they use."""
+
+    name: ClassVar[str] = "abstract"
+    has_observer: ClassVar[bool] = False  # cont[:4] is x_hat
+    disc_in_loop: ClassVar[bool] = True   # whether the LSTM state drives u at the origin (certificate)
+
+    @property
+    def n_cont(self) -> int:
+        return 0
+
+    @property
+    def n_disc(self) -> int:
+        return 0
+
+    def init_state(self, x0, ctx: Context) -> PolicyState:
+        """Controller state at t = 0 for the initial plant state ``x0`` (shape ``(4,)``)."""
+        return PolicyState(jnp.zeros((self.n_cont,), x0.dtype), jnp.zeros((self.n_disc,), x0.dtype))
+
+    def update_disc(self, disc, x):
+        return disc
+
+    def action(self, cont, disc, x, ctx: Context):
+        """u, shape ``(1,)``."""
+        raise NotImplementedError
+
+    def cont_field(self, cont, disc, x, u, ctx: Context):
+        return jnp.zeros_like(cont)
+
+    def cont_step(self, cont, disc, x, u, dt, ctx: Context):
+        return cont
+
+    def gate(self, disc):
+        """The MAD direction factor D in [-1, 1] (1 for classes without MAD); diagnostics only."""
+        return jnp.ones((1,), disc.dtype)
+
+
+# --------------------------------------------------------------------------------------------- building blocks
+
+
+class LSTM(eqx.Module):
+    """An LSTM cell (equinox) with a linear read-out, run once per control step; state ``[h; c]``."""
+
+    cell: eqx.nn.LSTMCell
+    readout: eqx.nn.Linear
+
+    def __init__(self, in_size, hidden, out_size=1, *, key, readout_scale=1.0, readout_bias=0.0):
+        k1, k2 = jax.random.split(key)
+        self.cell = eqx.nn.LSTMCell(in_size, hidden, key=k1)
+        ro = eqx.nn.Linear(hidden, out_size, key=k2)
+        self.readout = eqx.tree_at(lambda l: (l.weight, l.bias), ro,
+                                   (ro.weight * readout_scale, jnp.full_like(ro.bias, readout_bias)))
+
+    @property
+    def hidden(self):
+        return self.cell.hidden_size
+
+    def step(self, disc, x):
+        H = self.hidden
+        h, c = self.cell(x, (disc[:H], disc[H:]))
+        return jnp.concatenate([h, c])
+
+    def out(self, disc):
+        return self.readout(disc[: self.hidden])
+
+
+def _mlp(in_size, out_size, width, depth, *, key, bias, last_scale=1.0):
+    mlp = eqx.nn.MLP(in_size, out_size, width, depth, activation=jnp.tanh, use_bias=bias,
+                     use_final_bias=bias, key=key)
+    last = mlp.layers[-1]
+    new = [last.weight * last_scale] + ([last.bias * last_scale] if bias else [])
+    where = (lambda m: (m.layers[-1].weight, m.layers[-1].bias)) if bias else (lambda m: (m.layers[-1].weight,))
+    return eqx.tree_at(where, mlp, tuple(new))
+
+
+# --------------------------------------------------------------------------------------------------- Youla (+MAD)
+
+
+class Youla(Policy):
+    """Residual Youla policy of Proposition 1, eqs. (LRU_a)-(LRU_c), with D = I (no MAD term).
+
+    Parameters: ``mu_x`` (4,), ``mu_re``/``mu_im`` (n_q,), ``B_q`` (n_q, 4), the bias-free MLP ``h``
+    ([Re q; x - x_hat] -> u, tanh, so h(0) = 0 exactly), and the bias-free initial-state map ``r``
+    (x0 -> (dx_hat0, Re q0, Im q0)) with x_hat(0) = x0 + dx_hat0(x0) and q(0) = q0(x0), so r(0) = 0 and a loop
+    started at the origin stays there (eq. (param_Youla)).
+    """
+
+    name: ClassVar[str] = "youla"
+    has_observer: ClassVar[bool] = True
+    disc_in_loop: ClassVar[bool] = False
+
+    mu_x: jnp.ndarray
+    mu_re: jnp.ndarray
+    mu_im: jnp.ndarray
+    B_q: jnp.ndarray
+    h: eqx.nn.MLP
+    r: eqx.nn.MLP
+    eps: float = eqx.field(static=True)
+
+    def __init__(self, *, key, n_q=32, width=61, depth=2, r_width=16, eps=0.05, rates=(1.0, 10.0),
+                 q_rates=(0.5, 10.0), q_freq=6.0, last_scale=0.1):
+        keys = jax.random.split(key, 6)
+        self.eps = float(eps)
+        # Spread observer and LRU decay rates over a range around the closed-loop poles of A + g(0) K
+        # (|Re| ~ 1.3-7.8 for the nominal cart-pole), with distinct frequencies per mode.
+        obs = np.geomspace(rates[0], rates[1], N_X)
+        self.mu_x = jnp.asarray(_inv_softplus(obs - self.eps) +
+                                0.1 * jax.random.normal(keys[0], (N_X,)))
+        qr = np.exp(jax.random.uniform(keys[1], (n_q,), minval=math.log(q_rates[0]), maxval=math.log(q_rates[1])))
+        self.mu_re = jnp.asarray(_inv_softplus(np.asarray(qr) - self.eps))
+        self.mu_im = q_freq * jax.random.uniform(keys[2], (n_q,), minval=-1.0, maxval=1.0)
+        # B_q ~ N(0, 1/n) so that q is of the order of e (Gamma / |lambda| <= 1).
+        self.B_q = jax.random.normal(keys[3], (n_q, N_X)) / math.sqrt(N_X)
+        self.h = _mlp(n_q + N_X, 1, width, depth, key=keys[4], bias=False, last_scale=last_scale)
+        self.r = _mlp(N_X, N_X + 2 * n_q, r_width, 1, key=keys[5], bias=False, last_scale=last_scale)
+
+    @property
+    def n_q(self) -> int:
+        return self.mu_re.shape[0]
+
+    @property
+    def n_cont(self) -> int:
+        return N_X + 2 * self.n_q
+
+    # Proposition 1 matrices -----------------------------------------------------------------------------
+    def lambda_x(self):
+        """Diagonal of Lambda_x_hat, shape (4,): -eps - softplus(mu_x) < -eps."""
+        return -self.eps - softplus(self.mu_x)
+
+    def lambda_q(self):
+        """(Re, Im) of the LRU eigenvalues, each shape (n_q,): Re = -eps - softplus(mu_re), Im = mu_im."""
+        return -self.eps - softplus(self.mu_re), self.mu_im
+
+    def gamma(self):
+        return self.eps + softplus(self.mu_re)
+
+    def split(self, cont):
+        n = self.n_q
+        return cont[:N_X], cont[N_X:N_X + n], cont[N_X + n:]
+
+    def init_state(self, x0, ctx):
+        r = self.r(x0)
+        cont = jnp.concatenate([x0 + r[:N_X], r[N_X:]])
+        return PolicyState(cont.astype(x0.dtype), jnp.zeros((self.n_disc,), x0.dtype))
+
+    def residual(self, cont, x):
+        """h_q(q, x_hat, x) = MLP_nb([Re q; x - x_hat]), shape (1,)."""
+        xh, qr, _ = self.split(cont)
+        return self.h(jnp.concatenate([qr, x - xh]))
+
+    def action(self, cont, disc, x, ctx):
+        xh = cont[:N_X]
+        return ctx.K @ xh + self.gate(disc) * self.residual(cont, x)
+
+    def cont_field(self, cont, disc, x, u, ctx):
+        xh, qr, qi = self.split(cont)
+        e = x - xh
+        # eq. (LRU_a) on the nominal analytic model: x_hat_dot = f(x) - Lambda_x (x - x_hat) + g(x) u.
+        xh_dot = dynamics.vector_field(x, u, ctx.phys) - self.lambda_x() * e
+        # eq. (LRU_b): q_dot = Lambda_q q + Gamma B_q (x - x_hat), complex q as (Re, Im).
+        a, w = self.lambda_q()
+        drive = self.gamma() * (self.B_q @ e)
+        qr_dot = a * qr - w * qi + drive
+        qi_dot = w * qr + a * qi
+        return jnp.concatenate([xh_dot, qr_dot, qi_dot])
+
+    def cont_step(self, cont, disc, x, u, dt, ctx):
+        xh, qr, qi = self.split(cont)
+        e = x - xh
+        xh_next = dynamics.rk4_step(x, u, dt, ctx.phys) - jnp.exp(self.lambda_x() * dt) * e
+        a, w = self.lambda_q()
+        lam = a + 1j * w
+        ed = jnp.exp(lam * dt)
+        q = qr + 1j * qi
+        q_next = ed * q + (ed - 1.0) / lam * (self.gamma() * (self.B_q @ e))
+        return jnp.concatenate([xh_next, jnp.real(q_next), jnp.imag(q_next)]).astype(cont.dtype)
+
+
+class YoulaMAD(Youla):
+    """Proposition 1 as written: u = K x_hat + tanh(LSTM(x)) * MLP_nb([Re q; x - x_hat]) (eq. (LRU_c)).
+
+    The MAD direction D = tanh(LSTM(x)) is in (-1, 1) (``||D|| <= 1``, Theorem 1). Its LSTM state is
+    exogenous to the stability verdict: since h_q(0) = 0 it does not move (x, x_hat, q) at the origin.
+    """
+
+    name: ClassVar[str] = "youla_mad"
+    mad: LSTM
+
+    def __init__(self, *, key, n_q=32, width=52, depth=2, r_width=16, lstm_hidden=16, eps=0.05,
+                 gate_bias=1.0, **kw):
+        k1, k2 = jax.random.split(key)
+        super().__init__(key=k1, n_q=n_q, width=width, depth=depth, r_width=r_width, eps=eps, **kw)
+        # Start the gate O(1): tanh(1) ~ 0.76, so neither factor of D * h is near zero.
+        self.mad = LSTM(N_X, lstm_hidden, 1, key=k2, readout_scale=0.1, readout_bias=gate_bias)
+
+    @property
+    def n_disc(self) -> int:
+        return 2 * self.mad.hidden
+
+    def update_disc(self, disc, x):
+        return self.mad.step(disc, x)
+
+    def gate(self, disc):
+        return jnp.tanh(self.mad.out(disc))
+
+
+# ------------------------------------------------------------------------------------------------------ baselines
+
+
+class LQR(Policy):
+    """u = K x (no parameters)."""
+
+    name: ClassVar[str] = "lqr"
+    disc_in_loop: ClassVar[bool] = False
+
+    def __init__(self, *, key=None):
+        pass
+
+    def action(self, cont, disc, x, ctx):
+        return ctx.K @ x
+
+
+class MLPPolicy(Policy):
+    """u = MLP(x) (``residual=False``) or u = K x + MLP(x) (``residual_mlp``); tanh MLP with biases."""
+
+    name: ClassVar[str] = "mlp"
+    disc_in_loop: ClassVar[bool] = False
+    residual_k: ClassVar[bool] = False
+    net: eqx.nn.MLP
+
+    def __init__(self, *, key, width=82, depth=2, last_scale=None):
+        if last_scale is None:
+            last_scale = 0.1 if self.residual_k else 1.0
+        self.net = _mlp(N_X, 1, width, depth, key=key, bias=True, last_scale=last_scale)
+
+    def action(self, cont, disc, x, ctx):
+        u = self.net(x)
+        return ctx.K @ x + u if self.residual_k else u
+
+
+class ResidualMLP(MLPPolicy):
+    name: ClassVar[str] = "residual_mlp"
+    residual_k: ClassVar[bool] = True
+
+
+class LSTMPolicy(Policy):
+    """u = LSTM(x) (``lstm``) or u = K x + LSTM(x) (``residual_lstm``); the recurrent state is carried
+    through the rollout (one cell update per control step)."""
+
+    name: ClassVar[str] = "lstm"
+    residual_k: ClassVar[bool] = False
+    net: LSTM
+
+    def __init__(self, *, key, hidden=40, readout_scale=None):
+        if readout_scale is None:
+            readout_scale = 0.1 if self.residual_k else 1.0
+        self.net = LSTM(N_X, hidden, 1, key=key, readout_scale=readout_scale)
+
+    @property
+    def n_disc(self) -> int:
+        return 2 * self.net.hidden
+
+    def update_disc(self, disc, x):
+        return self.net.step(disc, x)
+
+    def action(self, cont, disc, x, ctx):
+        u = self.net.out(disc)
+        return ctx.K @ x + u if self.residual_k else u
+
+
+class ResidualLSTM(LSTMPolicy):
+    name: ClassVar[str] = "residual_lstm"
+    residual_k: ClassVar[bool] = True
+
+
+POLICIES: dict[str, type[Policy]] = {
+    cls.name: cls for cls in (YoulaMAD, Youla, ResidualMLP, ResidualLSTM, MLPPolicy, LSTMPolicy, LQR)
+}
+LEARNABLE = tuple(n for n in POLICIES if n != "lqr")
+
+
+def make_policy(name: str, *, key, **sizes) -> Policy:
+    """Build policy ``name`` with default sizes (~7,300 parameters) unless ``sizes`` override them."""
+    if name not in POLICIES:
+        raise ValueError(f"unknown policy '{name}' (allowed: {', '.join(POLICIES)})")
+    return POLICIES[name](key=key, **sizes)
+
+
+def count_params(policy: Policy) -> int:
+    """Number of trainable scalars: the inexact array leaves of the policy pytree (all of them are used)."""
+    return int(sum(x.size for x in jax.tree.leaves(eqx.filter(policy, eqx.is_inexact_array))))
