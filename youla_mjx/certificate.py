@@ -64,6 +64,8 @@ def resolve_form(policy: Policy, plant, form: str | None = None) -> str:
         raise ValueError(f"unknown certificate form '{form}' (allowed: continuous, sampled)")
     if form == "continuous" and policy.disc_in_loop and policy.n_disc:
         raise ValueError(f"policy '{policy.name}' has a discrete LSTM state in the loop: use form='sampled'")
+    if form == "continuous" and not plant.continuous:
+        raise ValueError(f"the {plant.name} plant is sampled-data (no vector field): use form='sampled'")
     return form
 
 
@@ -141,8 +143,11 @@ def certify(policy: Policy, ctx: Context, plant, params, *, form: str | None = N
 def margin_fn(policy_static, ctx: Context, plant, *, form: str):
     """A jit/vmap-able ``(policy_arrays, plant_params) -> (margin, equilibrium_residual)``.
 
-    ``policy_static`` is the non-array part of an ``eqx.partition``-ed policy; ``form`` as :func:`resolve_form`.
+    ``policy_static`` is the non-array part of an ``eqx.partition``-ed policy; ``form`` as :func:`resolve_form`
+    (checked here: a continuous form would leave an in-loop LSTM state out of the verdict).
     """
+    form = resolve_form(policy_static, plant, form)
+
     def f(arrays, params):
         policy = eqx.combine(arrays, policy_static)
         J, res, _ = jacobians(policy, ctx, plant, params, form)

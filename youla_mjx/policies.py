@@ -67,7 +67,7 @@ class PolicyState(NamedTuple):
 
 
 def _inv_softplus(y):
-    return y + np.log(-np.expm1(-y))
+    return y + jnp.log(-jnp.expm1(-y))
 
 
 def softplus(x):
@@ -180,10 +180,10 @@ class Youla(Policy):
         # Spread observer and LRU decay rates over a range around the closed-loop poles of A + g(0) K
         # (|Re| ~ 1.3-7.8 for the nominal cart-pole), with distinct frequencies per mode.
         obs = np.geomspace(rates[0], rates[1], N_X)
-        self.mu_x = jnp.asarray(_inv_softplus(obs - self.eps) +
+        self.mu_x = (_inv_softplus(jnp.asarray(obs - self.eps)) +
                                 0.1 * jax.random.normal(keys[0], (N_X,)))
-        qr = np.exp(jax.random.uniform(keys[1], (n_q,), minval=math.log(q_rates[0]), maxval=math.log(q_rates[1])))
-        self.mu_re = jnp.asarray(_inv_softplus(np.asarray(qr) - self.eps))
+        qr = jnp.exp(jax.random.uniform(keys[1], (n_q,), minval=math.log(q_rates[0]), maxval=math.log(q_rates[1])))
+        self.mu_re = _inv_softplus(qr - self.eps)
         self.mu_im = q_freq * jax.random.uniform(keys[2], (n_q,), minval=-1.0, maxval=1.0)
         # B_q ~ N(0, 1/n) so that q is of the order of e (Gamma / |lambda| <= 1).
         self.B_q = jax.random.normal(keys[3], (n_q, N_X)) / math.sqrt(N_X)

@@ -1,0 +1,265 @@
+"""`youla train` and `youla compare`: a thin outer layer over ``youla_mjx.trainer.train``.
+
+It resolves the configuration, claims the output folder (resuming a run that is already there), wires
+checkpoints, the progress bar and the optional Rerun recording to the trainer's callbacks, and writes
+``summary.json``, ``table.md``, ``rollouts.npz`` and figures.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import platform
+import signal
+import sys
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from train import runio
+from youla_mjx import model as model_lib
+from youla_mjx.policies import LEARNABLE
+from youla_mjx.trainer import TrainConfig, TrainResult, train
+
+DEFAULT_COMPARE = ("youla_mad", "youla", "residual_mlp", "residual_lstm", "mlp", "lstm", "lqr")
+
+
+def versions() -> dict:
+    import importlib.metadata as md
+
+    out = {"python": platform.python_version()}
+    for pkg in ("jax", "jaxlib", "mujoco", "mujoco-mjx", "optax", "equinox", "numpy"):
+        try:
+            out[pkg] = md.version(pkg)
+        except md.PackageNotFoundError:
+            out[pkg] = None
+    out["devices"] = [str(d) for d in jax.devices()]
+    return out
+
+
+class Interrupt:
+    """SIGINT sets a flag the trainer polls between compiled chunks; a second SIGINT aborts at once."""
+
+    def __init__(self):
+        self.flag = False
+        self._old = None
+
+    def __enter__(self):
+        def handler(signum, frame):
+            if self.flag:
+                raise KeyboardInterrupt
+            self.flag = True
+            print("\nyoula: interrupt received; saving a checkpoint at the next chunk boundary "
+                  "(Ctrl-C again to abort now)", file=sys.stderr, flush=True)
+
+        self._old = signal.signal(signal.SIGINT, handler)
+        return self
+
+    def __exit__(self, *exc):
+        signal.signal(signal.SIGINT, self._old)
+
+
+class Progress:
+    """tqdm bar per class (epoch, loss, grad norm, ETA) and forwarding to an optional recording."""
+
+    def __init__(self, policy: str, epochs: int, recording=None, quiet=False):
+        from tqdm import tqdm
+
+        self.bar = tqdm(total=epochs, desc=f"{policy:>13}", unit="ep", disable=quiet, file=sys.stderr,
+                        dynamic_ncols=True, leave=True)
+        self.policy = policy
+        self.recording = recording
+        self.started = False
+
+    def __call__(self, ev: dict):
+        if ev["kind"] == "train":
+            if not self.started:
+                self.bar.n = int(ev["epochs"][0]) - 1
+                self.started = True
+            self.bar.update(len(ev["epochs"]))
+            loss, gn = np.asarray(ev["loss"][-1]), np.asarray(ev["grad_norm"][-1])
+            self.bar.set_postfix(loss=f"{np.nanmean(loss):.3f}", gnorm=f"{np.nanmean(gn):.2g}",
+                                 skipped=int(np.asarray(ev["skipped"]).sum()), refresh=False)
+            if self.recording is not None:
+                self.recording.log_training(self.policy, np.asarray(ev["epochs"]),
+                                            {"train/loss": ev["loss"], "train/grad_norm": ev["grad_norm"]})
+        elif ev["kind"] == "eval":
+            if self.recording is not None:
+                self.recording.log_eval(self.policy, np.array([ev["epoch"]]), {
+                    f"eval/{k}": np.asarray(ev[k], float)[None] for k in
+                    ("cost", "collision_rate", "goal_rate", "stability_margin") if k in ev})
+        elif ev["kind"] == "diagnostic":
+            self.bar.write(f"youla: non-finite at seed {ev['seed']} epoch {ev['epoch']}: "
+                           f"{ {k: v for k, v in ev.items() if k.startswith('first') or k == 'note'} }")
+
+    def close(self):
+        self.bar.close()
+
+
+def run_classes(configs: list[TrainConfig], cartpole, out: Path, *, run_config: dict, recording_opts: dict,
+                quiet=False) -> dict:
+    """Train each config (one class each) into ``out``, resuming from checkpoints; returns the summary."""
+    out = Path(out)
+    resumed = runio.claim_folder(out, run_config)
+    if resumed:
+        print(f"youla: resuming the run in {out}", file=sys.stderr)
+    recording = open_recording(out, run_config, cartpole, recording_opts)
+    t0 = time.perf_counter()
+    summary = {"config": run_config, "versions": versions(), "policies": {}}
+    rollouts = {}
+    try:
+        with Interrupt() as intr:
+            for cfg in configs:
+                res = train_one(cfg, cartpole, out, recording, intr, quiet=quiet)
+                if res is None:  # interrupted
+                    if recording is not None:
+                        recording.close()
+                    print(f"youla: interrupted during '{cfg.policy}'; checkpoint saved in {out}/checkpoints. "
+                          "Re-run the same command to resume.", file=sys.stderr)
+                    raise SystemExit(130)
+                summary["policies"][cfg.policy] = res.summary()
+                rollouts[cfg.policy] = res.rollouts
+                if recording is not None and res.rollouts:
+                    recording.log_rollouts(cfg.policy, res.rollouts["t"], res.rollouts["x"], res.rollouts["u"],
+                                           res.rollouts["xhat"] if cfg.policy.startswith("youla") else None)
+    finally:
+        if recording is not None and not getattr(recording, "closed", False):
+            recording.close()
+    summary["wall_s"] = time.perf_counter() - t0
+    runio.write_json(out / "summary.json", summary)
+    runio.atomic_write(out / "table.md", table(summary).encode())
+    save_rollouts(out / "rollouts.npz", rollouts)
+    make_figures(out, summary, rollouts, cartpole)
+    return summary
+
+
+def train_one(cfg: TrainConfig, cartpole, out: Path, recording, intr, quiet=False) -> TrainResult | None:
+    ckpt = out / "checkpoints" / f"{cfg.policy}.ckpt"
+    expect = {"policy": cfg.policy, "config": cfg.to_dict()}
+
+    def save(state, history):
+        runio.save_checkpoint(ckpt, state, {**expect, "epoch": int(state.epoch), "history": history})
+
+    def restore(template):
+        if not ckpt.exists():
+            return None
+        state, header = runio.load_checkpoint(ckpt, template, expect)
+        return state, header["history"]
+
+    prog = Progress(cfg.policy, cfg.epochs if cfg.policy != "lqr" else 0, recording, quiet)
+    try:
+        res = train(cfg, cartpole, progress_fn=prog, checkpoint_fn=save, restore_fn=restore,
+                    should_stop=lambda: intr.flag)
+    finally:
+        prog.close()
+    if intr.flag and not res.seeds:
+        return None
+    return res
+
+
+def open_recording(out: Path, run_config: dict, cartpole, opts: dict):
+    if opts.get("disabled"):
+        return None
+    try:
+        from viz.recording import RunRecording
+    except ImportError as err:  # rerun-sdk is optional (GPU machines may lack it)
+        print(f"youla: no Rerun recording ({err}); install the 'viz' extra", file=sys.stderr)
+        return None
+    return RunRecording(out / "recording.rrd", config=run_config, cartpole=cartpole, kind=opts.get("kind", "compare"),
+                        connect=opts.get("connect"), spawn=opts.get("spawn", False))
+
+
+def make_figures(out: Path, summary: dict, rollouts: dict, cartpole):
+    try:
+        from viz import figures
+    except ImportError as err:
+        print(f"youla: no figures ({err}); install the 'viz' extra", file=sys.stderr)
+        return
+    (out / "figures").mkdir(exist_ok=True)
+    figures.training_curves(summary, out / "figures" / "training_curves.png")
+    if rollouts:
+        figures.tip_paths(rollouts, cartpole, out / "figures" / "tip_paths.png")
+
+
+def save_rollouts(path: Path, rollouts: dict):
+    import io
+
+    flat = {f"{p}/{k}": np.asarray(v) for p, r in rollouts.items() for k, v in r.items()}
+    buf = io.BytesIO()
+    np.savez_compressed(buf, **flat)
+    runio.atomic_write(path, buf.getvalue())
+
+
+def load_rollouts(path: Path) -> dict:
+    out: dict = {}
+    with np.load(path) as z:
+        for key in z.files:
+            p, k = key.split("/", 1)
+            out.setdefault(p, {})[k] = z[key]
+    return out
+
+
+def _fmt(v, spec=".3g"):
+    return "—" if v is None or (isinstance(v, float) and not np.isfinite(v)) else format(v, spec)
+
+
+def table(summary: dict) -> str:
+    """The comparison table (markdown): one row per class."""
+    cfg = summary["config"]
+    lines = [f"# youla compare: plant `{cfg.get('plant')}`, preset `{cfg.get('preset')}`, "
+             f"{cfg.get('seeds')} seeds x {cfg.get('epochs')} epochs", "",
+             "| policy | params | final loss mean (min-max) | failed | epochs to < 3 (per seed) | eval cost | "
+             "collision rate | goal rate | certified | worst margin [1/s] |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    for name, p in summary["policies"].items():
+        seeds = p["seeds"]
+        fl = p["final_loss"]
+        e3 = [s["epochs_to_3"] for s in seeds]
+        e3s = "—" if name == "lqr" else ", ".join("—" if e is None else str(e) for e in e3)
+        mean = lambda k: float(np.nanmean([np.nan if s[k] is None else s[k] for s in seeds]))
+        margins = [s["stability_margin"] for s in seeds if s["stability_margin"] is not None]
+        lines.append(
+            f"| {name} | {p['n_params']} | {_fmt(fl['mean'], '.3f')} ({_fmt(fl['min'], '.3f')}-{_fmt(fl['max'], '.3f')}) "
+            f"| {sum(s['failed'] for s in seeds)}/{len(seeds)} | {e3s} | {_fmt(mean('eval_cost'), '.3f')} | "
+            f"{_fmt(mean('collision_rate'), '.2f')} | {_fmt(mean('goal_rate'), '.2f')} | "
+            f"{sum(bool(s['certified']) for s in seeds)}/{len(seeds)} | "
+            f"{_fmt(max(margins) if margins else None, '.3f')} |")
+    lines += ["", f"wall time {summary.get('wall_s', float('nan')):.1f} s; "
+              f"precision {cfg.get('matmul_precision')}, devices {summary.get('versions', {}).get('devices')}", ""]
+    return "\n".join(lines)
+
+
+def class_configs(base: TrainConfig, policies) -> list[TrainConfig]:
+    return [dataclasses.replace(base, policy=p).validate() for p in policies]
+
+
+def run_config_dict(base: TrainConfig, policies, cartpole, extra: dict) -> dict:
+    d = base.to_dict()
+    d.pop("policy")
+    d["policies"] = list(policies)
+    d["model"] = str(cartpole.path)
+    d.update(extra)
+    return d
+
+
+def parse_policies(text: str) -> list[str]:
+    from youla_mjx.policies import POLICIES
+
+    names = [p.strip() for p in text.split(",") if p.strip()]
+    if not names:
+        raise ValueError("policies: give at least one policy name")
+    for n in names:
+        if n not in POLICIES:
+            raise ValueError(f"policies: unknown '{n}' (allowed: {', '.join(POLICIES)})")
+    if len(set(names)) != len(names):
+        raise ValueError(f"policies: duplicate names in '{text}'")
+    return names
+
+
+def load_model(path):
+    return model_lib.load(path)
+
+
+__all__ = ["run_classes", "class_configs", "run_config_dict", "parse_policies", "table", "DEFAULT_COMPARE",
+           "LEARNABLE", "load_rollouts"]

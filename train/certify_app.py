@@ -1,0 +1,157 @@
+"""``youla certify``: the stability certificate of many random parameter sets of one policy class.
+
+Draws N parameter sets (a fresh initialization per key, then every array leaf multiplied by S so that
+S > 1 includes wild weights), linearizes each closed loop at the origin (``youla_mjx.certificate``, one
+``jit(vmap(margin_fn))`` program for all N) and prints one JSON object to stdout::
+
+    {"policy", "plant", "form", "n", "scale", "fraction_certified", "worst_margin", "median_margin",
+     "max_equilibrium_residual", "n_params"}
+
+``margin`` is the continuous-time rate of the certificate [1/s]: max Re(lambda) of the closed-loop Jacobian
+(continuous form) or log(spectral radius)/dt of the one-step map (sampled form); negative is stable, and
+``worst_margin`` is the largest one. A draw is certified when its margin is < 0 and the origin is an
+equilibrium of its loop (``equilibrium_residual <= certificate.EQUILIBRIUM_TOL``). Non-finite numbers are
+written as ``null`` (``worst_margin``/``median_margin`` are ``null`` when some margin is not finite).
+
+The observer of the Youla classes always keeps the nominal analytic model of the MJCF; the true plant is
+the analytic model (``--plant analytic``) or MJX (``--plant mjx``) of the same MJCF. ``--form sampled`` on
+the analytic plant is the sampled-data loop (analytic RK4 step with u held, controller advanced over dt,
+as with MJX), not the one-step map of the RK4 neural ODE.
+
+Bad input raises ``ValueError`` with a one-line message naming the field (the CLI exits with code 2).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from pathlib import Path
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from youla_mjx import certificate, dynamics, model, plant as plant_lib
+from youla_mjx.policies import POLICIES, count_params, make_context, make_policy
+
+PLANTS = ("analytic", "mjx")
+FORMS = ("continuous", "sampled")
+
+
+@dataclasses.dataclass(frozen=True)
+class CertifyArgs:
+    """Certify N random parameter sets of one policy class at the origin of the closed loop."""
+
+    policy: str
+    """Policy class: youla_mad, youla, residual_mlp, residual_lstm, mlp, lstm or lqr."""
+    random: int = 200
+    """N, the number of random parameter draws (>= 1)."""
+    scale: float = 1.0
+    """S > 0: every weight of a fresh initialization is multiplied by S (S > 1 includes wild weights)."""
+    plant: str = "analytic"
+    """True plant: analytic (the input-affine model) or mjx (MuJoCo MJX of the MJCF)."""
+    form: str | None = None
+    """continuous or sampled; default continuous on the analytic plant (sampled for an LSTM in the loop),
+    sampled on mjx."""
+    seed: int = 0
+    """Draw i is initialized from fold_in(PRNGKey(seed), i)."""
+    model: Path | None = None
+    """MJCF of the cart-pole (default models/cartpole.xml); the observer uses its nominal parameters."""
+
+    def validate(self) -> "CertifyArgs":
+        """Raise ``ValueError`` naming the field and the allowed values for bad input."""
+        if self.policy not in POLICIES:
+            raise ValueError(f"policy: unknown '{self.policy}' (allowed: {', '.join(POLICIES)})")
+        if self.plant not in PLANTS:
+            raise ValueError(f"plant: unknown '{self.plant}' (allowed: {', '.join(PLANTS)})")
+        if self.form is not None and self.form not in FORMS:
+            raise ValueError(f"form: unknown '{self.form}' (allowed: {', '.join(FORMS)})")
+        if self.form == "continuous" and self.plant != "analytic":
+            raise ValueError(f"form: 'continuous' needs the analytic plant; the {self.plant} plant is "
+                             "sampled-data (allowed: sampled)")
+        if not isinstance(self.random, (int, np.integer)) or isinstance(self.random, bool) or self.random < 1:
+            raise ValueError(f"random: must be an integer >= 1, got {self.random!r}")
+        if (not isinstance(self.scale, (int, float, np.number)) or isinstance(self.scale, bool)
+                or not math.isfinite(self.scale) or self.scale <= 0):
+            raise ValueError(f"scale: must be a finite number > 0, got {self.scale!r}")
+        if not isinstance(self.seed, (int, np.integer)) or isinstance(self.seed, bool) or self.seed < 0:
+            raise ValueError(f"seed: must be an integer >= 0, got {self.seed!r}")
+        return self
+
+
+def _json_number(v) -> float | None:
+    v = float(v)
+    return v if math.isfinite(v) else None
+
+
+def run(args: CertifyArgs) -> dict:
+    """Certify ``args.random`` draws; prints the summary as one JSON line and returns it (a dict).
+
+    Runs in float64 whatever the global JAX setting (eigenvalues near -eps_lambda need it).
+    """
+    args.validate()
+    with dynamics.x64():
+        try:
+            cp = model.load(args.model)
+        except model.ModelError as err:
+            raise ValueError(f"model: {err}") from None
+        ctx = make_context(cp)
+        try:
+            true_plant, params = plant_lib.make_plant(args.plant, cp)
+        except model.ModelError as err:
+            raise ValueError(f"plant: {err}") from None
+
+        n = int(args.random)
+        base = jax.random.PRNGKey(int(args.seed))
+        keys = jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.arange(n))
+        one = make_policy(args.policy, key=keys[0])
+        try:
+            form = certificate.resolve_form(one, true_plant, args.form)
+        except ValueError as err:
+            raise ValueError(f"form: {err}") from None
+        if form == "sampled" and true_plant.continuous:
+            # The sampled-data loop (u held over dt), not the one-step map of the RK4 neural ODE.
+            true_plant = plant_lib.analytic_plant(cp, continuous=False)
+
+        draws = eqx.filter_vmap(lambda k: make_policy(args.policy, key=k))(keys)
+        arrays, static = eqx.partition(draws, eqx.is_inexact_array)
+        arrays = jax.tree.map(lambda leaf: leaf * jnp.asarray(args.scale, leaf.dtype), arrays)
+        f = certificate.margin_fn(static, ctx, true_plant, form=form)
+        if jax.tree.leaves(arrays):
+            margin, residual = jax.jit(jax.vmap(f, in_axes=(0, None)))(arrays, params)
+        else:  # no parameters (lqr): every draw is the same loop
+            m1, r1 = jax.jit(f)(arrays, params)
+            margin, residual = jnp.full((n,), m1), jnp.full((n,), r1)
+        margin = np.asarray(margin, np.float64)
+        residual = np.asarray(residual, np.float64)
+
+    certified = np.isfinite(margin) & (margin < 0) & (residual <= certificate.EQUILIBRIUM_TOL)
+    finite = bool(np.all(np.isfinite(margin)))
+    result = {
+        "policy": args.policy,
+        "plant": args.plant,
+        "form": form,
+        "n": n,
+        "scale": float(args.scale),
+        "fraction_certified": float(np.mean(certified)),
+        "worst_margin": _json_number(np.max(margin)) if finite else None,
+        "median_margin": _json_number(np.median(margin)) if finite else None,
+        "max_equilibrium_residual": _json_number(np.max(residual)),
+        "n_params": count_params(one),
+    }
+    print(json.dumps(result, allow_nan=False), flush=True)
+    return result
+
+
+if __name__ == "__main__":
+    import sys
+
+    import tyro
+
+    try:
+        run(tyro.cli(CertifyArgs))
+    except ValueError as err:
+        print(f"youla certify: {err}", file=sys.stderr)
+        sys.exit(2)

@@ -1,0 +1,205 @@
+"""The `youla` command: typed subcommands (tyro) over thin applications.
+
+    youla train    --policy NAME --plant {analytic,mjx} --preset {paper,reference} --seeds N --epochs E --out DIR
+    youla compare  --plant ... --preset ... --seeds N --epochs E --out DIR [--policies a,b,c]
+    youla certify  --policy NAME --random N [--scale S]
+    youla mismatch --runs DIR --out DIR2 --param NAME=LO:HI:N [...]
+    youla bench    --plant ... --policy NAME --batch B[,B2] --seeds S --epochs E --out FILE.json
+
+Bad input exits with code 2 and one line naming the field and the allowed values; nothing is written.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import sys
+from pathlib import Path
+from typing import Annotated, Optional, Union
+
+import tyro
+
+QUICK = dict(seeds=2, epochs=30, eval_every=15, eval_batch=64)
+
+
+def setup_jax(*, cache_dir: Optional[Path], no_cache: bool, matmul_precision: str, x64: bool = False,
+              distributed: bool = False) -> dict:
+    """Process-wide JAX settings of the CLI: persistent compilation cache, matmul precision, float64."""
+    import jax
+
+    if matmul_precision not in ("highest", "high", "default"):
+        raise ValueError(f"matmul_precision: unknown '{matmul_precision}' (allowed: highest, high, default)")
+    if distributed:
+        jax.distributed.initialize()  # reads the coordinator/process settings from the environment
+    jax.config.update("jax_default_matmul_precision", matmul_precision)
+    if x64:
+        jax.config.update("jax_enable_x64", True)
+    cache = None
+    if not no_cache:
+        cache = Path(cache_dir or os.environ.get("YOULA_CACHE_DIR", Path.home() / ".cache" / "youla_mjx" / "jax"))
+        cache.mkdir(parents=True, exist_ok=True)
+        jax.config.update("jax_compilation_cache_dir", str(cache))
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+        jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    return {"compilation_cache": str(cache) if cache else None, "matmul_precision": matmul_precision,
+            "x64": x64}
+
+
+@dataclasses.dataclass
+class RunArgs:
+    """Options shared by `train` and `compare`."""
+
+    plant: str = "analytic"
+    """analytic (RK4 neural ODE, the paper's setup) or mjx (MuJoCo MJX true plant, sampled data)."""
+    preset: str = "paper"
+    """paper (Section 4 weights, fresh initial states every epoch) or reference (the paper's public code)."""
+    seeds: int = 5
+    epochs: int = 300
+    out: Path = Path("runs/latest")
+    """Output folder; re-running with the same folder resumes the run there."""
+    lr: float = 5e-3
+    batch: int = 16
+    eval_every: int = 50
+    eval_batch: int = 256
+    model: Optional[Path] = None
+    """Another MJCF (default models/cartpole.xml)."""
+    w_state: Optional[float] = None
+    """Cost weight gamma_1 (default: the preset's)."""
+    w_obstacle: Optional[float] = None
+    w_control: Optional[float] = None
+    w_terminal: Optional[float] = None
+    randomize: tuple[str, ...] = ()
+    """Domain randomization of the MJX true plant: NAME=LO:HI scale ranges (pole_mass, pole_length, ...)."""
+    seed: int = 0
+    chunk: int = 10
+    """Epochs per compiled call."""
+    remat: bool = False
+    """jax.checkpoint over rollout steps (less memory, more compute)."""
+    debug_nans: bool = False
+    """Report the first time step and state at which a rollout or its gradient stopped being finite."""
+    quick: bool = False
+    """Short run: 2 seeds x 30 epochs, eval every 15 on 64 states (overrides those four flags)."""
+    cache_dir: Optional[Path] = None
+    no_cache: bool = False
+    matmul_precision: str = "highest"
+    rerun_connect: Optional[str] = None
+    """Also stream the recording to a viewer at this loopback address (e.g. rerun+http://127.0.0.1:9876/proxy)."""
+    rerun_spawn: bool = False
+    no_recording: bool = False
+    quiet: bool = False
+
+
+@dataclasses.dataclass
+class TrainArgs(RunArgs):
+    policy: str = "youla_mad"
+
+
+@dataclasses.dataclass
+class CompareArgs(RunArgs):
+    policies: str = "youla_mad,youla,residual_mlp,residual_lstm,mlp,lstm,lqr"
+    """Comma-separated policy classes."""
+
+
+def parse_randomize(items) -> tuple:
+    out = []
+    for item in items:
+        name, sep, rng = item.partition("=")
+        lo, sep2, hi = rng.partition(":")
+        try:
+            lo_f, hi_f = float(lo), float(hi)
+        except ValueError:
+            lo_f = hi_f = None
+        if not sep or not sep2 or lo_f is None:
+            raise ValueError(f"randomize: expected NAME=LO:HI, got '{item}'")
+        out.append((name.strip(), lo_f, hi_f))
+    return tuple(out)
+
+
+def _base_config(a: RunArgs, policy: str):
+    from youla_mjx.cost import PRESETS
+    from youla_mjx.trainer import TrainConfig
+
+    q = QUICK if a.quick else {}
+    weights = None
+    overrides = (a.w_state, a.w_obstacle, a.w_control, a.w_terminal)
+    if any(w is not None for w in overrides):
+        if a.preset not in PRESETS:
+            raise ValueError(f"preset: unknown '{a.preset}' (allowed: {', '.join(PRESETS)})")
+        weights = tuple(d if w is None else float(w) for w, d in zip(overrides, PRESETS[a.preset]))
+    return TrainConfig(
+        policy=policy, plant=a.plant, preset=a.preset, seeds=q.get("seeds", a.seeds), epochs=q.get("epochs", a.epochs),
+        lr=a.lr, batch=a.batch, eval_every=q.get("eval_every", a.eval_every),
+        eval_batch=q.get("eval_batch", a.eval_batch), weights=weights, seed=a.seed, chunk=a.chunk, remat=a.remat,
+        randomize=parse_randomize(a.randomize), debug_nans=a.debug_nans).validate()
+
+
+def run_training(a: RunArgs, policies: list[str], kind: str) -> None:
+    from train import app
+
+    base = _base_config(a, policies[0])
+    configs = app.class_configs(base, policies)
+    jax_info = setup_jax(cache_dir=a.cache_dir, no_cache=a.no_cache, matmul_precision=a.matmul_precision)
+    cartpole = app.load_model(a.model)
+    run_config = app.run_config_dict(base, policies, cartpole, {
+        "matmul_precision": jax_info["matmul_precision"], "kind": kind})
+    summary = app.run_classes(configs, cartpole, a.out, run_config=run_config, quiet=a.quiet, recording_opts={
+        "disabled": a.no_recording, "connect": a.rerun_connect, "spawn": a.rerun_spawn, "kind": kind})
+    print(app.table(summary))
+    print(f"youla: results in {a.out}/ (summary.json, table.md, checkpoints/, figures/, recording.rrd)")
+
+
+def cmd_train(a: TrainArgs) -> None:
+    from train import app
+
+    run_training(a, app.parse_policies(a.policy), "train")
+
+
+def cmd_compare(a: CompareArgs) -> None:
+    from train import app
+
+    run_training(a, app.parse_policies(a.policies), "compare")
+
+
+def _commands():
+    from train import certify_app
+
+    cmds = {
+        "train": (TrainArgs, cmd_train),
+        "compare": (CompareArgs, cmd_compare),
+        "certify": (certify_app.CertifyArgs, certify_app.run),
+    }
+    # Subcommands of other applications register here (module, args class, run function).
+    for name, module in (("mismatch", "train.mismatch_app"), ("bench", "train.bench_app")):
+        try:
+            mod = __import__(module, fromlist=["Args", "run"])
+        except ModuleNotFoundError as err:
+            if err.name != module:
+                raise
+            continue
+        cmds[name] = (mod.Args, mod.run)
+    return cmds
+
+
+def main(argv=None) -> int:
+    from train.runio import RunFolderError  # noqa: F401  (a ValueError)
+
+    cmds = _commands()
+    union = Union[tuple(Annotated[cls, tyro.conf.subcommand(name)] for name, (cls, _) in cmds.items())]
+    args = tyro.cli(union, args=argv, prog="youla")
+    run = next(fn for cls, fn in cmds.values() if type(args) is cls)
+    try:
+        run(args)
+    except ValueError as err:  # bad configuration, model, folder or checkpoint: one line, exit 2
+        msg = " ".join(str(err).split())
+        print(f"youla: error: {msg}", file=sys.stderr)
+        return 2
+    except OSError as err:  # unwritable output, disk full
+        print(f"youla: error: {err.strerror or err}: {err.filename or ''} (earlier checkpoints are intact)",
+              file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
