@@ -43,6 +43,11 @@ from youla_mjx.model import PhysParams
 
 N_X = 4
 TARGET_PARAMS = 7300
+# Fixed output gain [N] of every learned network (all classes alike): with the last layer started small
+# (x 0.1) the initial residual is ~1 N, and Adam's per-parameter steps of ~lr move the force by newtons
+# rather than tenths of a newton per epoch. Measured (youla_mad, reference preset, analytic, 5 seeds): loss
+# at epoch 40 went from 10.6-15.1 (gain 1) to 3.0-7.1 (gain 10).
+U_SCALE = 10.0
 
 
 class Context(NamedTuple):
@@ -172,11 +177,13 @@ class Youla(Policy):
     h: eqx.nn.MLP
     r: eqx.nn.MLP
     eps: float = eqx.field(static=True)
+    u_scale: float = eqx.field(static=True)
 
     def __init__(self, *, key, n_q=32, width=61, depth=2, r_width=16, eps=0.05, rates=(1.0, 10.0),
-                 q_rates=(0.5, 10.0), q_freq=6.0, last_scale=0.1):
+                 q_rates=(0.5, 10.0), q_freq=6.0, last_scale=0.1, r_q_scale=1.0, u_scale=U_SCALE):
         keys = jax.random.split(key, 6)
         self.eps = float(eps)
+        self.u_scale = float(u_scale)
         # Spread observer and LRU decay rates over a range around the closed-loop poles of A + g(0) K
         # (|Re| ~ 1.3-7.8 for the nominal cart-pole), with distinct frequencies per mode.
         obs = np.geomspace(rates[0], rates[1], N_X)
@@ -188,7 +195,11 @@ class Youla(Policy):
         # B_q ~ N(0, 1/n) so that q is of the order of e (Gamma / |lambda| <= 1).
         self.B_q = jax.random.normal(keys[3], (n_q, N_X)) / math.sqrt(N_X)
         self.h = _mlp(n_q + N_X, 1, width, depth, key=keys[4], bias=False, last_scale=last_scale)
-        self.r = _mlp(N_X, N_X + 2 * n_q, r_width, 1, key=keys[5], bias=False, last_scale=last_scale)
+        # r's rows for x_hat(0) start small (K x_hat ~ K x: close to LQR); its rows for q(0) are scaled by
+        # r_q_scale, so the LRU modes' free response can carry signal from the first epoch.
+        r = _mlp(N_X, N_X + 2 * n_q, r_width, 1, key=keys[5], bias=False, last_scale=1.0)
+        row_scale = jnp.concatenate([jnp.full((N_X,), last_scale), jnp.full((2 * n_q,), r_q_scale)])
+        self.r = eqx.tree_at(lambda m: m.layers[-1].weight, r, r.layers[-1].weight * row_scale[:, None])
 
     @property
     def n_q(self) -> int:
@@ -222,7 +233,7 @@ class Youla(Policy):
     def residual(self, cont, x):
         """h_q(q, x_hat, x) = MLP_nb([Re q; x - x_hat]), shape (1,)."""
         xh, qr, _ = self.split(cont)
-        return self.h(jnp.concatenate([qr, x - xh]))
+        return self.u_scale * self.h(jnp.concatenate([qr, x - xh]))
 
     def action(self, cont, disc, x, ctx):
         xh = cont[:N_X]
@@ -303,14 +314,14 @@ class MLPPolicy(Policy):
     disc_in_loop: ClassVar[bool] = False
     residual_k: ClassVar[bool] = False
     net: eqx.nn.MLP
+    u_scale: float = eqx.field(static=True)
 
-    def __init__(self, *, key, width=82, depth=2, last_scale=None):
-        if last_scale is None:
-            last_scale = 0.1 if self.residual_k else 1.0
+    def __init__(self, *, key, width=82, depth=2, last_scale=0.1, u_scale=U_SCALE):
         self.net = _mlp(N_X, 1, width, depth, key=key, bias=True, last_scale=last_scale)
+        self.u_scale = float(u_scale)
 
     def action(self, cont, disc, x, ctx):
-        u = self.net(x)
+        u = self.u_scale * self.net(x)
         return ctx.K @ x + u if self.residual_k else u
 
 
@@ -326,11 +337,11 @@ class LSTMPolicy(Policy):
     name: ClassVar[str] = "lstm"
     residual_k: ClassVar[bool] = False
     net: LSTM
+    u_scale: float = eqx.field(static=True)
 
-    def __init__(self, *, key, hidden=40, readout_scale=None):
-        if readout_scale is None:
-            readout_scale = 0.1 if self.residual_k else 1.0
+    def __init__(self, *, key, hidden=40, readout_scale=0.1, u_scale=U_SCALE):
         self.net = LSTM(N_X, hidden, 1, key=key, readout_scale=readout_scale)
+        self.u_scale = float(u_scale)
 
     @property
     def n_disc(self) -> int:
@@ -340,7 +351,7 @@ class LSTMPolicy(Policy):
         return self.net.step(disc, x)
 
     def action(self, cont, disc, x, ctx):
-        u = self.net.out(disc)
+        u = self.u_scale * self.net.out(disc)
         return ctx.K @ x + u if self.residual_k else u
 
 
