@@ -39,25 +39,36 @@ def versions() -> dict:
 
 
 class Interrupt:
-    """SIGINT sets a flag the trainer polls between compiled chunks; a second SIGINT aborts at once."""
+    """SIGINT (or SIGTERM, e.g. a batch scheduler's preemption) sets a flag the trainer polls between
+    compiled chunks; a second signal aborts at once. ``exit_code``: 128 + the signal number (130 for SIGINT)."""
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
     def __init__(self):
         self.flag = False
-        self._old = None
+        self.signum = None
+        self._old = {}
+
+    @property
+    def exit_code(self) -> int:
+        return 128 + int(self.signum or signal.SIGINT)
 
     def __enter__(self):
         def handler(signum, frame):
             if self.flag:
                 raise KeyboardInterrupt
             self.flag = True
-            print("\nyoula: interrupt received; saving a checkpoint at the next chunk boundary "
-                  "(Ctrl-C again to abort now)", file=sys.stderr, flush=True)
+            self.signum = signum
+            print(f"\nyoula: {signal.Signals(signum).name} received; saving a checkpoint at the next chunk "
+                  "boundary (Ctrl-C again to abort now)", file=sys.stderr, flush=True)
 
-        self._old = signal.signal(signal.SIGINT, handler)
+        for sig in self.SIGNALS:
+            self._old[sig] = signal.signal(sig, handler)
         return self
 
     def __exit__(self, *exc):
-        signal.signal(signal.SIGINT, self._old)
+        for sig, old in self._old.items():
+            signal.signal(sig, old)
 
 
 class Progress:
@@ -71,6 +82,7 @@ class Progress:
         self.policy = policy
         self.recording = recording
         self.started = False
+        self.nonfinite_seeds: set[int] = set()
 
     def __call__(self, ev: dict):
         if ev["kind"] == "train":
@@ -78,8 +90,15 @@ class Progress:
                 self.bar.n = int(ev["epochs"][0]) - 1
                 self.started = True
             self.bar.update(len(ev["epochs"]))
+            skipped = np.asarray(ev["skipped"], bool)
+            for i, s in zip(*np.nonzero(skipped)):
+                if int(s) not in self.nonfinite_seeds:  # once per seed; the summary lists every epoch
+                    self.nonfinite_seeds.add(int(s))
+                    self.bar.write(f"youla: {self.policy} seed {int(s)}: non-finite loss or gradient at epoch "
+                                   f"{int(ev['epochs'][i])}; update skipped, parameters kept (--debug-nans "
+                                   "locates the step)", file=sys.stderr)
             loss, gn = np.asarray(ev["loss"][-1]), np.asarray(ev["grad_norm"][-1])
-            self.bar.set_postfix(loss=f"{np.nanmean(loss):.3f}", gnorm=f"{np.nanmean(gn):.2g}",
+            self.bar.set_postfix(loss=f"{_nanmean(loss):.3f}", gnorm=f"{_nanmean(gn):.2g}",
                                  skipped=int(np.asarray(ev["skipped"]).sum()), refresh=False)
             if self.recording is not None:
                 self.recording.log_training(self.policy, np.asarray(ev["epochs"]),
@@ -90,8 +109,9 @@ class Progress:
                     f"eval/{k}": np.asarray(ev[k], float)[None] for k in
                     ("cost", "collision_rate", "goal_rate", "stability_margin") if k in ev})
         elif ev["kind"] == "diagnostic":
-            self.bar.write(f"youla: non-finite at seed {ev['seed']} epoch {ev['epoch']}: "
-                           f"{ {k: v for k, v in ev.items() if k.startswith('first') or k == 'note'} }")
+            self.bar.write(f"youla: non-finite at seed {ev['seed']} epoch {ev['epoch'] + 1}: "
+                           f"{ {k: v for k, v in ev.items() if k.startswith('first') or k == 'note'} }",
+                           file=sys.stderr)
 
     def close(self):
         self.bar.close()
@@ -101,9 +121,19 @@ def run_classes(configs: list[TrainConfig], cartpole, out: Path, *, run_config: 
                 quiet=False) -> dict:
     """Train each config (one class each) into ``out``, resuming from checkpoints; returns the summary."""
     out = Path(out)
+    preflight(configs, cartpole)
     resumed = runio.claim_folder(out, run_config)
     if resumed:
-        print(f"youla: resuming the run in {out}", file=sys.stderr)
+        # Every checkpoint is read in full before anything (the recording included) is written.
+        done = {}
+        for cfg in configs:
+            path = ckpt_path(out, cfg)
+            if path.exists():
+                _, header = runio.load_checkpoint(path, template_for(cfg, cartpole), ckpt_expect(cfg))
+                done[cfg.policy] = header["epoch"]
+        remove_stale_temporaries(out)
+        where = ", ".join(f"{c.policy} from epoch {done[c.policy]}/{c.epochs}" for c in configs if c.policy in done)
+        print(f"youla: resuming the run in {out} ({where or 'no checkpoint yet'})", file=sys.stderr)
     recording = open_recording(out, run_config, cartpole, recording_opts)
     t0 = time.perf_counter()
     summary = {"config": run_config, "versions": versions(), "policies": {}}
@@ -115,10 +145,12 @@ def run_classes(configs: list[TrainConfig], cartpole, out: Path, *, run_config: 
                 if res is None:  # interrupted
                     if recording is not None:
                         recording.close()
-                    print(f"youla: interrupted during '{cfg.policy}'; checkpoint saved in {out}/checkpoints. "
-                          "Re-run the same command to resume.", file=sys.stderr)
-                    raise SystemExit(130)
-                summary["policies"][cfg.policy] = res.summary()
+                    print(f"youla: interrupted during '{cfg.policy}'; checkpoint saved in {out}/checkpoints"
+                          f"{' and recording in ' + str(out / 'recording.rrd') if recording is not None else ''}. "
+                          "Re-run the same command (same --out) to resume.", file=sys.stderr)
+                    raise SystemExit(intr.exit_code)
+                summary["policies"][cfg.policy] = policy_summary(res)
+                report_failures(res)
                 rollouts[cfg.policy] = res.rollouts
                 if recording is not None and res.rollouts:
                     recording.log_rollouts(cfg.policy, res.rollouts["t"], res.rollouts["x"], res.rollouts["u"],
@@ -134,17 +166,106 @@ def run_classes(configs: list[TrainConfig], cartpole, out: Path, *, run_config: 
     return summary
 
 
+def ckpt_path(out: Path, cfg: TrainConfig) -> Path:
+    return Path(out) / "checkpoints" / f"{cfg.policy}.ckpt"
+
+
+def ckpt_expect(cfg: TrainConfig) -> dict:
+    """Header fields a checkpoint must match to be resumed by ``cfg``."""
+    return {"policy": cfg.policy, "config": cfg.to_dict()}
+
+
+def preflight(configs: list[TrainConfig], cartpole) -> None:
+    """Checks that need the model, done before anything is written (``ValueError`` naming the field)."""
+    from youla_mjx import plant as plant_lib
+    from youla_mjx.policies import make_context
+
+    for cfg in configs:
+        if int(round(cfg.horizon_s / cartpole.dt)) < 1:
+            raise ValueError(f"horizon_s: {cfg.horizon_s} s is shorter than one step dt = {cartpole.dt} s "
+                             f"of {cartpole.path}")
+    try:
+        make_context(cartpole)  # the LQR gain K: none when the linearization is not stabilizable
+    except model_lib.ModelError as err:
+        raise model_lib.ModelError(f"{cartpole.path}: {err}") from None
+    if any(cfg.plant == "analytic" for cfg in configs):
+        plant_lib.analytic_plant(cartpole)  # the analytic plant needs a point-mass pole
+
+
+def template_for(cfg: TrainConfig, cartpole):
+    """Shapes and dtypes of ``cfg``'s TrainState (``jax.ShapeDtypeStruct`` leaves), without running anything.
+
+    Domain randomization does not change them, so its pool of MJX variants is not built.
+    """
+    from youla_mjx import trainer
+
+    problem = trainer.Problem(dataclasses.replace(cfg, randomize=()), cartpole)
+    return jax.eval_shape(lambda: trainer.init_state(problem, trainer.init_policies(problem)[0]))
+
+
+def remove_stale_temporaries(out: Path) -> None:
+    """Temporary files of an atomic write that a killed run left behind (never a finished file)."""
+    for folder in (Path(out), Path(out) / "checkpoints"):
+        if folder.is_dir():
+            for p in folder.iterdir():
+                if p.name.startswith(".") and p.name.endswith(runio.TMP_SUFFIX) and p.is_file():
+                    p.unlink()
+
+
+def policy_summary(res: TrainResult) -> dict:
+    """``res.summary()`` plus, per seed, ``skipped_epochs``: the epochs (1-based) whose update was skipped."""
+    out = res.summary()
+    if res.state is not None:
+        skipped = np.asarray(res.state.skipped)
+        for entry in out["seeds"]:
+            entry["skipped_epochs"] = (np.flatnonzero(skipped[:, entry["seed"]]) + 1).tolist()
+    return out
+
+
+def report_failures(res: TrainResult) -> None:
+    for s in res.seeds:
+        if s.failed:
+            extra = ""
+            if s.skipped_updates and res.state is not None:
+                first = int(np.flatnonzero(np.asarray(res.state.skipped)[:, s.seed])[0]) + 1
+                extra = f"; {s.skipped_updates} non-finite updates skipped, the first at epoch {first}"
+            print(f"youla: {res.policy} seed {s.seed} failed: {s.failure}{extra}", file=sys.stderr)
+
+
+def _params_finite(state) -> bool:
+    return all(bool(np.all(np.isfinite(np.asarray(a)))) for a in jax.tree.leaves(state.params))
+
+
+def _replay(recording, policy: str, state, history: dict) -> None:
+    """Log the epochs a restored checkpoint already holds, so the new recording has the whole run."""
+    e = int(state.epoch)
+    if recording is None or e == 0:
+        return
+    recording.log_training(policy, np.arange(1, e + 1), {"train/loss": np.asarray(state.loss[:e]),
+                                                         "train/grad_norm": np.asarray(state.grad_norm[:e])})
+    if history and history.get("epochs"):
+        num = lambda rows: np.array([[np.nan if v is None else v for v in row] for row in rows], float)
+        recording.log_eval(policy, np.asarray(history["epochs"]), {
+            f"eval/{k}": num(history[k]) for k in ("cost", "collision_rate", "goal_rate", "stability_margin")
+            if history.get(k)})
+
+
 def train_one(cfg: TrainConfig, cartpole, out: Path, recording, intr, quiet=False) -> TrainResult | None:
-    ckpt = out / "checkpoints" / f"{cfg.policy}.ckpt"
-    expect = {"policy": cfg.policy, "config": cfg.to_dict()}
+    ckpt = ckpt_path(out, cfg)
+    expect = ckpt_expect(cfg)
 
     def save(state, history):
+        if not _params_finite(state):  # never reached (apply_if_finite); never replace a good checkpoint
+            print(f"youla: {cfg.policy}: non-finite parameters at epoch {int(state.epoch)}; keeping the last "
+                  f"checkpoint {ckpt}", file=sys.stderr)
+            return
         runio.save_checkpoint(ckpt, state, {**expect, "epoch": int(state.epoch), "history": history})
 
     def restore(template):
         if not ckpt.exists():
             return None
         state, header = runio.load_checkpoint(ckpt, template, expect)
+        _replay(recording, cfg.policy, state, header["history"])
         return state, header["history"]
 
     prog = Progress(cfg.policy, cfg.epochs if cfg.policy != "lqr" else 0, recording, quiet)
@@ -200,6 +321,13 @@ def load_rollouts(path: Path) -> dict:
     return out
 
 
+def _nanmean(values) -> float:
+    """Mean of the finite entries; NaN (no warning) when there are none, e.g. every seed diverged."""
+    v = np.asarray(values, float)
+    v = v[np.isfinite(v)]
+    return float(v.mean()) if v.size else float("nan")
+
+
 def _fmt(v, spec=".3g"):
     return "—" if v is None or (isinstance(v, float) and not np.isfinite(v)) else format(v, spec)
 
@@ -217,7 +345,7 @@ def table(summary: dict) -> str:
         fl = p["final_loss"]
         e3 = [s["epochs_to_3"] for s in seeds]
         e3s = "—" if name == "lqr" else ", ".join("—" if e is None else str(e) for e in e3)
-        mean = lambda k: float(np.nanmean([np.nan if s[k] is None else s[k] for s in seeds]))
+        mean = lambda k: _nanmean([np.nan if s[k] is None else s[k] for s in seeds])
         margins = [s["stability_margin"] for s in seeds if s["stability_margin"] is not None]
         lines.append(
             f"| {name} | {p['n_params']} | {_fmt(fl['mean'], '.3f')} ({_fmt(fl['min'], '.3f')}-{_fmt(fl['max'], '.3f')}) "
@@ -243,17 +371,18 @@ def run_config_dict(base: TrainConfig, policies, cartpole, extra: dict) -> dict:
     return d
 
 
-def parse_policies(text: str) -> list[str]:
+def parse_policies(text: str, field: str = "policies") -> list[str]:
+    """Comma-separated class names; ``field`` names the flag in error messages (``policy`` for `train`)."""
     from youla_mjx.policies import POLICIES
 
     names = [p.strip() for p in text.split(",") if p.strip()]
     if not names:
-        raise ValueError("policies: give at least one policy name")
+        raise ValueError(f"{field}: give at least one policy name (allowed: {', '.join(POLICIES)})")
     for n in names:
         if n not in POLICIES:
-            raise ValueError(f"policies: unknown '{n}' (allowed: {', '.join(POLICIES)})")
+            raise ValueError(f"{field}: unknown '{n}' (allowed: {', '.join(POLICIES)})")
     if len(set(names)) != len(names):
-        raise ValueError(f"policies: duplicate names in '{text}'")
+        raise ValueError(f"{field}: duplicate names in '{text}'")
     return names
 
 

@@ -38,6 +38,7 @@ from youla_mjx.policies import POLICIES, count_params, make_context, make_policy
 
 PLANTS = ("analytic", "mjx")
 FORMS = ("continuous", "sampled")
+_EAGER_DRAWS = 256
 
 
 @dataclasses.dataclass(frozen=True)
@@ -81,6 +82,21 @@ class CertifyArgs:
         return self
 
 
+def _draw(name: str, keys):
+    """``(arrays, static)``: fresh initializations of ``name``, one per key, stacked along axis 0.
+
+    Eager initialization costs ~10 ms a draw on CPU, a vmapped one compiles for ~10 s (random numbers of
+    many shapes): loop for a few hundred draws, vmap beyond.
+    """
+    if len(keys) <= _EAGER_DRAWS:
+        pols = [make_policy(name, key=k) for k in keys]
+        stacked = jax.tree.map(lambda *a: jnp.asarray(np.stack([np.asarray(x) for x in a])),
+                               *[eqx.filter(p, eqx.is_inexact_array) for p in pols])
+        return stacked, eqx.partition(pols[0], eqx.is_inexact_array)[1]
+    draws = eqx.filter_jit(eqx.filter_vmap(lambda k: make_policy(name, key=k)))(keys)
+    return eqx.partition(draws, eqx.is_inexact_array)
+
+
 def _json_number(v) -> float | None:
     v = float(v)
     return v if math.isfinite(v) else None
@@ -115,8 +131,7 @@ def run(args: CertifyArgs) -> dict:
             # The sampled-data loop (u held over dt), not the one-step map of the RK4 neural ODE.
             true_plant = plant_lib.analytic_plant(cp, continuous=False)
 
-        draws = eqx.filter_vmap(lambda k: make_policy(args.policy, key=k))(keys)
-        arrays, static = eqx.partition(draws, eqx.is_inexact_array)
+        arrays, static = _draw(args.policy, keys)
         arrays = jax.tree.map(lambda leaf: leaf * jnp.asarray(args.scale, leaf.dtype), arrays)
         f = certificate.margin_fn(static, ctx, true_plant, form=form)
         if jax.tree.leaves(arrays):

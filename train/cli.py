@@ -62,6 +62,8 @@ class RunArgs:
     batch: int = 16
     eval_every: int = 50
     eval_batch: int = 256
+    horizon_s: float = 5.0
+    """Training horizon T [s] (the paper: 5 s = 200 samples); the goal is judged on 4 T."""
     model: Optional[Path] = None
     """Another MJCF (default models/cartpole.xml)."""
     w_state: Optional[float] = None
@@ -112,7 +114,16 @@ def parse_randomize(items) -> tuple:
             lo_f = hi_f = None
         if not sep or not sep2 or lo_f is None:
             raise ValueError(f"randomize: expected NAME=LO:HI, got '{item}'")
-        out.append((name.strip(), lo_f, hi_f))
+        name = name.strip()
+        if name in (n for n, _, _ in out):
+            raise ValueError(f"randomize: '{name}' is given twice")
+        try:
+            from youla_mjx.plant import check_scales
+
+            check_scales({name: [lo_f, hi_f]})
+        except ValueError as err:
+            raise ValueError(f"randomize: {err}") from None
+        out.append((name, lo_f, hi_f))
     return tuple(out)
 
 
@@ -130,8 +141,8 @@ def _base_config(a: RunArgs, policy: str):
     return TrainConfig(
         policy=policy, plant=a.plant, preset=a.preset, seeds=q.get("seeds", a.seeds), epochs=q.get("epochs", a.epochs),
         lr=a.lr, batch=a.batch, eval_every=q.get("eval_every", a.eval_every),
-        eval_batch=q.get("eval_batch", a.eval_batch), weights=weights, seed=a.seed, chunk=a.chunk, remat=a.remat,
-        randomize=parse_randomize(a.randomize), debug_nans=a.debug_nans).validate()
+        eval_batch=q.get("eval_batch", a.eval_batch), horizon_s=a.horizon_s, weights=weights, seed=a.seed,
+        chunk=a.chunk, remat=a.remat, randomize=parse_randomize(a.randomize), debug_nans=a.debug_nans).validate()
 
 
 def run_training(a: RunArgs, policies: list[str], kind: str) -> None:
@@ -152,7 +163,11 @@ def run_training(a: RunArgs, policies: list[str], kind: str) -> None:
 def cmd_train(a: TrainArgs) -> None:
     from train import app
 
-    run_training(a, app.parse_policies(a.policy), "train")
+    policies = app.parse_policies(a.policy, field="policy")
+    if len(policies) != 1:
+        raise ValueError(f"policy: `youla train` trains one class, got '{a.policy}' (use `youla compare "
+                         "--policies a,b` for several)")
+    run_training(a, policies, "train")
 
 
 def cmd_compare(a: CompareArgs) -> None:
@@ -181,12 +196,64 @@ def _commands():
     return cmds
 
 
+def _one_line(text: str) -> str:
+    """tyro's boxed parse error as one line: 'title: message (perhaps you meant --x); see youla --help'."""
+    title, sections = None, [[]]
+    for raw in text.splitlines():
+        line = raw.strip()
+        if line[:1] in ("╭", "╰"):  # rich box border; the top one carries the title
+            title = title or line.strip("╭╮╰╯─ ") or None
+            continue
+        line = line.strip("│|").strip()
+        if line and set(line) <= set("-─━═"):
+            sections.append([])
+        elif line:
+            sections[-1].append(line)
+    sections = [sec for sec in sections if sec]
+    if title is None and sections and len(sections[0]) == 1:  # plain-text form: the title, then a rule
+        title = sections.pop(0)[0]
+    body, tail = [], ""
+    for sec in sections:
+        head = sec[0].lower()
+        if head.startswith("perhaps you meant"):
+            names = dict.fromkeys(w.split()[0] for w in sec[1:] if w.startswith("-"))
+            body[-1:] = [" ".join(body[-1:] + [f"(perhaps you meant {', '.join(names)})"])]
+        elif head.startswith("for full helptext"):
+            tail = "; " + sec[0][0].lower() + sec[0][1:]
+        elif not head.startswith("argument helptext"):
+            body.append(" ".join(sec))
+    msg = "; ".join(b.rstrip(".") for b in body) or "invalid arguments"
+    if title and not msg.lower().startswith((title.lower(), "error parsing")):
+        msg = f"{title}: {msg}"
+    return " ".join((msg + tail).split())
+
+
+def _parse(union, argv):
+    """tyro.cli, with a parse error reported as one line on stderr; returns (args, None) or (None, code)."""
+    import contextlib
+    import io
+
+    err = io.StringIO()
+    try:
+        with contextlib.redirect_stderr(err):
+            return tyro.cli(union, args=argv, prog="youla"), None
+    except SystemExit as exc:
+        code = exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 2)
+        if code == 0:  # --help (printed to stdout) or similar
+            sys.stderr.write(err.getvalue())
+        else:
+            print(f"youla: error: {_one_line(err.getvalue())}", file=sys.stderr)
+        return None, code
+
+
 def main(argv=None) -> int:
     from train.runio import RunFolderError  # noqa: F401  (a ValueError)
 
     cmds = _commands()
     union = Union[tuple(Annotated[cls, tyro.conf.subcommand(name)] for name, (cls, _) in cmds.items())]
-    args = tyro.cli(union, args=argv, prog="youla")
+    args, code = _parse(union, argv)
+    if args is None:
+        return code
     run = next(fn for cls, fn in cmds.values() if type(args) is cls)
     try:
         run(args)
@@ -198,6 +265,12 @@ def main(argv=None) -> int:
         print(f"youla: error: {err.strerror or err}: {err.filename or ''} (earlier checkpoints are intact)",
               file=sys.stderr)
         return 1
+    except KeyboardInterrupt:  # a second Ctrl-C: no checkpoint now, but every one written so far is whole
+        print("\nyoula: aborted; the checkpoints written so far are intact (files are replaced atomically). "
+              "Re-run the same command (same --out) to resume from the last one.", file=sys.stderr)
+        return 130
+    except SystemExit as exc:  # an interrupted run (130/143) reports through its exit code
+        return exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
     return 0
 
 

@@ -14,6 +14,7 @@ crash or a full disk leaves the last good file intact.
 
 from __future__ import annotations
 
+import hashlib
 import io
 import json
 import math
@@ -25,6 +26,16 @@ import equinox as eqx
 import numpy as np
 
 CKPT_MAGIC = b"YOULA_MJX_CKPT 1\n"
+TMP_SUFFIX = ".tmp"
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+_FILE_MODE = 0o666 & ~_umask()  # mkstemp creates 0600 files; results should be as readable as any other file
 
 
 class RunFolderError(ValueError):
@@ -34,23 +45,26 @@ class RunFolderError(ValueError):
 def atomic_write(path: Path, data: bytes) -> None:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=TMP_SUFFIX)
     try:
         with os.fdopen(fd, "wb") as f:
             f.write(data)
             f.flush()
             os.fsync(f.fileno())
+        os.chmod(tmp, _FILE_MODE)
         os.replace(tmp, path)
         dfd = os.open(path.parent, os.O_RDONLY)
         try:
             os.fsync(dfd)
         finally:
             os.close(dfd)
-    except BaseException:
+    except BaseException as err:
         try:
             os.unlink(tmp)
         except FileNotFoundError:
             pass
+        if isinstance(err, OSError) and err.filename is None:  # e.g. ENOSPC from write(): say which file
+            err.filename = str(path)
         raise
 
 
@@ -94,36 +108,49 @@ def claim_folder(out: Path, config: dict) -> bool:
     out = Path(out)
     cfg_path = out / "config.json"
     want = _clean(config)
+    if out.exists() and not out.is_dir():
+        raise RunFolderError(f"{out} is not a folder; use another --out")
     if cfg_path.exists():
         have = read_json(cfg_path)
+        if not isinstance(have, dict):
+            raise RunFolderError(f"{cfg_path}: not a youla_mjx run configuration (a JSON {type(have).__name__}, "
+                                 "not an object); use another --out")
         if have != want:
             keys = sorted(set(have) | set(want))
-            diff = next((k for k in keys if have.get(k) != want.get(k)), "?")
+            diffs = [k for k in keys if have.get(k) != want.get(k)]
+            diff = diffs[0]
+            more = f"; also differs: {', '.join(repr(k) for k in diffs[1:])}" if diffs[1:] else ""
             raise RunFolderError(
-                f"{out} holds another run (config field '{diff}': {have.get(diff)!r} there, {want.get(diff)!r} "
-                f"now); use another --out, or remove that folder to start over")
+                f"{out} holds another run (config field '{diff}': {_short(have.get(diff))} there, "
+                f"{_short(want.get(diff))} now{more}); use another --out, or remove that folder to start over")
         return True
-    if out.exists() and any(out.iterdir()):
+    # A run killed while claiming the folder leaves at most a temporary config file behind.
+    if out.exists() and any(not _is_stale_tmp(p, cfg_path.name) for p in out.iterdir()):
         raise RunFolderError(f"{out} is not empty and holds no youla_mjx run (no config.json); use another --out")
     out.mkdir(parents=True, exist_ok=True)
     write_json(cfg_path, want)
     return False
 
 
+def _is_stale_tmp(p: Path, name: str) -> bool:
+    return p.name.startswith(f".{name}.") and p.name.endswith(TMP_SUFFIX)
+
+
 def save_checkpoint(path: Path, state, header: dict) -> None:
-    """Header JSON (epoch, history, policy, n_params, ...) + the TrainState leaves, in one atomic file."""
+    """Header JSON (epoch, history, policy, n_params, ...) + the TrainState leaves, in one atomic file.
+
+    The header also records the length and SHA-256 of the leaves, so a truncated or altered file is
+    recognised before anything is read into a run (:func:`check_checkpoint`).
+    """
     buf = io.BytesIO()
     eqx.tree_serialise_leaves(buf, state)
-    head = json.dumps(_clean(header)).encode()
-    atomic_write(path, CKPT_MAGIC + len(head).to_bytes(8, "little") + head + buf.getvalue())
+    body = buf.getvalue()
+    head = json.dumps(_clean({**header, "body_bytes": len(body),
+                              "body_sha256": hashlib.sha256(body).hexdigest()})).encode()
+    atomic_write(path, CKPT_MAGIC + len(head).to_bytes(8, "little") + head + body)
 
 
-def load_checkpoint(path: Path, template, expect: dict):
-    """Load a checkpoint into ``template`` (same pytree structure). Returns ``(state, header)``.
-
-    ``expect``: header fields that must match (policy, n_params, config); mismatch or a truncated/corrupted
-    file raises ``RunFolderError`` and leaves the file as it is.
-    """
+def _read_checkpoint(path: Path, expect: dict):
     path = Path(path)
     data = path.read_bytes()
     if not data.startswith(CKPT_MAGIC) or len(data) < len(CKPT_MAGIC) + 8:
@@ -133,13 +160,48 @@ def load_checkpoint(path: Path, template, expect: dict):
     try:
         header = json.loads(data[start:start + n])
     except (json.JSONDecodeError, UnicodeDecodeError):
-        raise RunFolderError(f"{path}: corrupted checkpoint header (truncated?)") from None
+        header = None
+    if not isinstance(header, dict):
+        raise RunFolderError(f"{path}: corrupted checkpoint header (truncated?); move it away to start over")
     for k, v in expect.items():
-        if _clean(header.get(k)) != _clean(v):
-            raise RunFolderError(f"{path}: checkpoint of another run ({k}: {header.get(k)!r} in the file, "
-                                 f"{v!r} expected)")
+        have, want = _clean(header.get(k)), _clean(v)
+        if have != want:
+            what = k
+            if isinstance(have, dict) and isinstance(want, dict):
+                sub = next(f for f in sorted(set(have) | set(want)) if have.get(f) != want.get(f))
+                what, have, want = f"{k} field '{sub}'", have.get(sub), want.get(sub)
+            raise RunFolderError(f"{path}: checkpoint of another run ({what}: {_short(have)} in the file, "
+                                 f"{_short(want)} expected); move it away or use another --out")
+    body = data[start + n:]
+    if "body_bytes" in header and len(body) != header["body_bytes"]:
+        raise RunFolderError(f"{path}: truncated checkpoint ({len(body)} of {header['body_bytes']} bytes of "
+                             "parameters); move it away to start over")
+    if "body_sha256" in header and hashlib.sha256(body).hexdigest() != header["body_sha256"]:
+        raise RunFolderError(f"{path}: corrupted checkpoint (checksum mismatch); move it away to start over")
+    return header, body
+
+
+def _short(v, n=120) -> str:
+    s = repr(v)
+    return s if len(s) <= n else s[:n] + "..."
+
+
+def check_checkpoint(path: Path, expect: dict) -> dict:
+    """Check a checkpoint without loading it: magic, header, ``expect`` fields, length and checksum of the
+    leaves. Returns the header; raises ``RunFolderError`` (the file is left as it is)."""
+    return _read_checkpoint(path, expect)[0]
+
+
+def load_checkpoint(path: Path, template, expect: dict):
+    """Load a checkpoint into ``template`` (same pytree structure). Returns ``(state, header)``.
+
+    ``expect``: header fields that must match (policy, n_params, config); mismatch or a truncated/corrupted
+    file raises ``RunFolderError`` and leaves the file as it is.
+    """
+    path = Path(path)
+    header, body = _read_checkpoint(path, expect)
     try:
-        state = eqx.tree_deserialise_leaves(io.BytesIO(data[start + n:]), template)
+        state = eqx.tree_deserialise_leaves(io.BytesIO(body), template)
     except Exception as err:  # equinox/numpy raise various errors on short or foreign data
         raise RunFolderError(f"{path}: corrupted or foreign checkpoint ({type(err).__name__}: "
                              f"{str(err).splitlines()[0] if str(err) else ''})") from None

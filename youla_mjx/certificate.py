@@ -116,6 +116,24 @@ def linearize(policy: Policy, ctx: Context, plant, params, *, form: str | None =
     return np.asarray(J, np.float64), np.asarray(res, np.float64), np.asarray(exo, np.float64), form
 
 
+def _error_coordinates(policy: Policy, J, xp=np):
+    """``J`` in the coordinates (x, x - x_hat, q, ...) for classes with an observer (``T J T``, T = T^-1).
+
+    A similarity: the spectrum is the same. It is there for accuracy: in (x, x_hat, q) the residual's gains
+    g(0) D dh_q appear in both the x and the x_hat rows and cancel only in x - x_hat, so for wild weights
+    (||J|| ~ 1e6) LAPACK's eigenvalues err by O(1) and a provably stable loop can come out uncertified; in
+    (x, e, q) the Youla loop's Jacobian is block triangular with those gains above the diagonal, and
+    balancing keeps the eigenvalues accurate.
+    """
+    if not policy.has_observer:
+        return J
+    T = np.eye(J.shape[-1])
+    T[4:8, :4] = np.eye(4)
+    T[4:8, 4:8] = -np.eye(4)
+    T = xp.asarray(T, dtype=J.dtype)
+    return T @ J @ T
+
+
 def _margin(eig, form, dt):
     if eig.size == 0:
         return float("nan")
@@ -132,7 +150,7 @@ def certify(policy: Policy, ctx: Context, plant, params, *, form: str | None = N
     if not np.all(np.isfinite(J)):
         return Certificate(False, float("nan"), float("nan"), float(np.linalg.norm(res)), form,
                            np.full(J.shape[0], np.nan), float("nan"))
-    eig = np.linalg.eigvals(J)
+    eig = np.linalg.eigvals(_error_coordinates(policy, J))
     margin = _margin(eig, form, dt)
     exo_margin = _margin(np.linalg.eigvals(exo) if exo.size else np.zeros(0), "sampled", dt) if exo.size else float("nan")
     residual = float(np.linalg.norm(res))
@@ -151,7 +169,7 @@ def margin_fn(policy_static, ctx: Context, plant, *, form: str):
     def f(arrays, params):
         policy = eqx.combine(arrays, policy_static)
         J, res, _ = jacobians(policy, ctx, plant, params, form)
-        ev = jnp.linalg.eigvals(J)
+        ev = jnp.linalg.eigvals(_error_coordinates(policy, J, jnp))
         if form == "continuous":
             margin = jnp.max(jnp.real(ev))
         else:

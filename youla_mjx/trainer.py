@@ -29,7 +29,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from youla_mjx import certificate, cost, plant as plant_lib
+from youla_mjx import certificate, cost, plant as plant_lib, sharding
 from youla_mjx.cost import CostWeights
 from youla_mjx.model import CartPole
 from youla_mjx.policies import LEARNABLE, POLICIES, Context, make_context, make_policy, count_params
@@ -290,11 +290,13 @@ def init_state(problem: Problem, params) -> TrainState:
     return TrainState(params, opt_state, jnp.zeros((), jnp.int32), nan, nan, jnp.zeros((E, S), bool))
 
 
-def make_train_chunk(problem: Problem, static):
+def make_train_chunk(problem: Problem, static, plan: "sharding.Plan | None" = None):
     """A jitted ``(state, n) -> state`` that runs ``n <= config.chunk`` epochs for all seeds.
 
     ``n`` is a traced argument, so every chunk -- a short last one, or one after a resume -- reuses one
     compiled program (no recompiles), and each epoch computes exactly what it would in any other chunking.
+    ``plan`` (``youla_mjx.sharding``) spreads seeds or the batch over devices; pass a state placed by
+    ``plan.place``.
     """
     cfg = problem.config
     opt = make_optimizer(cfg.lr)
@@ -302,6 +304,8 @@ def make_train_chunk(problem: Problem, static):
     def seed_epoch(params, opt_state, s, epoch):
         key = problem.seed_key(s)
         x0s = problem.epoch_x0(key, epoch)
+        if plan is not None:
+            x0s = plan.constrain_batch(x0s)
         pp, axes = problem.epoch_plant_params(key, epoch)
 
         def loss_fn(p):
@@ -324,7 +328,10 @@ def make_train_chunk(problem: Problem, static):
             return TrainState(p, o, e + 1, st.loss.at[e].set(loss), st.grad_norm.at[e].set(g),
                               st.skipped.at[e].set(sk))
 
-        return jax.lax.fori_loop(0, n, body, state)
+        if plan is None:
+            return jax.lax.fori_loop(0, n, body, state)
+        out = jax.lax.fori_loop(0, n, lambda i, st: plan.constrain_state(body(i, st)), plan.constrain_state(state))
+        return plan.output_state(out)
 
     return chunk
 
@@ -432,7 +439,10 @@ def train(config: TrainConfig, cartpole: CartPole, *, progress_fn: Callable | No
         restored = restore_fn(state)
         if restored is not None:
             state, history = restored
-    chunk_fn = make_train_chunk(problem, static)
+    plan = sharding.plan(cfg.seeds, cfg.batch)  # None on one device
+    if plan is not None:
+        state = plan.place(state)
+    chunk_fn = make_train_chunk(problem, static, plan)
     evaluate, form = make_evaluator(problem, static, n_show)
     history = history or {"epochs": [], "cost": [], "collision_rate": [], "goal_rate": [], "certified": [],
                           "stability_margin": []}

@@ -1,0 +1,97 @@
+"""`youla bench` and the no-silent-recompile guarantee of the trainer's compiled chunk."""
+
+import json
+import logging
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from youla_mjx import trainer
+
+ROW_KEYS = {"plant", "policy", "batch", "seeds", "epoch_s", "compile_s", "steps_per_s", "peak_mem_mb", "device"}
+
+
+class CompileLog(logging.Handler):
+    """Counts the 'Compiling ...' records that ``jax.log_compiles`` emits, per jitted function name."""
+
+    def __init__(self):
+        super().__init__(logging.DEBUG)
+        self.messages = []
+
+    def emit(self, record):
+        msg = record.getMessage()
+        if msg.startswith("Compiling "):
+            self.messages.append(msg)
+
+    def count(self, name):
+        return sum(1 for m in self.messages if m.startswith(f"Compiling {name}") or f"jit({name})" in m)
+
+
+@pytest.mark.parametrize("plant", ["analytic", "mjx"])
+def test_epochs_after_the_first_reuse_the_compiled_chunk(cartpole, plant):
+    cfg = trainer.TrainConfig(policy="residual_mlp", plant=plant, seeds=1, batch=2, epochs=6, chunk=2,
+                              horizon_s=0.25, eval_batch=4, policy_kwargs=(("width", 8),))
+    problem = trainer.Problem(cfg, cartpole)
+    params, static = trainer.init_policies(problem)
+    state = trainer.init_state(problem, params)
+    chunk = trainer.make_train_chunk(problem, static)
+    log = CompileLog()
+    logger = logging.getLogger("jax")
+    logger.addHandler(log)
+    try:
+        with jax.log_compiles(True):
+            state = chunk(state, jnp.int32(2))      # epoch 1-2: compiles once
+            jax.block_until_ready(state)
+            first = log.count("chunk")
+            state = chunk(state, jnp.int32(1))      # a short chunk: n is traced, same program
+            entries = chunk._cache_size()
+            # what a resume from a checkpoint passes in: host numpy arrays of the same dtypes (a second
+            # dispatch-cache entry for the argument kind, but the same executable: no compile logged)
+            state = jax.tree.map(np.asarray, state)
+            state = chunk(state, jnp.int32(2))
+            jax.block_until_ready(state)
+    finally:
+        logger.removeHandler(log)
+    assert first == 1, log.messages
+    assert log.count("chunk") == 1, log.messages  # epoch 2 onward: no recompiles
+    assert entries == 1
+    assert int(state.epoch) == 5
+    assert np.isfinite(np.asarray(state.loss)[:5]).all()
+
+
+def test_bench_writes_rows_and_table(tmp_path, capsys):
+    from train.cli import main
+
+    out = tmp_path / "bench.json"
+    code = main(["bench", "--plant", "analytic", "--policy", "residual_mlp", "--batch", "2,3", "--seeds", "2",
+                 "--epochs", "2", "--horizon-s", "0.25", "--out", str(out), "--no-cache"])
+    assert code == 0
+    doc = json.loads(out.read_text())
+    rows = doc["rows"]
+    assert [r["batch"] for r in rows] == [2, 3]
+    for r in rows:
+        assert ROW_KEYS <= set(r), ROW_KEYS - set(r)
+        assert r["plant"] == "analytic" and r["policy"] == "residual_mlp" and r["seeds"] == 2
+        assert r["epoch_s"] > 0 and r["compile_s"] > 0 and r["peak_mem_mb"] > 0
+        assert r["steps_per_s"] == pytest.approx(2 * r["batch"] * r["n_steps"] / r["epoch_s"])
+        assert r["n_steps"] == 10 and r["loss_finite"]
+        assert {"remat", "horizon_s", "matmul_precision", "jax", "program_mem_mb"} <= set(r)
+    table = capsys.readouterr().out
+    assert table.count("| analytic | residual_mlp |") == 2
+
+
+@pytest.mark.parametrize("argv, field", [
+    (["--batch", "16,x"], "batch"),
+    (["--policy", "nope"], "policy"),
+    (["--plant", "brax"], "plant"),
+])
+def test_bench_bad_input_exits_2_with_one_line(tmp_path, capsys, argv, field):
+    from train.cli import main
+
+    out = tmp_path / "b.json"
+    assert main(["bench", "--out", str(out), "--no-cache", *argv]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(f"youla: error: {field}:"), err
+    assert not out.exists()

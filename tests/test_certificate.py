@@ -1,0 +1,473 @@
+"""Stability certificate (issue 3): the Youla classes are certified for every parameter draw, the baselines
+are not, and the linearization has the structure Theorem 1 predicts.
+
+All checks run in float64 (``conftest.py``). Random parameter sets are drawn as the CLI does (fresh
+initialization, one key per draw), then made wild in two ways: every leaf of every draw multiplied by its own
+factor in [1, 10] ("scaled"), or every leaf re-drawn from N(0, s^2) with s in [1, 10] per draw ("redrawn").
+A third set, "extreme", is the redrawn one times 10 (weights up to ~1000, ||J|| up to ~1e7): it needs the
+certificate's (x, x - x_hat, q) coordinates (``certificate._error_coordinates``). The 200-draw checks run as one ``jit(vmap(certificate.margin_fn))`` program per (class, form); MJX compiles
+are few (~20 s each on CPU) and their compiled functions are shared through module fixtures.
+"""
+
+from __future__ import annotations
+
+import json
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import scipy.optimize
+from mujoco import mjx
+
+from youla_mjx import certificate, dynamics, plant as plant_lib
+from youla_mjx.model import PhysParams
+from youla_mjx.plant import AnalyticPlant, MjxPlant
+from youla_mjx.policies import make_context, make_policy
+from youla_mjx.rollout import closed_loop_step
+
+from train.certify_app import CertifyArgs, run
+
+YOULA = ("youla_mad", "youla")
+N_DRAWS = 200
+N_MJX = 8         # MJX draws (the first N_MJX of the analytic ones)
+WILD = ("scaled", "redrawn", "extreme")
+# Agreement of the certificate's margin with the slowest mode of Theorem 1 (LAPACK eigenvalues of 72 x 72
+# Jacobians whose norm grows with the weights).
+MARGIN_ATOL = {"scaled": 1e-7, "redrawn": 1e-7, "extreme": 1e-3}
+FAST_MODES = {"rates": (4.0, 12.0), "q_rates": (3.0, 10.0)}  # every controller mode faster than A + g(0) K
+
+
+# --------------------------------------------------------------------------------------------------------------
+# helpers and shared compiled functions
+
+
+def draw(name, n, seed, how):
+    """``(arrays, static)``: ``n`` stacked random parameter sets of class ``name`` (see module docstring).
+
+    "scaled": draw i is a fresh initialization from ``fold_in(PRNGKey(seed), i)`` (eager: ~10 ms a draw,
+    where a vmapped initialization compiles for ~10 s), times the factors; "redrawn" needs only the shapes.
+    The wild factors and re-drawn leaves come from numpy.
+    """
+    base = jax.random.PRNGKey(seed)
+    rng = np.random.default_rng(seed)
+    per_draw = lambda v, a: np.reshape(v, (n,) + (1,) * (a.ndim - 1))
+    if how == "scaled":
+        pols = [make_policy(name, key=jax.random.fold_in(base, i)) for i in range(n)]
+        arrays = jax.tree.map(lambda *a: np.stack([np.asarray(x) for x in a]),
+                              *[eqx.filter(p, eqx.is_inexact_array) for p in pols])
+        arrays = jax.tree.map(lambda a: a * per_draw(rng.uniform(1.0, 10.0, n), a), arrays)
+    elif how == "redrawn":
+        pols = [make_policy(name, key=base)]
+        s = rng.uniform(1.0, 10.0, n)
+        arrays = jax.tree.map(lambda a: per_draw(s, a[None]) * rng.normal(size=(n,) + a.shape),
+                              eqx.filter(pols[0], eqx.is_inexact_array))
+    else:
+        raise ValueError(how)
+    return jax.tree.map(jnp.asarray, arrays), eqx.partition(pols[0], eqx.is_inexact_array)[1]
+
+
+def one(arrays, static, i):
+    return eqx.combine(jax.tree.map(lambda a: a[i], arrays), static)
+
+
+def match_spectra(got, want):
+    """Largest distance between two multisets of eigenvalues under their best one-to-one pairing."""
+    got, want = np.asarray(got), np.asarray(want)
+    assert got.shape == want.shape, (got.shape, want.shape)
+    d = np.abs(got[:, None] - want[None, :])
+    rows, cols = scipy.optimize.linear_sum_assignment(d)
+    return float(np.max(d[rows, cols]))
+
+
+def youla_spectrum(pol, A, B, K):
+    """Theorem 1: spec(A + g(0) K) together with Lambda_x and Lambda_q (and conj Lambda_q: q is (Re, Im))."""
+    a, w = (np.asarray(v) for v in pol.lambda_q())
+    return np.concatenate([np.linalg.eigvals(A + B @ K), np.asarray(pol.lambda_x()), a + 1j * w, a - 1j * w])
+
+
+@pytest.fixture(scope="module")
+def ctx(cartpole):
+    return make_context(cartpole)
+
+
+@pytest.fixture(scope="module")
+def analytic(cartpole):
+    """``{form: plant}``: the RK4 neural ODE (continuous) and the sampled-data loop, exact model."""
+    return {"continuous": AnalyticPlant(cartpole.dt), "sampled": AnalyticPlant(cartpole.dt, continuous=False)}
+
+
+@pytest.fixture(scope="module")
+def mjx_plant(cartpole):
+    pl = MjxPlant(cartpole)
+    return pl, pl.nominal_params()
+
+
+@pytest.fixture(scope="module")
+def lqr_margin(cartpole, ctx, analytic):
+    """The certificate margin of u = K x: the plant modes that every Youla loop contains."""
+    return {form: certificate.certify(make_policy("lqr", key=None), ctx, pl, cartpole.phys).margin
+            for form, pl in analytic.items()}
+
+
+@pytest.fixture(scope="module")
+def youla_draws():
+    """``{(name, how): (arrays, static)}`` for the Youla classes, N_DRAWS each."""
+    out = {}
+    for i, name in enumerate(YOULA):
+        for j, how in enumerate(WILD[:2]):
+            out[name, how] = draw(name, N_DRAWS, 10 * i + j, how)
+        arrays, static = out[name, "redrawn"]
+        out[name, "extreme"] = (jax.tree.map(lambda a: 10.0 * a, arrays), static)
+    return out
+
+
+@pytest.fixture(scope="module")
+def analytic_margin_fns(ctx, analytic, youla_draws):
+    """``{(name, form): jit(vmap(margin_fn))}`` on the analytic plants, batched over parameter sets."""
+    return {(name, form): jax.jit(jax.vmap(certificate.margin_fn(youla_draws[name, WILD[0]][1], ctx, pl, form=form),
+                                           in_axes=(0, None)))
+            for name in YOULA for form, pl in analytic.items()}
+
+
+@pytest.fixture(scope="module")
+def analytic_margins(cartpole, analytic_margin_fns, youla_draws):
+    """``{(name, form, how): (margin, residual)}`` numpy arrays over the N_DRAWS draws."""
+    out = {}
+    for (name, form), f in analytic_margin_fns.items():
+        for how in WILD:
+            m, r = f(youla_draws[name, how][0], cartpole.phys)
+            out[name, form, how] = (np.asarray(m), np.asarray(r))
+    return out
+
+
+@pytest.fixture(scope="module")
+def mjx_margin_fns(ctx, mjx_plant, youla_draws):
+    """Lazily jitted MJX ``margin_fn`` per Youla class (one compile each, reused for every draw and model)."""
+    cache = {}
+
+    def get(name):
+        if name not in cache:
+            static = youla_draws[name, WILD[0]][1]
+            cache[name] = jax.jit(certificate.margin_fn(static, ctx, mjx_plant[0], form="sampled"))
+        return cache[name]
+
+    return get
+
+
+# --------------------------------------------------------------------------------------------------------------
+# the paper's claim: certified for every parameter draw
+
+
+@pytest.mark.parametrize("form", ["continuous", "sampled"])
+@pytest.mark.parametrize("name", YOULA)
+def test_youla_certified_for_every_draw(name, form, analytic_margins, youla_draws, lqr_margin):
+    """100% of 3 x 200 wild draws are certified on the nominal analytic plant (exact equilibrium, margin < 0),
+    and the margin is exactly the slowest of the plant modes (u = K x), Lambda_x and Re Lambda_q."""
+    for how in WILD:
+        margin, residual = analytic_margins[name, form, how]
+        assert margin.shape == (N_DRAWS,)
+        assert np.all(np.isfinite(margin)) and np.all(margin < 0), (how, np.max(margin))
+        np.testing.assert_array_equal(residual, 0.0)
+        assert np.all(residual <= certificate.EQUILIBRIUM_TOL)
+        arrays, static = youla_draws[name, how]
+        eps = static.eps
+        slowest_obs = np.max(-eps - jax.nn.softplus(arrays.mu_x), axis=1)
+        slowest_q = np.max(-eps - jax.nn.softplus(arrays.mu_re), axis=1)
+        want = np.maximum(lqr_margin[form], np.maximum(slowest_obs, slowest_q))
+        np.testing.assert_allclose(margin, want, rtol=0, atol=MARGIN_ATOL[how])
+        assert np.all(margin <= -eps + MARGIN_ATOL[how])  # Proposition 1: Re(lambda) < -eps for controller modes
+    # The draws are wild: factors up to 10 reach the bounds of the softplus parameterization.
+    assert np.max(analytic_margins[name, form, "redrawn"][0]) > -eps - 1e-3
+
+
+def test_margin_fn_agrees_with_certify(cartpole, ctx, analytic, youla_draws, analytic_margins):
+    """The batched ``margin_fn`` and the numpy ``certify`` give one verdict and margin for the same draw."""
+    arrays, static = youla_draws["youla_mad", "scaled"]
+    for i in range(2):
+        cert = certificate.certify(one(arrays, static, i), ctx, analytic["continuous"], cartpole.phys)
+        assert cert.certified and cert.form == "continuous"
+        np.testing.assert_allclose(cert.margin, analytic_margins["youla_mad", "continuous", "scaled"][0][i],
+                                   rtol=1e-12, atol=1e-12)
+        assert cert.decay_rate == -cert.margin and cert.equilibrium_residual == 0.0
+        assert np.isfinite(cert.exo_margin)
+    # Extreme weights: certify (numpy) agrees with margin_fn (jax) and the verdict stays right.
+    arrays, static = youla_draws["youla_mad", "extreme"]
+    want = analytic_margins["youla_mad", "continuous", "extreme"][0]
+    for i in range(2):
+        cert = certificate.certify(one(arrays, static, i), ctx, analytic["continuous"], cartpole.phys)
+        assert cert.certified and abs(cert.margin - want[i]) < MARGIN_ATOL["extreme"]
+
+
+@pytest.mark.parametrize("name", ["youla_mad", pytest.param("youla", marks=pytest.mark.slow)])
+def test_youla_certified_on_mjx(name, cartpole, ctx, mjx_plant, mjx_margin_fns, youla_draws, analytic_margins):
+    """Sampled-data form on the MJX true plant: wild draws are certified, with the margins of the exact
+    analytic sampled-data loop (MJX and the analytic model are one system for the point-mass pole)."""
+    pl, params = mjx_plant
+    f = mjx_margin_fns(name)
+    for how in WILD[:2]:
+        arrays, static = youla_draws[name, how]
+        for i in range(N_MJX // 2):
+            m, r = f(jax.tree.map(lambda a: a[i], arrays), params)
+            assert float(m) < 0 and float(r) <= certificate.EQUILIBRIUM_TOL, (how, i, float(m), float(r))
+            np.testing.assert_allclose(float(m), analytic_margins[name, "sampled", how][0][i], rtol=0, atol=1e-6)
+
+
+def test_model_mismatch_changes_the_certificate(cartpole, ctx, mjx_plant, mjx_margin_fns, analytic_margin_fns,
+                                                lqr_margin):
+    """The certificate is computed on the true plant: an MJX plant with pole_mass x 3 (the MJCF edited by
+    ``plant.scale_mjmodel``; the observer keeps the nominal model) has another margin, the one of the
+    analytic sampled-data loop with the same change."""
+    pl, nominal = mjx_plant
+    heavy = mjx.put_model(plant_lib.scale_mjmodel(cartpole, {"pole_mass": 3.0}))  # same compiled program
+    f = mjx_margin_fns("youla_mad")
+    pol = make_policy("youla_mad", key=jax.random.PRNGKey(3), **FAST_MODES)
+    arrays = eqx.filter(pol, eqx.is_inexact_array)
+    m_nom, r_nom = (float(v) for v in f(arrays, nominal))
+    m_heavy, r_heavy = (float(v) for v in f(arrays, heavy))
+    # Nominal: every controller mode is faster, so the margin is the plant's under u = K x.
+    np.testing.assert_allclose(m_nom, lqr_margin["sampled"], rtol=0, atol=1e-7)
+    assert r_nom == 0.0 and r_heavy == 0.0  # the origin stays an equilibrium
+    assert abs(m_heavy - m_nom) > 0.1, (m_nom, m_heavy)
+    heavy_phys = PhysParams(*(float(v) for v in plant_lib.scale_phys(cartpole.phys, {"pole_mass": 3.0})))
+    batch = jax.tree.map(lambda a: jnp.broadcast_to(a, (N_DRAWS,) + a.shape), arrays)  # the compiled batch size
+    m_analytic = float(analytic_margin_fns["youla_mad", "sampled"](batch, heavy_phys)[0][0])
+    np.testing.assert_allclose(m_heavy, m_analytic, rtol=0, atol=1e-6)
+    np.testing.assert_array_equal(ctx.phys.pole_mass, cartpole.phys.pole_mass)
+
+
+# --------------------------------------------------------------------------------------------------------------
+# baselines are not certified by construction
+
+
+def test_residual_mlp_not_certified_for_wild_weights(cartpole, ctx, analytic):
+    """residual_mlp: with wild weights the origin is no equilibrium (biases), and even with the biases removed
+    the linearization is unstable for many draws: stability is not built in."""
+    pl = analytic["continuous"]
+    arrays, static = draw("residual_mlp", N_DRAWS, 5, "redrawn")
+    f = jax.jit(jax.vmap(certificate.margin_fn(static, ctx, pl, form="continuous"), in_axes=(0, None)))
+    margin, residual = (np.asarray(v) for v in f(arrays, cartpole.phys))
+    certified = (margin < 0) & (residual <= certificate.EQUILIBRIUM_TOL)
+    assert certified.mean() < 1.0
+    assert np.all(residual > certificate.EQUILIBRIUM_TOL)
+    assert np.mean(margin > 0) > 0.1
+
+    no_bias = eqx.tree_at(lambda a: [layer.bias for layer in a.net.layers], arrays,
+                          [jnp.zeros_like(layer.bias) for layer in arrays.net.layers])
+    margin, residual = (np.asarray(v) for v in f(no_bias, cartpole.phys))
+    np.testing.assert_array_equal(residual, 0.0)
+    assert 0.1 < np.mean(margin > 0) < 1.0
+
+    # Scaled (the CLI's S x init): the biases alone break the equilibrium for every draw.
+    arrays, _ = draw("residual_mlp", 50, 6, "scaled")
+    margin, residual = (np.asarray(v) for v in f(arrays, cartpole.phys))
+    assert np.all(residual > certificate.EQUILIBRIUM_TOL)
+
+
+# --------------------------------------------------------------------------------------------------------------
+# the structure of the linearization
+
+
+@pytest.mark.parametrize("name", YOULA)
+def test_continuous_spectrum_is_theorem_1(name, cartpole, ctx, analytic):
+    """With the MAD gate held, the closed-loop Jacobian at the origin has exactly the eigenvalues of
+    A + g(0) K, Lambda_x and Lambda_q (continuous time), also for wild weights."""
+    A, B = dynamics.linearize(cartpole.phys)
+    K = np.asarray(ctx.K)
+    for i in range(4):
+        pol = make_policy(name, key=jax.random.PRNGKey(i))
+        if i >= 2:
+            arrays, static = draw(name, 1, 40 + i, "scaled")
+            pol = one(arrays, static, 0)
+        J, res, _, form = certificate.linearize(pol, ctx, analytic["continuous"], cartpole.phys)
+        assert form == "continuous" and J.shape == (4 + pol.n_cont,) * 2
+        np.testing.assert_array_equal(res, 0.0)
+        want = youla_spectrum(pol, A, B, K)
+        assert match_spectra(np.linalg.eigvals(J), want) <= 1e-7 * np.max(np.abs(want))
+
+
+def test_spectrum_does_not_depend_on_the_gate(cartpole, ctx, analytic):
+    """Whatever value the MAD gate's LSTM state holds, the spectrum is that of Theorem 1: D enters the
+    Jacobian only through D dh_q, which couples (q, x - x_hat) into x but never x into (q, x - x_hat)."""
+    pl = analytic["continuous"]
+    A, B = dynamics.linearize(cartpole.phys)
+    pol = make_policy("youla_mad", key=jax.random.PRNGKey(0))
+    z0 = jnp.zeros(4 + pol.n_cont)
+
+    @jax.jit
+    def jac(disc):
+        def field(z):
+            x, c = z[:4], z[4:]
+            u = pol.action(c, disc, x, ctx)
+            return jnp.concatenate([pl.vector_field(cartpole.phys, x, u), pol.cont_field(c, disc, x, u, ctx)])
+        return jax.jacfwd(field)(z0)
+
+    want = youla_spectrum(pol, A, B, np.asarray(ctx.K))
+    rng = np.random.default_rng(0)
+    jacs = [np.asarray(jac(jnp.asarray(rng.normal(size=pol.n_disc) * 3))) for _ in range(3)]
+    assert np.max(np.abs(jacs[0] - jacs[1])) > 1e-3  # the gate does change the Jacobian ...
+    for J in jacs:                                    # ... but not its spectrum
+        assert match_spectra(np.linalg.eigvals(J), want) <= 1e-7 * np.max(np.abs(want))
+
+
+@pytest.mark.parametrize("form", [pytest.param("continuous", marks=pytest.mark.slow), "sampled"])
+def test_mad_lstm_block_is_exogenous(form, cartpole, ctx, analytic):
+    """youla_mad: the Jacobian of the full one-step map over (x, cont, lstm_state) is block lower triangular:
+    the LSTM state does not move (x, x_hat, q) at the origin (h_q(0) = 0), while x drives the LSTM. The
+    verdict block is the certificate's, and the LSTM block's spectrum is reported apart (exo_margin)."""
+    pl = analytic[form]
+    pol = make_policy("youla_mad", key=jax.random.PRNGKey(1))
+    nz = 4 + pol.n_cont
+
+    @jax.jit
+    def full_jacobian(disc):
+        def step(z):
+            (x1, c1, d1), _ = closed_loop_step(pol, ctx, pl, cartpole.phys, (z[:4], z[4:nz], z[nz:]))
+            return jnp.concatenate([x1, c1, d1])
+        return jax.jacfwd(step)(jnp.concatenate([jnp.zeros(nz), disc]))
+
+    cert = certificate.certify(pol, ctx, analytic["sampled"], cartpole.phys, form="sampled")
+    J_cert, _, exo_cert, _ = certificate.linearize(pol, ctx, analytic["sampled"], cartpole.phys, form="sampled")
+    rng = np.random.default_rng(2)
+    for disc in [np.zeros(pol.n_disc), rng.normal(size=pol.n_disc)]:
+        J = np.asarray(full_jacobian(jnp.asarray(disc)))
+        assert J.shape == (nz + pol.n_disc,) * 2
+        np.testing.assert_array_equal(J[:nz, nz:], 0.0)       # LSTM state does not move (x, x_hat, q)
+        assert np.max(np.abs(J[nz:, :4])) > 1e-3              # x drives the LSTM: triangular, not diagonal
+        np.testing.assert_array_equal(J[nz:, 4:nz], 0.0)      # the LSTM reads x only
+        if form == "sampled" and not disc.any():
+            np.testing.assert_allclose(J[:nz, :nz], J_cert, rtol=1e-13, atol=1e-15)
+            np.testing.assert_allclose(J[nz:, nz:], exo_cert, rtol=1e-13, atol=1e-15)
+    assert cert.certified and cert.eigenvalues.shape == (nz,)
+    rho_exo = np.max(np.abs(np.linalg.eigvals(exo_cert)))
+    assert np.isfinite(cert.exo_margin)
+    np.testing.assert_allclose(cert.exo_margin, np.log(rho_exo) / cartpole.dt, rtol=1e-12)
+    np.testing.assert_allclose(cert.margin, np.log(np.max(np.abs(np.linalg.eigvals(J_cert)))) / cartpole.dt,
+                               rtol=1e-12)
+
+
+@pytest.mark.parametrize("name", ["residual_lstm", "lstm"])
+def test_lstm_state_is_in_the_verdict(name, cartpole, ctx, analytic):
+    """residual_lstm / lstm: the LSTM state drives u, so the verdict's Jacobian includes it (sampled form,
+    linearized at the cell's fixed point for x = 0); a continuous form is refused."""
+    pol = make_policy(name, key=jax.random.PRNGKey(0))
+    with pytest.raises(ValueError, match="LSTM state in the loop"):
+        certificate.resolve_form(pol, analytic["continuous"], "continuous")
+    assert certificate.resolve_form(pol, analytic["continuous"]) == "sampled"
+    J, res, exo, form = certificate.linearize(pol, ctx, analytic["sampled"], cartpole.phys)
+    n = 4 + pol.n_disc
+    assert form == "sampled" and J.shape == (n, n) and exo.size == 0
+    assert np.max(np.abs(J[:4, 4:])) > 1e-4   # the LSTM state moves the plant
+    assert np.max(np.abs(J[4:, :4])) > 1e-4   # and the plant moves the LSTM
+    cert = certificate.certify(pol, ctx, analytic["sampled"], cartpole.phys)
+    assert cert.eigenvalues.shape == (n,) and np.isnan(cert.exo_margin)
+    # At the cell's fixed point for x = 0 the read-out is not 0 (biases): the origin is no equilibrium of
+    # the loop, so the baseline is not certified even at default weights.
+    assert cert.equilibrium_residual > certificate.EQUILIBRIUM_TOL and not cert.certified
+    np.testing.assert_allclose(np.linalg.norm(res), cert.equilibrium_residual, rtol=1e-12)
+
+
+def test_resolve_form(cartpole, ctx, analytic, mjx_plant):
+    pol = make_policy("youla_mad", key=jax.random.PRNGKey(0))
+    assert certificate.resolve_form(pol, analytic["continuous"]) == "continuous"
+    assert certificate.resolve_form(pol, analytic["sampled"]) == "sampled"
+    assert certificate.resolve_form(pol, mjx_plant[0]) == "sampled"
+    with pytest.raises(ValueError, match="allowed: continuous, sampled"):
+        certificate.resolve_form(pol, analytic["continuous"], "discrete")
+    with pytest.raises(ValueError, match="sampled-data"):
+        certificate.resolve_form(pol, mjx_plant[0], "continuous")
+    with pytest.raises(ValueError, match="LSTM state in the loop"):
+        _, static = eqx.partition(make_policy("lstm", key=jax.random.PRNGKey(0)), eqx.is_inexact_array)
+        certificate.margin_fn(static, ctx, analytic["continuous"], form="continuous")
+
+
+def test_lqr_certificate_is_the_linear_design(cartpole, ctx, analytic, lqr_margin):
+    """u = K x: continuous margin = max Re eig(A + g(0) K); sampled = log rho(d/dx RK4 step(x, K x)) / dt."""
+    A, B = dynamics.linearize(cartpole.phys)
+    K = np.asarray(ctx.K)
+    np.testing.assert_allclose(lqr_margin["continuous"], np.max(np.linalg.eigvals(A + B @ K).real), rtol=1e-12)
+    Phi = jax.jacfwd(lambda x: dynamics.rk4_step(x, ctx.K @ x, cartpole.dt, cartpole.phys))(jnp.zeros(4))
+    rho = np.max(np.abs(np.linalg.eigvals(np.asarray(Phi))))
+    np.testing.assert_allclose(lqr_margin["sampled"], np.log(rho) / cartpole.dt, rtol=1e-12)
+
+
+# --------------------------------------------------------------------------------------------------------------
+# empirical check beside the eigenvalues
+
+
+@pytest.mark.parametrize("name", YOULA + ("lqr",))
+def test_empirical_decay_matches_margin_analytic(name, cartpole, ctx, analytic):
+    """From small random perturbations of the origin, the fitted decay rate is -margin (continuous form)."""
+    pol = make_policy(name, key=jax.random.PRNGKey(0))
+    cert = certificate.certify(pol, ctx, analytic["continuous"], cartpole.phys)
+    rate = certificate.empirical_decay_rate(pol, ctx, analytic["continuous"], cartpole.phys,
+                                            key=jax.random.PRNGKey(1))
+    assert cert.certified
+    assert rate == pytest.approx(cert.decay_rate, rel=0.07)
+
+
+@pytest.mark.parametrize("name", ["youla_mad"] + [pytest.param(n, marks=pytest.mark.slow) for n in ("youla", "lqr")])
+def test_empirical_decay_matches_margin_mjx(name, cartpole, ctx, mjx_plant, mjx_margin_fns):
+    """The same on the MJX true plant (sampled data)."""
+    pl, params = mjx_plant
+    pol = make_policy(name, key=jax.random.PRNGKey(0))
+    if name == "lqr":
+        margin = certificate.certify(pol, ctx, pl, params).margin
+    else:
+        margin = float(mjx_margin_fns(name)(eqx.filter(pol, eqx.is_inexact_array), params)[0])
+    rate = certificate.empirical_decay_rate(pol, ctx, pl, params, key=jax.random.PRNGKey(1))
+    assert margin < 0
+    assert rate == pytest.approx(-margin, rel=0.07)
+
+
+# --------------------------------------------------------------------------------------------------------------
+# the `youla certify` application
+
+
+def test_certify_app_youla_mad_wild_weights(capsys):
+    out = run(CertifyArgs(policy="youla_mad", random=20, scale=10.0))
+    printed = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert printed == out
+    assert set(out) == {"policy", "plant", "form", "n", "scale", "fraction_certified", "worst_margin",
+                        "median_margin", "max_equilibrium_residual", "n_params"}
+    assert out["fraction_certified"] == 1.0
+    assert out["policy"] == "youla_mad" and out["plant"] == "analytic" and out["form"] == "continuous"
+    assert out["n"] == 20 and out["scale"] == 10.0 and out["n_params"] > 7000
+    assert out["worst_margin"] < 0 and out["median_margin"] <= out["worst_margin"]
+    assert out["max_equilibrium_residual"] == 0.0
+
+
+def test_certify_app_residual_mlp_wild_weights(capsys):
+    out = run(CertifyArgs(policy="residual_mlp", random=20, scale=10.0))
+    assert out["fraction_certified"] < 1.0
+    assert out["max_equilibrium_residual"] > certificate.EQUILIBRIUM_TOL
+
+
+def test_certify_app_lqr_both_forms(capsys, lqr_margin):
+    """No parameters: N identical loops; --form sampled is the sampled-data loop (u held over dt)."""
+    for form in ("continuous", "sampled"):
+        out = run(CertifyArgs(policy="lqr", random=3, form=form))
+        assert out["form"] == form and out["fraction_certified"] == 1.0 and out["n_params"] == 0
+        assert out["worst_margin"] == pytest.approx(lqr_margin[form], abs=1e-12)
+
+
+@pytest.mark.parametrize("kwargs,field", [
+    ({"policy": "nope"}, "policy"),
+    ({"policy": "youla", "plant": "brax"}, "plant"),
+    ({"policy": "youla", "form": "discrete"}, "form"),
+    ({"policy": "youla", "plant": "mjx", "form": "continuous"}, "form"),
+    ({"policy": "lstm", "form": "continuous"}, "form"),
+    ({"policy": "youla", "random": 0}, "random"),
+    ({"policy": "youla", "random": 2.5}, "random"),
+    ({"policy": "youla", "scale": 0.0}, "scale"),
+    ({"policy": "youla", "scale": -1.0}, "scale"),
+    ({"policy": "youla", "scale": float("nan")}, "scale"),
+    ({"policy": "youla", "scale": float("inf")}, "scale"),
+    ({"policy": "youla", "seed": -1}, "seed"),
+    ({"policy": "youla", "model": "/nonexistent.xml"}, "model"),
+])
+def test_certify_app_bad_input(kwargs, field):
+    with pytest.raises(ValueError, match=f"^{field}: ") as err:
+        run(CertifyArgs(**kwargs))
+    assert "\n" not in str(err.value)

@@ -1,0 +1,262 @@
+"""`youla train` / `youla compare` through ``train.cli.main`` (issue 4's user-facing contract).
+
+Tiny runs (MLP, 2 seeds x 4 epochs, 0.5 s horizon, batch 4) write summary.json (schema), table.md,
+checkpoints/ and config.json; re-running the same command resumes without training again; bad input exits
+with code 2 and one line on stderr that names the field, and writes nothing.
+"""
+
+from __future__ import annotations
+
+import atexit
+import hashlib
+import json
+import logging
+import shutil
+import tempfile
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+from train import cli, runio
+
+
+def _session_compilation_cache() -> str:
+    """One persistent compilation cache per test session (set before anything compiles)."""
+    if not jax.config.jax_compilation_cache_dir:
+        path = tempfile.mkdtemp(prefix="youla_test_jax_cache_")
+        atexit.register(shutil.rmtree, path, ignore_errors=True)
+        jax.config.update("jax_compilation_cache_dir", path)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+        jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    return jax.config.jax_compilation_cache_dir
+
+
+_session_compilation_cache()
+
+TINY = ["--preset", "reference", "--seeds", "2", "--epochs", "4", "--eval-every", "2", "--eval-batch", "8",
+        "--batch", "4", "--chunk", "2", "--horizon-s", "0.5", "--no-cache", "--quiet"]
+SEED_KEYS = {"seed", "final_loss", "loss_curve", "eval_cost", "collision_rate", "goal_rate", "failed", "certified",
+             "stability_margin", "epochs_to_3"}
+
+
+@pytest.fixture(autouse=True)
+def _restore_jax_config():
+    """``main`` sets process-wide JAX options (matmul precision, cache); give other tests theirs back."""
+    names = ("jax_default_matmul_precision", "jax_compilation_cache_dir",
+             "jax_persistent_cache_min_compile_time_secs", "jax_persistent_cache_min_entry_size_bytes")
+    saved = {n: getattr(jax.config, n) for n in names}
+    yield
+    for n, v in saved.items():
+        jax.config.update(n, v)
+
+
+def snapshot(folder: Path) -> dict:
+    """{relative path: sha256} of every file under ``folder`` ({} when it does not exist)."""
+    folder = Path(folder)
+    if not folder.exists():
+        return {}
+    return {str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+class Compiles(logging.Handler):
+    """Names of the functions XLA compiles while active (``jax.log_compiles``)."""
+
+    def __init__(self):
+        super().__init__(logging.DEBUG)
+        self.names = []
+
+    def emit(self, record):
+        msg = record.getMessage()
+        if msg.startswith("Compiling "):
+            self.names.append(msg.split()[1])
+
+    def __enter__(self):
+        logging.getLogger("jax").addHandler(self)
+        self._ctx = jax.log_compiles()
+        self._ctx.__enter__()
+        return self
+
+    def __exit__(self, *exc):
+        self._ctx.__exit__(*exc)
+        logging.getLogger("jax").removeHandler(self)
+
+
+def run_main(capsys, argv):
+    capsys.readouterr()
+    code = cli.main(argv)
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def check_summary_schema(summary: dict, policies: list[str], seeds: int, epochs: int):
+    assert set(summary) >= {"config", "wall_s", "policies"}
+    assert isinstance(summary["wall_s"], float) and summary["wall_s"] > 0
+    assert list(summary["policies"]) == policies
+    for name, p in summary["policies"].items():
+        assert isinstance(p["n_params"], int) and set(p["final_loss"]) == {"mean", "min", "max"}
+        assert len(p["seeds"]) == seeds
+        for i, s in enumerate(p["seeds"]):
+            assert SEED_KEYS <= set(s), SEED_KEYS - set(s)
+            assert s["seed"] == i and isinstance(s["failed"], bool) and isinstance(s["certified"], bool)
+            assert isinstance(s["final_loss"], float)
+            assert len(s["loss_curve"]) == (0 if name == "lqr" else epochs)
+            assert s["epochs_to_3"] is None or isinstance(s["epochs_to_3"], int)
+        finals = [s["final_loss"] for s in p["seeds"]]
+        assert p["final_loss"]["min"] == min(finals) and p["final_loss"]["max"] == max(finals)
+        assert p["final_loss"]["mean"] == pytest.approx(np.mean(finals), rel=1e-12)
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    """One `youla train` run; returns (argv, out folder, stderr)."""
+    out = tmp_path_factory.mktemp("train") / "run"
+    argv = ["train", "--policy", "mlp", *TINY, "--out", str(out)]
+    import io
+    import contextlib
+
+    err = io.StringIO()
+    with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
+        code = cli.main(argv)
+    assert code == 0, err.getvalue()
+    return argv, out, err.getvalue()
+
+
+def test_train_writes_the_run_folder(trained):
+    argv, out, _ = trained
+    for name in ("summary.json", "table.md", "config.json", "checkpoints/mlp.ckpt", "rollouts.npz",
+                 "recording.rrd"):
+        assert (out / name).is_file(), name
+    summary = json.loads((out / "summary.json").read_text())
+    check_summary_schema(summary, ["mlp"], seeds=2, epochs=4)
+    assert summary["policies"]["mlp"]["n_params"] == 7299
+    config = json.loads((out / "config.json").read_text())
+    assert summary["config"] == config
+    assert (config["policies"], config["epochs"], config["horizon_s"], config["lr"]) == (["mlp"], 4, 0.5, 5e-3)
+    assert config["cost_weights"] == {"state": 0.1, "obstacle": 50.0, "control": 0.0, "terminal": 0.0}
+    header = runio.check_checkpoint(out / "checkpoints" / "mlp.ckpt", {"policy": "mlp"})
+    assert header["epoch"] == 4 and header["history"]["epochs"] == [2, 4]
+    table = (out / "table.md").read_text()
+    assert "| mlp | 7299 |" in table
+    f = summary["policies"]["mlp"]["final_loss"]
+    assert f"{f['mean']:.3f} ({f['min']:.3f}-{f['max']:.3f})" in table
+
+
+def test_rerun_resumes_without_training(trained, capsys):
+    argv, out, _ = trained
+    before = json.loads((out / "summary.json").read_text())
+    ckpt_before = (out / "checkpoints" / "mlp.ckpt").read_bytes()
+    with Compiles() as compiles:
+        code, _, err = run_main(capsys, argv)
+    assert code == 0, err
+    assert "resuming the run" in err and "mlp from epoch 4/4" in err
+    assert "jit(chunk)" not in compiles.names  # nothing trained again
+    after = json.loads((out / "summary.json").read_text())
+    for a, b in zip(after["policies"]["mlp"]["seeds"], before["policies"]["mlp"]["seeds"]):
+        assert a == b
+    assert (out / "checkpoints" / "mlp.ckpt").read_bytes() == ckpt_before
+
+
+def test_compare_trains_every_class_and_writes_the_table(tmp_path, capsys):
+    out = tmp_path / "cmp"
+    code, stdout, err = run_main(capsys, ["compare", "--policies", "mlp,lqr", *TINY, "--out", str(out),
+                                          "--no-recording"])
+    assert code == 0, err
+    summary = json.loads((out / "summary.json").read_text())
+    check_summary_schema(summary, ["mlp", "lqr"], seeds=2, epochs=4)
+    assert summary["policies"]["lqr"]["n_params"] == 0
+    assert sorted(p.name for p in (out / "checkpoints").iterdir()) == ["mlp.ckpt"]
+    assert json.loads((out / "config.json").read_text())["policies"] == ["mlp", "lqr"]
+    table = (out / "table.md").read_text()
+    rows = [line for line in table.splitlines() if line.startswith("| ") and not line.startswith("| policy")]
+    assert [r.split("|")[1].strip() for r in rows] == ["mlp", "lqr"]
+    assert table.strip() in stdout  # also printed
+    # The LQR row: its loss on every seed's batch, the same as each trained seed's LQR bar.
+    lqr = [s["final_loss"] for s in summary["policies"]["lqr"]["seeds"]]
+    mlp = summary["policies"]["mlp"]["seeds"]
+    assert lqr == pytest.approx([s["lqr_loss"] for s in mlp], rel=1e-12)
+
+
+BAD_INPUT = {
+    "unknown policy": (["train", "--policy", "nope"], "policy", "allowed"),
+    "unknown policy in list": (["compare", "--policies", "mlp,nope"], "policies", "allowed"),
+    "duplicate policy": (["compare", "--policies", "mlp,mlp"], "policies", "duplicate"),
+    "no policy": (["compare", "--policies", " , "], "policies", "at least one"),
+    "two policies for train": (["train", "--policy", "mlp,lstm"], "policy", "youla compare"),
+    "unknown plant": (["train", "--plant", "mujoco"], "plant", "allowed"),
+    "unknown preset": (["train", "--preset", "nope"], "preset", "allowed"),
+    "zero epochs": (["train", "--epochs", "0"], "epochs", ">= 1"),
+    "negative epochs": (["train", "--epochs", "-3"], "epochs", ">= 1"),
+    "zero seeds": (["train", "--seeds", "0"], "seeds", ">= 1"),
+    "negative seeds": (["compare", "--seeds", "-2"], "seeds", ">= 1"),
+    "zero batch": (["train", "--batch", "0"], "batch", ">= 1"),
+    "negative batch": (["train", "--batch", "-4"], "batch", ">= 1"),
+    "zero eval batch": (["train", "--eval-batch", "0"], "eval_batch", ">= 1"),
+    "zero eval every": (["train", "--eval-every", "0"], "eval_every", ">= 1"),
+    "zero chunk": (["train", "--chunk", "0"], "chunk", ">= 1"),
+    "negative seed": (["train", "--seed", "-1"], "seed", ">= 0"),
+    "NaN lr": (["train", "--lr", "nan"], "lr", "finite"),
+    "infinite lr": (["train", "--lr", "inf"], "lr", "finite"),
+    "zero lr": (["train", "--lr", "0"], "lr", "> 0"),
+    "negative lr": (["train", "--lr", "-0.01"], "lr", "> 0"),
+    "zero horizon": (["train", "--horizon-s", "0"], "horizon_s", "> 0"),
+    "NaN horizon": (["train", "--horizon-s", "nan"], "horizon_s", "finite"),
+    "horizon below dt": (["train", "--horizon-s", "0.01"], "horizon_s", "dt"),
+    "NaN weight": (["train", "--w-state", "nan"], "weights", "finite"),
+    "negative weight": (["train", "--w-obstacle", "-1"], "weights", ">= 0"),
+    "randomize syntax": (["train", "--plant", "mjx", "--randomize", "pole_mass"], "randomize", "NAME=LO:HI"),
+    "randomize not a number": (["train", "--plant", "mjx", "--randomize", "pole_mass=a:2"], "randomize",
+                               "NAME=LO:HI"),
+    "randomize LO > HI": (["train", "--plant", "mjx", "--randomize", "pole_mass=1.5:0.5"], "randomize", "lo > hi"),
+    "randomize unknown name": (["train", "--plant", "mjx", "--randomize", "pole_mas=0.5:1.5"], "randomize",
+                               "allowed"),
+    "randomize scale <= 0": (["train", "--plant", "mjx", "--randomize", "pole_mass=0:1.5"], "randomize", "> 0"),
+    "randomize twice": (["train", "--plant", "mjx", "--randomize", "pole_mass=0.5:1", "pole_mass=1:2"],
+                        "randomize", "twice"),
+    "randomize on the analytic plant": (["train", "--randomize", "pole_mass=0.5:1.5"], "randomize", "mjx"),
+    "matmul precision": (["train", "--matmul-precision", "fast"], "matmul_precision", "allowed"),
+    "not an integer": (["train", "--epochs", "abc"], "--epochs", "abc"),
+    "unknown flag": (["train", "--epoch", "5"], "--epoch", "perhaps you meant --epochs"),
+    "unknown subcommand": (["trian"], "trian", "train"),
+}
+
+
+@pytest.mark.parametrize("case", list(BAD_INPUT))
+def test_bad_input_exits_2_with_one_line_and_writes_nothing(case, tmp_path, capsys):
+    args, field, hint = BAD_INPUT[case]
+    out = tmp_path / "out"
+    argv = args + (["--out", str(out), "--no-cache"] if args[0] in ("train", "compare") else [])
+    if args[0] == "train" and "--policy" not in args:
+        argv += ["--policy", "mlp"]
+    code, stdout, err = run_main(capsys, argv)
+    assert code == 2, (stdout, err)
+    lines = err.strip().splitlines()
+    assert len(lines) == 1, err
+    assert lines[0].startswith("youla: error: ") and field in lines[0] and hint in lines[0], lines[0]
+    assert not out.exists()
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_folder_of_another_run_is_refused_untouched(trained, capsys):
+    argv, out, _ = trained
+    before = snapshot(out)
+    i = argv.index("--epochs")
+    other = argv[:i] + ["--epochs", "5"] + argv[i + 2:]
+    code, _, err = run_main(capsys, other)
+    assert code == 2
+    line = err.strip().splitlines()
+    assert len(line) == 1 and "holds another run" in line[0] and "'epochs'" in line[0], err
+    code, _, err = run_main(capsys, ["compare", "--policies", "mlp,lqr", *argv[3:]])
+    assert code == 2 and "'policies'" in err and len(err.strip().splitlines()) == 1
+    assert snapshot(out) == before
+
+
+def test_non_empty_folder_without_a_run_is_refused(tmp_path, capsys):
+    out = tmp_path / "mine"
+    out.mkdir()
+    (out / "notes.txt").write_text("my thesis")
+    code, _, err = run_main(capsys, ["train", "--policy", "mlp", *TINY, "--out", str(out)])
+    assert code == 2 and "not empty" in err and len(err.strip().splitlines()) == 1
+    assert snapshot(out) == {"notes.txt": hashlib.sha256(b"my thesis").hexdigest()}

@@ -1,0 +1,340 @@
+"""Model-mismatch sweeps (issue 6): the vmapped sweep, its physics, its verdicts and the `youla mismatch` CLI.
+
+Kept small: one Youla class (two freshly initialized seeds) on 8 held-out initial states and a 0.5 s
+horizon, one 2 x 2 grid. The Youla policies here use observer and LRU rates of 4-10 1/s, faster than the
+slowest mode of A + B K (-1.32 1/s), so that the plant block sets the certificate margin and the physics of
+a mismatch shows in it (with the default rates the slowest LRU mode, ~-0.6 1/s, sets the margin and a
+pole-mass mismatch leaves it unchanged).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+from mujoco import mjx
+
+from train import cli, mismatch_app
+from youla_mjx import certificate, dynamics, mismatch, model, plant
+from youla_mjx.policies import make_policy
+from youla_mjx.trainer import TrainConfig
+
+SMALL = TrainConfig(policy="youla", plant="mjx", preset="reference", seeds=2, epochs=1, eval_batch=8,
+                    horizon_s=0.5, goal_factor=1)
+FAST_RATES = dict(rates=(4.0, 10.0), q_rates=(4.0, 10.0))
+SPECS = [("pole_mass", 1.0, 3.0, 2), ("gear", 0.8, 1.0, 2)]  # grid points (1, .8) (1, 1) (3, .8) (3, 1)
+
+
+def stacked_youla(n_seeds=2, **kw):
+    """``(params stacked over seeds, static)`` of fresh Youla policies (seed s from PRNGKey(s))."""
+    pols = eqx.filter_vmap(lambda k: make_policy("youla", key=k, **kw))(
+        jax.vmap(jax.random.PRNGKey)(jnp.arange(n_seeds)))
+    return eqx.partition(pols, eqx.is_inexact_array)
+
+
+def edited_mjcf(path, scales: dict) -> mujoco.MjModel:
+    """The scale factors written into the MJCF itself (``MjSpec``) and re-compiled (masses and gear only:
+    what the grid here changes)."""
+    spec = mujoco.MjSpec.from_file(str(path))
+    pole = spec.body(model.POLE_BODY)
+    pm = scales.get("pole_mass", 1.0)
+    pole.mass = pole.mass * pm
+    pole.inertia = np.maximum(np.asarray(pole.inertia) * pm, mujoco.mjMINVAL)
+    act = spec.actuator("force")
+    gear = np.array(act.gear, dtype=float)
+    gear[0] *= scales.get("gear", 1.0)
+    act.gear = gear
+    return spec.compile()
+
+
+@pytest.fixture(scope="module")
+def setup(cartpole, rigid_cartpole):
+    problem = mismatch.mjx_problem(SMALL, cartpole)
+    params, static = stacked_youla(**FAST_RATES)
+    runner = mismatch.ClassSweep(problem, static)
+    scales = mismatch.grid(SPECS)
+    # 4 grid points + the rigid-pole MJCF in one compiled program, chunk=3: 3 + 2 (padded) per call
+    rows = mismatch.sweep(problem, "youla", static, params, scales, others=[rigid_cartpole], runner=runner,
+                          chunk=3)
+    return problem, params, static, runner, scales, rows
+
+
+def _row(rows, seed, plant_model="cartpole.xml", **point):
+    (r,) = [r for r in rows if r["seed"] == seed and r["plant_model"] == plant_model
+            and all(math.isclose(r["params"][k], v) for k, v in point.items())]
+    return r
+
+
+# ------------------------------------------------------------------------------------------------ grid
+
+
+def test_grid_is_the_full_product_first_spec_slowest():
+    g = mismatch.grid([("pole_mass", 0.5, 2.0, 3), ("gear", 0.5, 1.0, 2)])
+    np.testing.assert_allclose(g["pole_mass"], [0.5, 0.5, 1.25, 1.25, 2.0, 2.0])
+    np.testing.assert_allclose(g["gear"], [0.5, 1.0] * 3)
+    single = mismatch.grid([("damping", 2.0, 2.0, 1)])
+    np.testing.assert_allclose(single["damping"], [2.0])
+    s, i = mismatch.with_nominal(g)
+    assert i == 6 and len(s["gear"]) == 7 and s["gear"][6] == s["pole_mass"][6] == 1.0
+    s, i = mismatch.with_nominal(mismatch.grid([("gear", 0.5, 1.5, 3)]))
+    assert i == 1 and len(s["gear"]) == 3
+    st = mismatch.star([("pole_mass", 0.5, 1.5, 3), ("gear", 1.0, 2.0, 2)])  # one axis each, nominal once
+    np.testing.assert_allclose(st["pole_mass"], [0.5, 1.0, 1.5, 1.0])
+    np.testing.assert_allclose(st["gear"], [1.0, 1.0, 1.0, 2.0])
+
+
+def test_rigid_pole_stacks_as_a_variant_of_the_nominal_model(cartpole, rigid_cartpole):
+    """The rigid-pole MJCF differs from cartpole.xml in its model name too, which an mjx.Model keeps as
+    static metadata; re-named, it has the nominal pytree structure and its own arrays, and
+    MjxPlant reads the same addresses in both, so it rides in the same vmapped program."""
+    mx = mismatch.as_variant_of(cartpole, rigid_cartpole)
+    assert mx is not None
+    assert jax.tree.structure(mx) == jax.tree.structure(mjx.put_model(cartpole.mj))
+    assert jax.tree.structure(mjx.put_model(rigid_cartpole.mj)) != jax.tree.structure(mx)  # only the name
+    own = jax.tree_util.tree_flatten_with_path(mjx.put_model(rigid_cartpole.mj))[0]
+    for (path, a), (_, b) in zip(jax.tree_util.tree_flatten_with_path(mx)[0], own):
+        if jax.tree_util.keystr(path) != "._sizes":  # the sizes table counts the characters of the names
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b), err_msg=jax.tree_util.keystr(path))
+    tip = cartpole.body_ids["tip_site"]
+    assert float(mx.site_pos[tip, 2]) == rigid_cartpole.task.tip_length == 0.5
+    assert float(mx.body_ipos[cartpole.body_ids["pole"], 2]) == 0.25  # distributed mass: centre at L/2
+
+
+@pytest.mark.parametrize("spec, match", [
+    (("mass", 0.5, 2.0, 3), "unknown plant parameter 'mass'.*pole_mass, pole_length, cart_mass, damping, gear"),
+    (("pole_mass", 0.0, 2.0, 3), "pole_mass LO = 0.0; scale factors must be finite and > 0"),
+    (("gear", -1.0, 2.0, 3), "gear LO = -1.0; scale factors must be finite and > 0"),
+    (("damping", 0.5, float("nan"), 3), "damping HI = nan"),
+    (("damping", 0.5, float("inf"), 3), "damping HI = inf"),
+    (("cart_mass", 2.0, 0.5, 3), "cart_mass=2.0:0.5:3 has LO > HI"),
+    (("cart_mass", 0.5, 2.0, 0), "cart_mass N = 0; N must be an integer >= 1"),
+    (("cart_mass", 0.5, 2.0, 2.5), "N must be an integer"),
+    (("cart_mass", 0.5, 2.0, 1), "one value but LO != HI"),
+])
+def test_bad_specs_are_rejected_naming_the_field(spec, match):
+    with pytest.raises(ValueError, match=match):
+        mismatch.grid([spec])
+
+
+def test_duplicate_and_empty_specs_are_rejected():
+    with pytest.raises(ValueError, match="'gear' is given twice"):
+        mismatch.grid([("gear", 0.5, 1.0, 2), ("gear", 1.0, 2.0, 2)])
+    with pytest.raises(ValueError, match="at least one"):
+        mismatch.grid([])
+
+
+# ------------------------------------------------------------------------------------- sweep vs nominal
+
+
+def test_rows_follow_the_schema(setup):
+    *_, scales, rows = setup
+    assert len(rows) == (4 + 1) * 2  # (grid points + rigid pole) x seeds
+    keys = {"policy", "seed", "params", "plant_model", "certified", "stability_margin", "eval_cost",
+            "collision_rate", "goal_rate", "diverged"}
+    for r in rows:
+        assert keys <= set(r) and r["policy"] == "youla"
+        assert set(r["params"]) == {"pole_mass", "gear"}
+        json.dumps(r)  # plain Python values
+    assert [r["plant_model"] for r in rows] == ["cartpole.xml"] * 8 + ["cartpole_rigid_pole.xml"] * 2
+    assert [r["in_grid"] for r in rows] == [True] * 8 + [False] * 2
+    assert all(r["params"] == {"pole_mass": 1.0, "gear": 1.0} for r in rows[8:])
+
+
+def sampled_lqr_margin(phys, dt, K):
+    """log(spectral radius)/dt of the sampled-data loop x+ = RK4(x, u = K x held) of the analytic model."""
+    with dynamics.x64():
+        step = lambda x: dynamics.rk4_step(x, jnp.asarray(K) @ x, dt, plant.PhysParams(*map(jnp.float64, phys)))
+        J = np.asarray(jax.jacfwd(step)(jnp.zeros(4)))
+    return float(np.log(np.max(np.abs(np.linalg.eigvals(J)))) / dt)
+
+
+def test_all_scales_one_is_the_nominal_closed_loop(setup, cartpole):
+    """At the nominal point the true loop is the Problem's nominal one (its certificate and held-out
+    figures on ``Problem.nominal_params``), and for a Youla class it has the separation structure of the
+    nominal loop: spectrum = A + B K, observer and LRU modes, so with fast observer/LRU rates the margin is
+    that of u = K x (analytic RK4, which MJX matches to ~1e-14)."""
+    problem, params, static, runner, scales, rows = setup
+    nominal = runner(params, problem.nominal_params, None)  # Problem.evaluate + margin_fn, nominal model
+    ref = sampled_lqr_margin(cartpole.phys, cartpole.dt, problem.ctx.K)
+    for s in range(2):
+        r = _row(rows, s, pole_mass=1.0, gear=1.0)
+        np.testing.assert_allclose(r["stability_margin"], nominal["stability_margin"][0, s], rtol=1e-10)
+        np.testing.assert_allclose(r["eval_cost"], nominal["eval_cost"][0, s], rtol=1e-10)
+        assert r["collision_rate"] == nominal["collision_rate"][0, s]
+        assert r["goal_rate"] == nominal["goal_rate"][0, s]
+        assert r["certified"] and r["equilibrium_residual"] <= certificate.EQUILIBRIUM_TOL
+        np.testing.assert_allclose(r["stability_margin"], ref, atol=1e-8)
+
+
+def test_heavier_pole_moves_the_margin_as_physics_predicts(setup, cartpole):
+    """Pole mass x3 with the nominal K: the slowest mode of A + B K (the cart drifting back under the
+    balanced pole) speeds up, -1.32 -> -1.87 1/s (analytic linearization), so the true loop's margin must
+    *decrease* (more negative: a faster certified decay), even though the observer keeps the nominal
+    model; the sweep reports it (no crash, still certified) and the report says 'stronger'."""
+    K = dynamics.lqr_gain(cartpole.phys)
+    pred = {}
+    for s in (1.0, 3.0):
+        A, B = dynamics.linearize(plant.scale_phys(cartpole.phys, {"pole_mass": s}))
+        pred[s] = float(np.max(np.linalg.eigvals(A + B @ K).real))
+    assert pred[3.0] < pred[1.0] - 0.3
+    *_, rows = setup
+    for seed in range(2):
+        nom, heavy = _row(rows, seed, pole_mass=1.0, gear=1.0), _row(rows, seed, pole_mass=3.0, gear=1.0)
+        assert np.sign(heavy["stability_margin"] - nom["stability_margin"]) == np.sign(pred[3.0] - pred[1.0])
+        assert heavy["stability_margin"] < nom["stability_margin"] - 0.1
+        assert heavy["certified"]
+    summary = mismatch.summarize(rows, ["pole_mass", "gear"])
+    e = summary["youla"]["params"]["pole_mass"]
+    assert e["hi"]["worst_margin"] < e["nominal"]["worst_margin"]
+    result = {"config": {"runs": "x", "params": [list(s) for s in SPECS], "eval_batch": 8,
+                         "collision_slack": 0.05, "matmul_precision": "highest", "run_config": {}},
+              "summary": summary, "swept": ["pole_mass", "gear"], "grid_points": 4, "wall_s": 0.0,
+              "nominal": list(mismatch.nominal_rows(rows).values()), "versions": {}}
+    md = mismatch_app.report(result)
+    line = next(ln for ln in md.splitlines() if ln.startswith("| youla | pole_mass | 3 |"))
+    assert "stronger" in line
+
+
+def test_vmapped_sweep_equals_recompiled_edited_mjcfs(setup, rigid_cartpole):
+    """Each grid point of the one vmapped program (two chunks, the last padded) equals the MJCF edited with
+    MjSpec, re-compiled, put on the device and evaluated alone."""
+    problem, params, static, runner, scales, rows = setup
+    for g in range(len(scales["gear"])):
+        point = {k: float(v[g]) for k, v in scales.items()}
+        alone = runner(params, mjx.put_model(edited_mjcf(model.DEFAULT_MODEL, point)), None)
+        for s in range(2):
+            r = _row(rows, s, **point)
+            np.testing.assert_allclose(r["stability_margin"], alone["stability_margin"][0, s], rtol=1e-9,
+                                       atol=1e-9)
+            np.testing.assert_allclose(r["eval_cost"], alone["eval_cost"][0, s], rtol=1e-9)
+            assert r["collision_rate"] == alone["collision_rate"][0, s]
+            assert r["goal_rate"] == alone["goal_rate"][0, s]
+    rigid = runner(params, mismatch.as_variant_of(problem.cartpole, rigid_cartpole), None)
+    for s in range(2):
+        r = _row(rows, s, plant_model="cartpole_rigid_pole.xml")
+        np.testing.assert_allclose(r["stability_margin"], rigid["stability_margin"][0, s], rtol=1e-9, atol=1e-9)
+        np.testing.assert_allclose(r["eval_cost"], rigid["eval_cost"][0, s], rtol=1e-9)
+
+
+# -------------------------------------------------------------------------------------------- verdicts
+
+
+def _fake(policy, seed, scale, *, cert=True, coll=0.5, div=False, model_name="cartpole.xml"):
+    return {"policy": policy, "seed": seed, "params": {"gear": scale}, "plant_model": model_name,
+            "certified": cert, "stability_margin": -1.0 if cert else 0.5, "eval_cost": 1.0,
+            "collision_rate": coll, "goal_rate": 1.0, "diverged": div}
+
+
+def test_summary_range_is_relative_to_nominal_collisions():
+    rows = [_fake("a", s, g, cert=g > 0.4, coll=0.5 + (0.2 if g > 1.6 else 0.04 if g > 1.2 else 0.0),
+                  div=(g > 1.9 and s == 1))
+            for g in (0.25, 0.5, 1.0, 1.5, 2.0) for s in (0, 1)]
+    rows += [_fake("a", s, 1.0, coll=0.9, model_name="cartpole_rigid_pole.xml") for s in (0, 1)]
+    rows += [_fake("b", 0, g, cert=False) for g in (0.25, 0.5, 1.0, 1.5, 2.0)]
+    out = mismatch.summarize(rows, ["gear"])
+    e = out["a"]["params"]["gear"]
+    assert e["range"] == [0.5, 1.5]                    # 0.54 collision rate at 1.5 is within nominal + 0.05
+    assert e["below"] == {"scale": 0.25, "reason": "not certified"}
+    assert e["above"] == {"scale": 2.0, "reason": "diverged, collisions"}  # seed 1 diverged, seed 0 collided
+    assert e["safe_range"] == [0.25, 1.5]
+    rigid = out["a"]["other_models"]["cartpole_rigid_pole.xml"]
+    assert not rigid["holds"] and rigid["reason"] == "collisions"
+    b = out["b"]["params"]["gear"]
+    assert b["range"] is None and b["at_nominal"] == "not certified" and b["safe_range"] == [0.25, 2.0]
+
+
+# ------------------------------------------------------------------------------------------------- CLI
+
+
+def _fake_run(tmp_path, policies=("youla_mad", "lqr"), checkpoints=()):
+    runs = tmp_path / "run"
+    (runs / "checkpoints").mkdir(parents=True)
+    cfg = dataclasses.asdict(dataclasses.replace(SMALL, policy="youla_mad"))
+    cfg.pop("policy")
+    cfg.update(policies=list(policies), model=str(model.DEFAULT_MODEL), matmul_precision="highest",
+               kind="compare")
+    (runs / "config.json").write_text(json.dumps(cfg))
+    for p in checkpoints:
+        (runs / "checkpoints" / f"{p}.ckpt").write_bytes(b"")
+    return runs
+
+
+@pytest.mark.parametrize("param, match", [
+    ("mass=0.5:2:3", "unknown plant parameter 'mass'"),
+    ("pole_mass=0:2:3", "scale factors must be finite and > 0"),
+    ("pole_mass=-1:2:3", "scale factors must be finite and > 0"),
+    ("pole_mass=nan:2:3", "scale factors must be finite"),
+    ("gear=2:1:3", "has LO > HI"),
+    ("gear=1:2:0", "N must be an integer >= 1"),
+    ("gear=1:2", "expected NAME=LO:HI:N"),
+    ("gear=a:2:3", "LO and HI must be numbers"),
+])
+def test_cli_rejects_bad_params_before_anything_runs(tmp_path, capsys, param, match):
+    runs = _fake_run(tmp_path, checkpoints=("youla_mad",))
+    out = tmp_path / "sweep"
+    rc = cli.main(["mismatch", "--runs", str(runs), "--out", str(out), "--param", "pole_length=0.5:1.5:3",
+                   "--param", param, "--no-cache"])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and len(err.splitlines()) == 1 and err.startswith("youla: error: param:")
+    assert __import__("re").search(match, err), err
+    assert not out.exists()
+
+
+def test_cli_rejects_runs_without_config_or_checkpoints(tmp_path, capsys):
+    out = tmp_path / "sweep"
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    cases = [(tmp_path / "nowhere", "is not a folder"), (empty, "has no config.json"),
+             (_fake_run(tmp_path), "has no checkpoint of youla_mad")]
+    for runs, match in cases:
+        rc = cli.main(["mismatch", "--runs", str(runs), "--out", str(out), "--param", "gear=0.5:1:2", "--no-cache"])
+        err = capsys.readouterr().err
+        assert rc == 2 and match in err, err
+    rc = cli.main(["mismatch", "--runs", str(cases[2][0]), "--out", str(out), "--param", "gear=0.5:1:2",
+                   "--policies", "youla_mad,residual_mlp", "--no-cache"])
+    assert rc == 2 and "'residual_mlp' is not in the run" in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_cli_refuses_a_folder_holding_something_else(tmp_path, capsys):
+    """A foreign --out is refused only after loading, but before anything is computed or written."""
+    runs = _fake_run(tmp_path, policies=("lqr",))
+    out = tmp_path / "sweep"
+    out.mkdir()
+    (out / "notes.txt").write_text("mine")
+    rc = cli.main(["mismatch", "--runs", str(runs), "--out", str(out), "--param", "gear=0.5:1:2", "--no-cache"])
+    assert rc == 2 and "not empty" in capsys.readouterr().err
+    assert sorted(p.name for p in out.iterdir()) == ["notes.txt"]
+
+
+@pytest.mark.slow
+def test_nominal_point_reproduces_a_real_run(tmp_path):
+    """`youla compare` (mjx, 1 seed, 2 epochs, 8 held-out states) then `youla mismatch` on its folder: the
+    nominal point gives the run's held-out cost, collision and goal rates and certificate."""
+    runs, out = tmp_path / "run", tmp_path / "sweep"
+    assert cli.main(["compare", "--plant", "mjx", "--preset", "reference", "--policies", "residual_mlp,lqr",
+                     "--seeds", "1", "--epochs", "2", "--eval-every", "2", "--eval-batch", "8", "--out", str(runs),
+                     "--no-recording", "--no-cache", "--quiet"]) == 0
+    assert cli.main(["mismatch", "--runs", str(runs), "--out", str(out), "--param", "pole_mass=0.5:1.5:3",
+                     "--no-recording", "--no-cache"]) == 0
+    summary = json.loads((runs / "summary.json").read_text())
+    result = json.loads((out / "mismatch.json").read_text())
+    assert (out / "mismatch.md").exists() and (out / "figures" / "mismatch_pole_mass.png").exists()
+    for r in result["nominal"]:
+        s = summary["policies"][r["policy"]]["seeds"][r["seed"]]
+        for k in ("eval_cost", "stability_margin"):
+            np.testing.assert_allclose(r[k], s[k], rtol=1e-9, err_msg=f"{r['policy']} {k}")
+        for k in ("collision_rate", "goal_rate", "certified"):
+            assert r[k] == s[k], (r["policy"], k)
+    assert result["reproduces_run"]["ok"] is True, result["reproduces_run"]
+    assert {r["plant_model"] for r in result["rows"]} == {"cartpole.xml", "cartpole_rigid_pole.xml"}
+    # Same sweep again: allowed (recomputed); another sweep into the same folder: refused.
+    assert cli.main(["mismatch", "--runs", str(runs), "--out", str(out), "--param", "gear=0.5:1.5:3",
+                     "--no-recording", "--no-cache"]) == 2

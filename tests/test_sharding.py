@@ -1,0 +1,95 @@
+"""Sharding over devices (youla_mjx.sharding): the sharded run equals the single-device run, and really
+runs on every device. CPU with 4 forced host devices, in a subprocess (the device count is fixed at JAX's
+start)."""
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+
+import pytest
+
+SCRIPT = textwrap.dedent(r"""
+    import json, sys
+    import jax, jax.numpy as jnp, numpy as np
+    from youla_mjx import model, sharding, trainer
+
+    assert len(jax.devices()) == 4, jax.devices()
+    cp = model.load()
+    out = {}
+    for name, seeds, batch, want in (("seeds", 4, 4, "seeds"), ("batch", 1, 8, "batch")):
+        cfg = trainer.TrainConfig(policy="residual_mlp", plant="analytic", seeds=seeds, batch=batch, epochs=3,
+                                  chunk=3, horizon_s=0.25, policy_kwargs=(("width", 8),))
+        problem = trainer.Problem(cfg, cp)
+        params, static = trainer.init_policies(problem)
+        state0 = trainer.init_state(problem, params)
+        one = trainer.make_train_chunk(problem, static)(state0, jnp.int32(3))
+        plan = sharding.plan(seeds, batch)
+        assert plan is not None and plan.mode == want, (plan and plan.mode, want)
+        placed = plan.place(state0)
+        chunk = trainer.make_train_chunk(problem, static, plan)
+        sharded = chunk(placed, jnp.int32(3))
+        hlo = chunk.lower(placed, jnp.int32(3)).compile().as_text()
+        leaf = jax.tree.leaves(sharded.params)[0]
+        out[name] = {
+            "loss_one": np.asarray(one.loss).tolist(), "loss_sharded": np.asarray(sharded.loss).tolist(),
+            "params_devices": sharding.n_devices_of(leaf),
+            "shard_rows": sorted({s.data.shape[0] for s in leaf.addressable_shards}),
+            "loss_devices": sharding.n_devices_of(sharded.loss),
+            "all_reduce": "all-reduce" in hlo,
+            "max_param_diff": max(float(jnp.max(jnp.abs(a - b))) for a, b in
+                                  zip(jax.tree.leaves(one.params), jax.tree.leaves(sharded.params))),
+        }
+    # one device: no plan, nothing changes
+    out["one_device_plan"] = sharding.plan(4, 4, devices=jax.devices()[:1])
+    print("RESULT" + json.dumps(out))
+""")
+
+
+@pytest.fixture(scope="module")
+def result():
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu")
+    proc = subprocess.run([sys.executable, "-c", SCRIPT], capture_output=True, text=True, env=env, timeout=900)
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    line = next(l for l in proc.stdout.splitlines() if l.startswith("RESULT"))
+    return json.loads(line[len("RESULT"):])
+
+
+def test_seed_sharding_matches_single_device(result):
+    r = result["seeds"]
+    assert r["params_devices"] == 4 and r["loss_devices"] == 4
+    assert r["shard_rows"] == [1]  # 4 seeds over 4 devices: one seed each
+    assert not r["all_reduce"]  # seeds are independent: no communication inside an epoch
+    import numpy as np
+
+    np.testing.assert_allclose(r["loss_sharded"], r["loss_one"], rtol=1e-5, atol=1e-6)
+    assert np.isfinite(r["loss_one"]).all()
+    assert r["max_param_diff"] < 1e-5
+
+
+def test_batch_sharding_matches_single_device(result):
+    r = result["batch"]
+    assert r["loss_devices"] == 4  # the state is replicated over the 4 devices; the batch is split
+    assert r["all_reduce"]  # the batch-mean loss and gradient are summed across the devices
+    import numpy as np
+
+    np.testing.assert_allclose(r["loss_sharded"], r["loss_one"], rtol=1e-5, atol=1e-6)
+    assert r["max_param_diff"] < 1e-4
+
+
+def test_one_device_changes_nothing(result):
+    assert result["one_device_plan"] is None
+
+
+def test_plan_modes():
+    import jax
+
+    from youla_mjx import sharding
+
+    devs = jax.devices()[:1] * 4  # only the count matters for the mode choice
+    assert sharding.plan(8, 16, devices=devs).mode == "seeds"
+    assert sharding.plan(5, 16, devices=devs).mode == "batch"
+    assert sharding.plan(5, 6, devices=devs).mode == "replicated"
+    with pytest.raises(ValueError, match="seeds do not split"):
+        sharding.plan(5, 16, devices=devs, mode="seeds")

@@ -1,0 +1,400 @@
+"""The generic trainer (issue 4): the task cost of Section 4, the two presets' losses, all seeds in one
+compiled program, bit-identical resume, skipped non-finite updates and failed-seed accounting, the NaN
+diagnostic, and the schema of ``summary()``.
+
+Training runs are tiny (MLP, 0.5 s horizon, 3 seeds x 6 epochs, batch 4) and run in float64
+(``conftest.py``). The persistent compilation cache is switched on for the session (a temporary folder,
+shared with the CLI tests and their subprocesses), so a program compiled once is reused by later runs.
+"""
+
+from __future__ import annotations
+
+import atexit
+import copy
+import dataclasses
+import logging
+import math
+import shutil
+import tempfile
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from train import runio
+from youla_mjx import certificate, cost, dynamics, trainer
+from youla_mjx.policies import make_policy
+from youla_mjx.rollout import rollout
+from youla_mjx.trainer import TrainConfig, train
+
+
+def _session_compilation_cache() -> str:
+    """One persistent compilation cache per test session (set before anything compiles)."""
+    if not jax.config.jax_compilation_cache_dir:
+        path = tempfile.mkdtemp(prefix="youla_test_jax_cache_")
+        atexit.register(shutil.rmtree, path, ignore_errors=True)
+        jax.config.update("jax_compilation_cache_dir", path)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+        jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    return jax.config.jax_compilation_cache_dir
+
+
+_session_compilation_cache()
+
+# Chunks of this run: epochs 0-2, 2-3 (evaluation + checkpoint), 3-5, 5-6 (end: evaluation + checkpoint).
+BASE = TrainConfig(policy="mlp", preset="reference", seeds=3, epochs=6, batch=4, eval_batch=8, eval_every=3,
+                   chunk=2, horizon_s=0.5)
+
+
+def numpy_tree(tree):
+    return jax.tree.map(lambda a: np.array(a), tree)
+
+
+def assert_trees_equal(a, b):
+    la, ta = jax.tree.flatten(a)
+    lb, tb = jax.tree.flatten(b)
+    assert ta == tb
+    for x, y in zip(la, lb):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))  # exact (NaN == NaN)
+
+
+class _Messages(logging.Handler):
+    def __init__(self):
+        super().__init__(logging.DEBUG)
+        self.messages = []
+
+    def emit(self, record):
+        self.messages.append(record.getMessage())
+
+
+@pytest.fixture(scope="module")
+def base_run(cartpole):
+    """An uninterrupted run of BASE: result, in-memory checkpoints, progress events, compile log."""
+    ckpts, events = [], []
+    handler = _Messages()
+    logger = logging.getLogger("jax")
+    logger.addHandler(handler)
+    try:
+        with jax.log_compiles():
+            res = train(BASE, cartpole, progress_fn=events.append,
+                        checkpoint_fn=lambda st, hist: ckpts.append((numpy_tree(st), copy.deepcopy(hist))))
+    finally:
+        logger.removeHandler(handler)
+    return {"result": res, "ckpts": ckpts, "events": events, "compiles": handler.messages}
+
+
+# --------------------------------------------------------------------------------------------------- cost
+
+
+def phi_by_hand(d, task):
+    """The paper's piecewise phi(d), Section 4, case by case."""
+    R, eps, kappa, beta = task.radius, task.eps_safe, task.kappa, task.beta
+    if d >= R + eps:
+        return 0.0
+    if d >= R:
+        return (R + eps - d) ** 2
+    return eps ** 2 + beta * (math.exp(kappa * (R - d)) - 1.0)
+
+
+def dphi_by_hand(d, task):
+    """d phi / d d, right-sided at the region boundaries."""
+    R, eps, kappa, beta = task.radius, task.eps_safe, task.kappa, task.beta
+    if d >= R + eps:
+        return 0.0
+    if d >= R:
+        return -2.0 * (R + eps - d)
+    return -beta * kappa * math.exp(kappa * (R - d))
+
+
+def test_obstacle_penalty_is_the_paper_formula(cartpole):
+    task = cartpole.task
+    R, eps = task.radius, task.eps_safe
+    assert (R, eps, task.kappa, task.beta) == (0.1, 0.05, 20.0, 1.0)  # read from models/cartpole.xml
+    ds = [0.0, 0.02, 0.06, R - 1e-9, R, R + 0.3 * eps, R + eps - 1e-9, R + eps, R + eps + 1e-9, 0.5, 3.0]
+    got = np.asarray(jax.jit(jax.vmap(lambda d: cost.obstacle_penalty(d, task)))(jnp.asarray(ds)))
+    want = np.array([phi_by_hand(d, task) for d in ds])
+    np.testing.assert_allclose(got, want, rtol=1e-13, atol=1e-300)
+    # Spot values: at the centre eps^2 + beta (e^{kappa R} - 1); on the circle eps^2; at R + eps zero.
+    assert got[0] == pytest.approx(eps ** 2 + math.exp(20 * 0.1) - 1.0, rel=1e-14)
+    assert got[4] == pytest.approx(eps ** 2, rel=1e-14)
+    assert got[7] == 0.0 and got[-1] == 0.0
+    # Continuous across both boundaries.
+    assert abs(got[3] - got[4]) < 1e-7 and abs(got[6] - got[7]) < 1e-16
+
+
+def test_obstacle_penalty_gradients_are_finite_and_right(cartpole):
+    task = cartpole.task
+    R, eps = task.radius, task.eps_safe
+    grad = jax.jit(jax.vmap(jax.grad(lambda d: cost.obstacle_penalty(d, task))))
+    # Boundaries and the centre: finite, equal to the one-sided derivative of the branch jnp.where picks.
+    edges = [0.0, R, R + eps]
+    g = np.asarray(grad(jnp.asarray(edges)))
+    assert np.all(np.isfinite(g))
+    np.testing.assert_allclose(g, [dphi_by_hand(d, task) for d in edges], rtol=1e-13)
+    # Interior points of each region: autodiff against the closed form and against central differences.
+    inner = [0.01, 0.05, 0.09, 0.11, 0.14, 0.2, 1.0]
+    g = np.asarray(grad(jnp.asarray(inner)))
+    np.testing.assert_allclose(g, [dphi_by_hand(d, task) for d in inner], rtol=1e-12, atol=1e-300)
+    h = 1e-6
+    fd = [(phi_by_hand(d + h, task) - phi_by_hand(d - h, task)) / (2 * h) for d in inner]
+    np.testing.assert_allclose(g, fd, rtol=1e-6, atol=1e-9)
+
+
+def test_stage_cost_gradient_is_finite_with_the_tip_at_an_obstacle_centre(cartpole):
+    task, L = cartpole.task, cartpole.task.tip_length
+    c1 = task.obstacles[0]
+    x = jnp.array([c1[0], 0.0, 0.0, 0.0])  # upright pole: tip = (p, L) = obstacle 1's centre
+    assert L == c1[1]
+    d = np.asarray(cost.obstacle_distances(x, task, L))
+    assert d[0] == 0.0
+    w = cost.PRESETS["paper"]
+    u = jnp.array([0.3])
+    gx, gu = jax.jit(jax.grad(lambda x, u: cost.stage_cost(x, u, task, L, w), argnums=(0, 1)))(x, u)
+    assert np.all(np.isfinite(gx)) and np.all(np.isfinite(gu))
+    # safe_norm: zero gradient at the centre, so only ||x||^2 and the second obstacle move the cost there.
+    g_state_and_obs2 = jax.jit(jax.grad(lambda x: w.state * jnp.sum(x * x) + w.obstacle * cost.obstacle_penalty(
+        cost.safe_norm(dynamics.tip_position(x, L) - jnp.asarray(task.obstacles[1])), task)))(x)
+    np.testing.assert_allclose(gx, g_state_and_obs2, rtol=1e-12, atol=1e-12)
+    # And a whole batch of trajectory costs around the centre (vmap + grad) stays finite.
+    xs = jnp.tile(x, (21, 1)).at[:, 2].add(jnp.linspace(-1e-8, 1e-8, 21))
+    g = jax.jit(jax.grad(lambda xs: cost.trajectory_cost(xs, jnp.zeros((20, 1)), 0.025, task, L, w)))(xs)
+    assert np.all(np.isfinite(g))
+
+
+# ------------------------------------------------------------------------------------------ the presets
+
+
+def loss_by_hand(xs, us, dt, task, L, w):
+    """Per-rollout sum_{k<N} l(x_k, u_k) dt + gamma_T ||x_N||^2 with phi evaluated case by case."""
+    B, N1, _ = xs.shape
+    total = np.zeros(B)
+    for b in range(B):
+        for k in range(N1 - 1):
+            p, _, th, _ = xs[b, k]
+            tip = np.array([p + L * math.sin(th), L * math.cos(th)])
+            phi = sum(phi_by_hand(float(np.linalg.norm(tip - c)), task) for c in task.obstacles)
+            total[b] += (w.state * xs[b, k] @ xs[b, k] + w.obstacle * phi + w.control * us[b, k] @ us[b, k]) * dt
+        total[b] += w.terminal * xs[b, -1] @ xs[b, -1]
+    return total
+
+
+def test_reference_and_paper_losses_by_hand(cartpole):
+    ref = trainer.Problem(TrainConfig(policy="lqr", preset="reference"), cartpole)
+    paper = trainer.Problem(TrainConfig(policy="lqr", preset="paper"), cartpole)
+    assert ref.n_steps == 200 and ref.plant.dt == 0.025  # T = 5 s, 200 samples
+    assert tuple(ref.weights) == (0.1, 50.0, 0.0, 0.0) and tuple(paper.weights) == (0.1, 50.0, 0.01, 10.0)
+    lqr = make_policy("lqr", key=None)
+    x0s = ref.epoch_x0(ref.seed_key(0), 0)
+    assert x0s.shape == (16, 4)
+    tr = jax.jit(jax.vmap(lambda x0: rollout(lqr, ref.ctx, ref.plant, ref.nominal_params, x0, 200)))(x0s)
+    xs, us = np.asarray(tr.x), np.asarray(tr.u)
+    assert xs.shape == (16, 201, 4) and us.shape == (16, 200, 1)
+    L, dt, task = cartpole.task.tip_length, cartpole.dt, cartpole.task
+
+    # reference: sum over the 200 samples t = 0 .. 195 dt (t = 0 included, x(T) not) of the batch-mean stage
+    # cost x dt, no control or terminal cost.
+    stage = np.zeros((16, 200))
+    for b in range(16):
+        for k in range(200):
+            p, _, th, _ = xs[b, k]
+            tip = np.array([p + L * math.sin(th), L * math.cos(th)])
+            phi = sum(phi_by_hand(float(np.linalg.norm(tip - c)), task) for c in task.obstacles)
+            stage[b, k] = 0.1 * xs[b, k] @ xs[b, k] + 50.0 * phi
+    want_ref = sum(stage[:, k].mean() * dt for k in range(200))
+    got_ref = float(jax.jit(ref.batch_loss)(lqr, x0s, ref.nominal_params))
+    assert got_ref == pytest.approx(want_ref, rel=1e-12)
+    obstacle_part = want_ref - sum((0.1 * np.sum(xs[:, k] ** 2, -1)).mean() * dt for k in range(200))
+    assert obstacle_part > 1e-3  # the tip starts at obstacle 2's circle: phi is exercised
+
+    # paper: the same samples plus gamma_3 u^2 and gamma_T ||x(T)||^2, averaged over the batch.
+    want_paper = loss_by_hand(xs, us, dt, task, L, paper.weights).mean()
+    got_paper = float(jax.jit(paper.batch_loss)(lqr, x0s, paper.nominal_params))
+    assert got_paper == pytest.approx(want_paper, rel=1e-12)
+    assert got_paper > got_ref + 1e-3
+
+
+def test_initial_state_batches(cartpole):
+    ref = trainer.Problem(TrainConfig(policy="lqr", preset="reference"), cartpole)
+    paper = trainer.Problem(TrainConfig(policy="lqr", preset="paper"), cartpole)
+    k0, k1 = ref.seed_key(0), ref.seed_key(1)
+    # reference: one fixed batch, drawn once (per seed); paper: a fresh batch every epoch.
+    np.testing.assert_array_equal(ref.epoch_x0(k0, 0), ref.epoch_x0(k0, 17))
+    assert not np.array_equal(paper.epoch_x0(k0, 0), paper.epoch_x0(k0, 1))
+    assert not np.array_equal(ref.epoch_x0(k0, 0), ref.epoch_x0(k1, 0))
+    # x0 ~ N((-2, 0, 0, 0), 0.05^2 I); the held-out set comes from a separate key.
+    x = np.asarray(ref.sample_x0(jax.random.PRNGKey(5), 40_000))
+    np.testing.assert_allclose(x.mean(0), [-2, 0, 0, 0], atol=4 * 0.05 / 200)
+    np.testing.assert_allclose(x.std(0), 0.05, rtol=0.02)
+    assert ref.eval_x0.shape == (256, 4)
+    assert not np.any(np.isin(np.asarray(ref.eval_x0), np.asarray(ref.epoch_x0(k0, 0))))
+
+
+# ----------------------------------------------------------------------------------------------- training
+
+
+def test_all_seeds_train_in_one_compiled_program(base_run, cartpole):
+    res = base_run["result"]
+    chunk_compiles = [m for m in base_run["compiles"] if m.startswith("Compiling jit(chunk)")]
+    assert len(chunk_compiles) == 1, chunk_compiles  # 3 seeds, chunks of 2 and 1 epochs: one program
+    st = res.state
+    assert st.loss.shape == (6, 3) and int(st.epoch) == 6
+    for leaf in jax.tree.leaves(st.params):
+        assert leaf.shape[0] == 3
+    # Seeds differ: initializations, parameters and loss curves.
+    leaves = [np.asarray(a) for a in jax.tree.leaves(st.params)]
+    for i, j in ((0, 1), (0, 2), (1, 2)):
+        assert any(not np.array_equal(a[i], a[j]) for a in leaves)
+        assert not np.array_equal(st.loss[:, i], st.loss[:, j])
+    # Training did something: each seed's parameters moved from their initialization.
+    init, _ = trainer.init_policies(trainer.Problem(BASE, cartpole))
+    for s in range(3):
+        assert any(not np.array_equal(np.asarray(a)[s], np.asarray(b)[s])
+                   for a, b in zip(jax.tree.leaves(init), jax.tree.leaves(st.params)))
+    assert np.all(np.isfinite(st.loss)) and not np.any(st.skipped)
+    # Progress events: one per chunk with the loss and gradient norm of every epoch and seed.
+    train_ev = [e for e in base_run["events"] if e["kind"] == "train"]
+    assert [list(e["epochs"]) for e in train_ev] == [[1, 2], [3], [4, 5], [6]]
+    np.testing.assert_array_equal(np.concatenate([e["loss"] for e in train_ev]), st.loss)
+    assert all(np.all(np.asarray(e["grad_norm"]) > 0) for e in train_ev)
+    assert [e["epoch"] for e in base_run["events"] if e["kind"] == "eval"] == [3, 6]
+    assert [int(c[0].epoch) for c in base_run["ckpts"]] == [3, 6]
+
+
+def test_resume_through_checkpoint_files_is_bit_identical(base_run, cartpole, tmp_path):
+    path = tmp_path / "mlp.ckpt"
+    expect = {"policy": BASE.policy, "config": BASE.to_dict()}
+    polls = []
+
+    def save(state, history):
+        runio.save_checkpoint(path, state, {**expect, "epoch": int(state.epoch), "history": history})
+
+    def stop():
+        polls.append(1)
+        return len(polls) >= 1  # stop at the first chunk boundary: epoch 2, between two evaluations
+
+    part = train(BASE, cartpole, checkpoint_fn=save, should_stop=stop)
+    assert part.seeds == [] and int(part.state.epoch) == 2
+    assert runio.check_checkpoint(path, expect)["epoch"] == 2
+
+    def restore(template):
+        state, header = runio.load_checkpoint(path, template, expect)
+        return state, header["history"]
+
+    resumed = train(BASE, cartpole, restore_fn=restore)
+    full = base_run["result"]
+    assert_trees_equal(resumed.state, full.state)  # params, Adam state, loss, grad norms, skip flags
+    for a, b in zip(resumed.seeds, full.seeds):
+        assert a == b  # every number of the result, final loss to stability margin
+    assert resumed.eval_history == full.eval_history
+
+
+def test_resume_from_an_evaluation_checkpoint_in_memory(base_run, cartpole):
+    state3, history3 = base_run["ckpts"][0]
+    assert int(state3.epoch) == 3
+    resumed = train(BASE, cartpole, restore_fn=lambda template: (jax.tree.map(jnp.asarray, state3),
+                                                                 copy.deepcopy(history3)))
+    assert_trees_equal(numpy_tree(resumed.state.params), numpy_tree(base_run["result"].state.params))
+    np.testing.assert_array_equal(resumed.state.loss, base_run["result"].state.loss)
+
+
+def poison(state):
+    """Seed 1: every weight x 1e200 (the first step overflows: non-finite rollout); seed 2: the MLP's last
+    layer x 1000 (finite but far worse than LQR); seed 0 untouched."""
+    p = state.params
+    p = jax.tree.map(lambda a: a.at[1].multiply(1e200), p)
+    p = eqx.tree_at(lambda t: t.net.layers[-1].weight, p, p.net.layers[-1].weight.at[2].multiply(1000.0))
+    return state._replace(params=p)
+
+
+@pytest.fixture(scope="module")
+def poisoned_run(cartpole):
+    cfg = dataclasses.replace(BASE, debug_nans=True)
+    start = {}
+
+    def restore(template):
+        start["state"] = numpy_tree(poison(template))
+        return jax.tree.map(jnp.asarray, start["state"]), None
+
+    events, saved = [], []
+    res = train(cfg, cartpole, restore_fn=restore, progress_fn=events.append,
+                checkpoint_fn=lambda st, h: saved.append(numpy_tree(st)))
+    return {"result": res, "start": start["state"], "events": events, "saved": saved}
+
+
+def test_nonfinite_updates_are_skipped_counted_and_the_seed_fails(poisoned_run, base_run):
+    res, start = poisoned_run["result"], poisoned_run["start"]
+    s0, s1, s2 = res.seeds
+    # Seed 1 diverges at every epoch: every update skipped and counted, parameters left as they were.
+    assert s1.skipped_updates == 6 and np.all(res.state.skipped[:, 1])
+    np.testing.assert_array_equal(np.asarray(res.state.opt_state.total_notfinite), [0, 6, 0])
+    for a, b in zip(jax.tree.leaves(res.state.params), jax.tree.leaves(start.params)):
+        np.testing.assert_array_equal(np.asarray(a)[1], b[1])
+    assert s1.failed and s1.failure == "final loss is not finite" and not np.isfinite(s1.final_loss)
+    # No parameter anywhere (state or saved checkpoints) is NaN or infinite.
+    for tree in [res.state] + poisoned_run["saved"]:
+        assert all(np.all(np.isfinite(np.asarray(a))) for a in jax.tree.leaves(tree.params))
+    # Seed 2 trains (finite) but ends above the LQR-only loss: failed too, with the reason.
+    assert np.isfinite(s2.final_loss) and s2.final_loss > s2.lqr_loss
+    assert s2.failed and "above the LQR-only loss" in s2.failure and s2.skipped_updates == 0
+    # Seed 0 carries on exactly as in a run without the others' trouble (epoch-by-epoch chunks here).
+    assert not s0.failed and s0.final_loss < s0.lqr_loss
+    np.testing.assert_array_equal(s0.loss_curve, base_run["result"].seeds[0].loss_curve)
+    for a, b in zip(jax.tree.leaves(res.state.params), jax.tree.leaves(base_run["result"].state.params)):
+        np.testing.assert_array_equal(np.asarray(a)[0], np.asarray(b)[0])
+    skipped = np.concatenate([e["skipped"] for e in poisoned_run["events"] if e["kind"] == "train"])
+    np.testing.assert_array_equal(skipped, np.asarray(res.state.skipped))
+    summary = res.summary()
+    assert [s["failed"] for s in summary["seeds"]] == [False, True, True]
+    assert summary["final_loss"]["max"] == pytest.approx(max(s0.final_loss, s2.final_loss))  # finite ones
+
+
+def test_debug_nans_reports_the_first_nonfinite_step(poisoned_run, cartpole):
+    res, start = poisoned_run["result"], poisoned_run["start"]
+    diags = res.diagnostics
+    assert diags and {d["seed"] for d in diags} == {1}
+    assert [d["epoch"] for d in diags] == list(range(6))
+    d = diags[0]
+    first = d["first_nonfinite_state"]
+    assert first["t"] == pytest.approx(first["step"] * cartpole.dt)
+    assert "first_nonfinite_gradient" in d and d["first_nonfinite_gradient"]["step"] <= first["step"]
+    # Check the report against a rollout of the poisoned seed-1 policy from the reported initial state.
+    problem = trainer.Problem(BASE, cartpole)
+    _, static = trainer.init_policies(problem)
+    policy = eqx.combine(jax.tree.map(lambda a: jnp.asarray(a[1]), start.params), static)
+    xs = np.asarray(rollout(policy, problem.ctx, problem.plant, problem.nominal_params,
+                            jnp.asarray(first["x0"]), problem.n_steps).x)
+    k = first["step"]
+    assert not np.all(np.isfinite(xs[k])) and np.all(np.isfinite(xs[:k]))
+    np.testing.assert_array_equal(xs[k - 1], first["state_before"])
+    # The first rollout of the batch that goes bad is the one reported.
+    x0s = np.asarray(problem.epoch_x0(problem.seed_key(1), 0))
+    np.testing.assert_array_equal(x0s[first["rollout"]], first["x0"])
+
+
+def test_summary_schema(base_run):
+    import json
+
+    res = base_run["result"]
+    s = json.loads(json.dumps(runio._clean(res.summary())))  # what summary.json holds
+    assert isinstance(s["n_params"], int) and s["n_params"] == 7299
+    finals = [seed.final_loss for seed in res.seeds]
+    assert set(s["final_loss"]) == {"mean", "min", "max"}
+    assert s["final_loss"]["mean"] == pytest.approx(np.mean(finals), rel=1e-15)
+    assert (s["final_loss"]["min"], s["final_loss"]["max"]) == (min(finals), max(finals))
+    assert len(s["seeds"]) == 3
+    required = {"seed": int, "final_loss": float, "loss_curve": list, "eval_cost": float,
+                "collision_rate": float, "goal_rate": float, "failed": bool, "certified": bool,
+                "stability_margin": float}
+    for i, seed in enumerate(s["seeds"]):
+        for key, typ in required.items():
+            assert isinstance(seed[key], typ), (key, seed[key])
+        assert seed["seed"] == i and len(seed["loss_curve"]) == BASE.epochs
+        assert seed["final_loss"] == seed["loss_curve"][-1]
+        assert 0.0 <= seed["collision_rate"] <= 1.0 and 0.0 <= seed["goal_rate"] <= 1.0
+        assert seed["epochs_to_3"] is None or isinstance(seed["epochs_to_3"], int)
+        below = [e + 1 for e, v in enumerate(seed["loss_curve"]) if v < 3.0]
+        assert seed["epochs_to_3"] == (below[0] if below else None)
+        assert seed["certified"] == (seed["stability_margin"] < 0
+                                     and seed["equilibrium_residual"] <= certificate.EQUILIBRIUM_TOL)

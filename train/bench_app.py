@@ -1,0 +1,457 @@
+"""``youla bench``: how fast one training epoch runs, what it costs to compile, and how much memory it takes.
+
+    youla bench --plant {analytic,mjx} --policy NAME --batch B[,B2,...] --seeds S --epochs E --out FILE.json
+                [--remat] [--horizon-s T] [--matmul-precision P] [--cache-test] [--grad-check] [--distributed]
+
+For every batch size it builds the trainer's own compiled chunk (``youla_mjx.trainer.make_train_chunk``:
+rollout forward + backward + Adam update of all seeds, one program) and measures
+
+* ``compile_s``: tracing + lowering (``trace_lower_s``) + XLA compile or persistent-cache hit
+  (``xla_compile_s``) of the chunk, ahead of time (``jit(...).lower(...).compile()``: the program the trainer's
+  jit runs, compiled once; the compiled object refuses other argument types rather than recompiling);
+  ``first_call_s`` adds the first epoch;
+* ``epoch_s``: median wall time of ``E`` further calls of one epoch each (``block_until_ready``), after one
+  warm-up call; ``epoch_cpu_s``: the same in process CPU time (a steadier figure on a shared CPU);
+* ``steps_per_s``: closed-loop plant steps per second, forward and backward, every rollout of every seed:
+  ``seeds * batch * n_steps / epoch_s``;
+* ``peak_mem_mb``: the process peak so far -- device ``peak_bytes_in_use`` on an accelerator, the RSS high-water
+  mark (``getrusage``) on CPU -- and ``program_mem_mb``: XLA's own account of the compiled program (arguments,
+  outputs and temporaries; the per-configuration figure, e.g. with and without ``--remat``);
+
+``--cache-test`` also measures the persistent compilation cache: the first batch size is compiled in two fresh
+processes sharing an empty cache folder (``compile_cold_s``, ``compile_warm_s``, and their split into
+``trace_lower_s`` + XLA ``xla_compile_s``). ``--grad-check`` compares the epoch-0 gradient in float32 (matmul
+precision ``highest`` and ``default``, which is TF32 on NVIDIA GPUs) with float64, in separate processes.
+
+JSON (written atomically after every row): ``{"rows": [{"plant", "policy", "batch", "seeds", "epoch_s",
+"compile_s", "steps_per_s", "peak_mem_mb", "device", ...}], "grad_check": ..., "versions": ...}``; a markdown
+table on stdout. A batch size that does not fit in memory gives a row with ``error`` instead of numbers.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import platform
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Optional
+
+from train import runio
+
+REPO = Path(__file__).resolve().parents[1]
+SHARDING_MODES = ("auto", "none", "seeds", "batch", "replicated")
+
+
+@dataclasses.dataclass
+class Args:
+    """Time one training epoch (forward + backward + update, all seeds) per batch size."""
+
+    plant: str = "analytic"
+    """analytic (RK4 neural ODE) or mjx (MuJoCo MJX true plant)."""
+    policy: str = "youla"
+    batch: str = "16"
+    """Batch sizes (rollouts per seed), comma-separated: 16,256,4096."""
+    seeds: int = 1
+    epochs: int = 10
+    """Timed epochs per batch size (after one warm-up epoch)."""
+    out: Optional[Path] = None
+    """JSON file for the rows (default: print the table only)."""
+    remat: bool = False
+    """jax.checkpoint over rollout steps."""
+    horizon_s: float = 5.0
+    preset: str = "paper"
+    matmul_precision: str = "highest"
+    x64: bool = False
+    """Run in float64."""
+    cache_test: bool = False
+    """Also measure cold vs warm compile of the first batch size with a fresh persistent cache."""
+    grad_check: bool = False
+    """Also compare float32 (highest and default matmul precision) with float64 gradients."""
+    grad_batch: int = 64
+    sharding: str = "auto"
+    """auto (seeds, else batch, over all devices), none (one device), seeds, batch or replicated."""
+    distributed: bool = False
+    """Multi-host: jax.distributed.initialize() first (SLURM/Open MPI/k8s detected; else JAX_COORDINATOR_ADDRESS,
+    YOULA_NUM_PROCESSES, YOULA_PROCESS_ID); only process 0 writes --out."""
+    cache_dir: Optional[Path] = None
+    no_cache: bool = False
+    model: Optional[Path] = None
+
+
+def parse_batches(text: str) -> list[int]:
+    out = []
+    for part in str(text).split(","):
+        part = part.strip()
+        try:
+            b = int(part)
+        except ValueError:
+            b = 0
+        if b < 1:
+            raise ValueError(f"batch: expected comma-separated integers >= 1, got '{text}'")
+        out.append(b)
+    return out
+
+
+def validate(a: Args) -> list[int]:
+    from youla_mjx.policies import LEARNABLE
+
+    batches = parse_batches(a.batch)
+    if a.plant not in ("analytic", "mjx"):
+        raise ValueError(f"plant: unknown '{a.plant}' (allowed: analytic, mjx)")
+    if a.policy not in LEARNABLE:
+        raise ValueError(f"policy: unknown '{a.policy}' (allowed: {', '.join(LEARNABLE)})")
+    for name in ("seeds", "epochs", "grad_batch"):
+        v = getattr(a, name)
+        if not isinstance(v, int) or v < 1:
+            raise ValueError(f"{name}: must be an integer >= 1, got {v!r}")
+    if a.sharding not in SHARDING_MODES:
+        raise ValueError(f"sharding: unknown '{a.sharding}' (allowed: {', '.join(SHARDING_MODES)})")
+    return batches
+
+
+# ----------------------------------------------------------------------------------------------- measuring
+
+
+def device_info() -> dict:
+    import jax
+
+    d = jax.devices()[0]
+    name = d.device_kind
+    if d.platform == "cpu":
+        name = f"cpu ({cpu_model()}, {os.cpu_count()} cores)"
+    return {"device": name, "platform": d.platform, "n_devices": jax.device_count(),
+            "processes": jax.process_count()}
+
+
+def cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
+
+
+def peak_mem_mb() -> float | None:
+    import jax
+
+    d = jax.devices()[0]
+    if d.platform != "cpu":
+        stats = d.memory_stats() or {}
+        if "peak_bytes_in_use" in stats:
+            return stats["peak_bytes_in_use"] / 2 ** 20
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # kB on Linux
+
+
+def cpu_s() -> float:
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_utime + r.ru_stime
+
+
+def program_mem_mb(compiled) -> float | None:
+    try:
+        m = compiled.memory_analysis()
+    except Exception:  # not every backend reports it
+        return None
+    if m is None:
+        return None
+    total = (m.argument_size_in_bytes + m.output_size_in_bytes + m.temp_size_in_bytes
+             - getattr(m, "alias_size_in_bytes", 0))
+    return total / 2 ** 20
+
+
+def build(a: Args, batch: int, cartpole, epochs_total: int):
+    """(problem, static, state, chunk, plan) for one batch size, state placed on the device mesh."""
+    from youla_mjx import sharding, trainer
+
+    cfg = trainer.TrainConfig(policy=a.policy, plant=a.plant, preset=a.preset, seeds=a.seeds,
+                              epochs=epochs_total, batch=batch, horizon_s=a.horizon_s, chunk=1,
+                              remat=a.remat).validate()
+    problem = trainer.Problem(cfg, cartpole)
+    params, static = trainer.init_policies(problem)
+    state = trainer.init_state(problem, params)
+    plan = None
+    if a.sharding != "none":
+        plan = sharding.plan(a.seeds, batch, mode=None if a.sharding == "auto" else a.sharding)
+    if plan is not None:
+        state = plan.place(state)
+    return problem, static, state, trainer.make_train_chunk(problem, static, plan), plan
+
+
+def measure_row(a: Args, batch: int, cartpole) -> dict:
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    problem, static, state, chunk, plan = build(a, batch, cartpole, a.epochs + 2)
+    one = jnp.int32(1)
+    # Ahead-of-time: the very program the trainer's jit runs, compiled once; the Compiled object refuses
+    # arguments of other types instead of recompiling, and reports its memory.
+    t_start = time.perf_counter()
+    lowered = chunk.lower(state, one)
+    t_lowered = time.perf_counter()
+    compiled = lowered.compile()
+    t_compiled = time.perf_counter()
+    state = jax.block_until_ready(compiled(state, one))
+    t_first = time.perf_counter()
+    state = jax.block_until_ready(compiled(state, one))  # warm-up
+    wall, cpu = [], []
+    for _ in range(a.epochs):
+        t0, c0 = time.perf_counter(), cpu_s()
+        state = jax.block_until_ready(compiled(state, one))
+        wall.append(time.perf_counter() - t0)
+        cpu.append(cpu_s() - c0)
+    epoch_s = float(np.median(wall))
+    n_steps = problem.n_steps
+    loss = np.asarray(state.loss)[: a.epochs + 2]
+    from youla_mjx.policies import count_params
+
+    p0 = jax.tree.map(lambda x: x[0], state.params)
+    import equinox as eqx
+
+    return {
+        "plant": a.plant, "policy": a.policy, "batch": batch, "seeds": a.seeds, "epoch_s": epoch_s,
+        "compile_s": t_compiled - t_start, "steps_per_s": a.seeds * batch * n_steps / epoch_s,
+        "peak_mem_mb": peak_mem_mb(), **device_info(),
+        "trace_lower_s": t_lowered - t_start, "xla_compile_s": t_compiled - t_lowered,
+        "first_call_s": t_first - t_start,
+        "epoch_min_s": float(np.min(wall)), "epoch_cpu_s": float(np.median(cpu)),
+        "program_mem_mb": program_mem_mb(compiled), "n_steps": n_steps, "horizon_s": a.horizon_s, "remat": a.remat,
+        "matmul_precision": a.matmul_precision, "dtype": str(problem.dtype), "timed_epochs": a.epochs,
+        "sharding": plan.mode if plan is not None else "none",
+        "final_loss": [float(v) for v in loss[-1]], "loss_finite": bool(np.isfinite(loss).all()),
+        "n_params": count_params(eqx.combine(p0, static)), "jax": jax.__version__,
+    }
+
+
+# ------------------------------------------------------------------------------------------ child processes
+
+
+def _child_env() -> dict:
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join([str(REPO)] + [p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p])
+    return env
+
+
+def _run_child(fn: str, spec: dict, timeout: float = 1800) -> dict:
+    code = f"import json, sys; from train.bench_app import {fn}; print('RESULT' + json.dumps({fn}(json.loads(sys.argv[1]))))"
+    proc = subprocess.run([sys.executable, "-c", code, json.dumps(spec)], capture_output=True, text=True,
+                          env=_child_env(), timeout=timeout)
+    for line in proc.stdout.splitlines():
+        if line.startswith("RESULT"):
+            return json.loads(line[len("RESULT"):])
+    tail = (proc.stderr or proc.stdout).strip().splitlines()[-3:]
+    return {"error": f"exit {proc.returncode}: {' | '.join(tail)}"}
+
+
+def _compile_child(spec: dict) -> dict:
+    """In a fresh process: trace+lower, XLA compile (persistent cache at spec['cache_dir']), first call."""
+    import jax
+    import jax.numpy as jnp
+
+    from train.cli import setup_jax
+
+    setup_jax(cache_dir=Path(spec["cache_dir"]), no_cache=False, matmul_precision=spec["matmul_precision"],
+              x64=spec["x64"])
+    a = Args(**{k: v for k, v in spec["args"].items() if k in {f.name for f in dataclasses.fields(Args)}})
+    a.sharding = "none"
+    from youla_mjx import model as model_lib
+
+    cartpole = model_lib.load(a.model) if a.model else model_lib.load()
+    problem, static, state, chunk, _ = build(a, spec["batch"], cartpole, 3)
+    t0 = time.perf_counter()
+    lowered = chunk.lower(state, jnp.int32(1))
+    t1 = time.perf_counter()
+    compiled = lowered.compile()
+    t2 = time.perf_counter()
+    jax.block_until_ready(compiled(state, jnp.int32(1)))
+    t3 = time.perf_counter()
+    return {"trace_lower_s": t1 - t0, "xla_compile_s": t2 - t1, "first_epoch_s": t3 - t2, "total_s": t3 - t0}
+
+
+def cache_test(a: Args, batch: int) -> dict:
+    """Cold and warm compile of one configuration: two fresh processes, one empty persistent cache."""
+    with tempfile.TemporaryDirectory(prefix="youla_cache_") as d:
+        spec = {"cache_dir": d, "matmul_precision": a.matmul_precision, "x64": a.x64, "batch": batch,
+                "args": {k: (str(v) if isinstance(v, Path) else v) for k, v in dataclasses.asdict(a).items()}}
+        cold = _run_child("_compile_child", spec)
+        warm = _run_child("_compile_child", spec)
+        n_files = sum(1 for _ in Path(d).rglob("*") if _.is_file())
+    out = {"cache_batch": batch, "cache_entries": n_files}
+    if "error" in cold or "error" in warm:
+        out["cache_error"] = cold.get("error") or warm.get("error")
+        return out
+    out.update({"compile_cold_s": cold["trace_lower_s"] + cold["xla_compile_s"],
+                "compile_warm_s": warm["trace_lower_s"] + warm["xla_compile_s"],
+                "cold": cold, "warm": warm})
+    return out
+
+
+def _grad_child(spec: dict) -> dict:
+    """Epoch-0 gradient of seed 0's batch loss in one precision; float32 writes its params for float64."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    x64 = spec["dtype"] == "float64"
+    if x64:
+        jax.config.update("jax_enable_x64", True)
+    import equinox as eqx
+
+    from youla_mjx import model as model_lib, trainer
+
+    cartpole = model_lib.load(spec["model"]) if spec.get("model") else model_lib.load()
+    cfg = trainer.TrainConfig(policy=spec["policy"], plant=spec["plant"], seeds=1, epochs=1,
+                              batch=spec["batch"], horizon_s=spec["horizon_s"])
+    problem = trainer.Problem(cfg, cartpole, dtype=jnp.float64 if x64 else jnp.float32)
+    params, static = trainer.init_policies(problem)
+    params = jax.tree.map(lambda p: p[0], params)
+    leaves, treedef = jax.tree.flatten(params)
+    if x64:  # the float32 run's initial parameters, so that both differentiate at the same point
+        with np.load(spec["params_file"]) as z:
+            leaves = [jnp.asarray(z[f"p{i}"], jnp.float64) for i in range(len(leaves))]
+        params = jax.tree.unflatten(treedef, leaves)
+    else:
+        np.savez(spec["params_file"], **{f"p{i}": np.asarray(l) for i, l in enumerate(leaves)})
+    key = problem.seed_key(0)
+    x0s = problem.epoch_x0(key, 0)
+    if x64:  # and its initial states (float32 and float64 normal draws differ)
+        x0s = jnp.asarray(np.load(spec["params_file"] + ".x0.npy"), jnp.float64)
+    else:
+        np.save(spec["params_file"] + ".x0.npy", np.asarray(x0s))
+    pp, axes = problem.epoch_plant_params(key, 0)
+    if x64 and spec["plant"] == "mjx":
+        pp = jax.tree.map(lambda v: v.astype(jnp.float64) if hasattr(v, "dtype") and v.dtype == jnp.float32 else v, pp)
+
+    def loss(p):
+        return problem.batch_loss(eqx.combine(p, static), x0s, pp, axes)
+
+    out = {}
+    for prec in (("highest",) if x64 else ("highest", "default")):
+        with jax.default_matmul_precision(prec):
+            val, g = jax.jit(jax.value_and_grad(loss))(params)
+        flat = np.concatenate([np.ravel(np.asarray(v, np.float64)) for v in jax.tree.leaves(g)])
+        np.save(spec["grad_file"] + f".{prec}.npy", flat)
+        out[prec] = {"loss": float(val), "grad_norm": float(np.linalg.norm(flat)),
+                     "x0_dtype": str(x0s.dtype), "finite": bool(np.isfinite(flat).all())}
+    return out
+
+
+def grad_check(a: Args) -> dict:
+    import numpy as np
+
+    with tempfile.TemporaryDirectory(prefix="youla_grad_") as d:
+        base = {"policy": a.policy, "plant": a.plant, "batch": a.grad_batch, "horizon_s": a.horizon_s,
+                "model": str(a.model) if a.model else None, "params_file": f"{d}/params.npz"}
+        r32 = _run_child("_grad_child", {**base, "dtype": "float32", "grad_file": f"{d}/g32"})
+        if "error" in r32:
+            return {"error": r32["error"]}
+        r64 = _run_child("_grad_child", {**base, "dtype": "float64", "grad_file": f"{d}/g64"})
+        if "error" in r64:
+            return {"error": r64["error"], "float32": r32}
+        g64 = np.load(f"{d}/g64.highest.npy")
+        out = {"plant": a.plant, "policy": a.policy, "batch": a.grad_batch, "horizon_s": a.horizon_s,
+               "float64": r64["highest"], **device_info()}
+        for prec in ("highest", "default"):
+            g = np.load(f"{d}/g32.{prec}.npy")
+            out[f"float32_{prec}"] = {
+                **r32[prec], "rel_err": float(np.linalg.norm(g - g64) / np.linalg.norm(g64)),
+                "cosine": float(g @ g64 / (np.linalg.norm(g) * np.linalg.norm(g64))),
+                "loss_rel_err": abs(r32[prec]["loss"] - r64["highest"]["loss"]) / abs(r64["highest"]["loss"])}
+    return out
+
+
+# ------------------------------------------------------------------------------------------------ output
+
+
+def _f(v, spec):
+    return "—" if v is None else format(v, spec)
+
+
+def table(rows: list[dict]) -> str:
+    lines = ["| plant | policy | batch | seeds | remat | epoch [ms] | epoch CPU [ms] | compile [s] | steps/s | "
+             "peak mem [MB] | program mem [MB] | device |", "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        if "error" in r:
+            lines.append(f"| {r['plant']} | {r['policy']} | {r['batch']} | {r['seeds']} | {r.get('remat')} | "
+                         f"error: {r['error'][:80]} | | | | | | {r.get('device', '')} |")
+            continue
+        lines.append(
+            f"| {r['plant']} | {r['policy']} | {r['batch']} | {r['seeds']} | {r['remat']} | "
+            f"{r['epoch_s'] * 1e3:.2f} | {r['epoch_cpu_s'] * 1e3:.1f} | {r['compile_s']:.1f} | "
+            f"{r['steps_per_s']:.3g} | {_f(r['peak_mem_mb'], '.0f')} | {_f(r['program_mem_mb'], '.1f')} | "
+            f"{r['device']} |")
+    return "\n".join(lines)
+
+
+def run(a: Args) -> None:
+    batches = validate(a)
+    from train.cli import setup_jax
+
+    dist = None
+    if a.distributed:  # before any other JAX work (setup_jax's own flag cannot pass the process settings)
+        from youla_mjx.sharding import initialize_distributed
+
+        dist = initialize_distributed()
+    jax_info = setup_jax(cache_dir=a.cache_dir, no_cache=a.no_cache, matmul_precision=a.matmul_precision,
+                         x64=a.x64)
+    jax_info["distributed"] = dist
+    from train.app import versions
+    from youla_mjx import model as model_lib
+
+    cartpole = model_lib.load(a.model) if a.model else model_lib.load()
+    doc = {"args": {k: (str(v) if isinstance(v, Path) else v) for k, v in dataclasses.asdict(a).items()},
+           "jax_setup": jax_info, "versions": versions(), "rows": []}
+
+    import jax
+
+    def save():
+        if a.out is not None and jax.process_index() == 0:
+            runio.write_json(a.out, doc)
+
+    if a.cache_test:
+        doc["cache_test"] = cache_test(a, batches[0])
+        save()
+    for b in batches:
+        try:
+            row = measure_row(a, b, cartpole)
+        except Exception as err:  # e.g. RESOURCE_EXHAUSTED on the device: record it, go on
+            if isinstance(err, ValueError) and "sharding" in str(err):
+                raise
+            row = {"plant": a.plant, "policy": a.policy, "batch": b, "seeds": a.seeds, "remat": a.remat,
+                   "error": f"{type(err).__name__}: {' '.join(str(err).split())[:300]}", **device_info()}
+        if a.cache_test and b == batches[0]:
+            ct = doc["cache_test"]
+            row.update({k: ct.get(k) for k in ("compile_cold_s", "compile_warm_s")})
+        doc["rows"].append(row)
+        save()
+        print(f"youla bench: {a.plant} {a.policy} batch {b}: "
+              + (row["error"] if "error" in row else
+                 f"epoch {row['epoch_s'] * 1e3:.2f} ms, compile {row['compile_s']:.1f} s, "
+                 f"{row['steps_per_s']:.3g} steps/s"), file=sys.stderr, flush=True)
+    if a.grad_check:
+        doc["grad_check"] = grad_check(a)
+        save()
+    print(table(doc["rows"]))
+    if "cache_test" in doc:
+        ct = doc["cache_test"]
+        print(f"\ncompile with a fresh persistent cache (batch {ct['cache_batch']}): cold "
+              f"{_f(ct.get('compile_cold_s'), '.1f')} s, warm {_f(ct.get('compile_warm_s'), '.1f')} s"
+              + (f" ({ct['cache_error']})" if "cache_error" in ct else ""))
+    if "grad_check" in doc:
+        g = doc["grad_check"]
+        if "error" in g:
+            print(f"\ngradient check failed: {g['error']}")
+        else:
+            print(f"\nfloat32 vs float64 gradient ({g['plant']}, {g['policy']}, batch {g['batch']}): "
+                  f"rel. error {g['float32_highest']['rel_err']:.2e} (highest), "
+                  f"{g['float32_default']['rel_err']:.2e} (default precision)")
+    if a.out is not None:
+        print(f"youla bench: rows in {a.out}", file=sys.stderr)

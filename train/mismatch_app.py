@@ -1,0 +1,446 @@
+"""``youla mismatch``: trained classes of a run on true MJX plants that differ from the observer's model.
+
+    youla mismatch --runs DIR --out DIR2 --param NAME=LO:HI:N [--param ...] [--star] [--no-rigid-pole]
+
+``DIR`` is a ``youla train``/``youla compare`` folder (``config.json``, ``checkpoints/{policy}.ckpt``).
+Every class and seed is evaluated on the run's held-out initial states on the full product grid of the
+``--param`` scale factors (1 = the MJCF value; ``LO:HI:N`` = N values from LO to HI inclusive; with
+``--star`` each parameter alone, the others at 1), on the
+nominal point, and (unless ``--no-rigid-pole``) on the structural variant ``models/cartpole_rigid_pole.xml``
+(a uniform rod of the same mass and length). The observer and K keep the nominal model throughout. See
+``youla_mjx.mismatch`` for what is computed and for the criterion of the range table.
+
+Writes into ``DIR2``: ``config.json`` (the sweep's resolved configuration; a folder holding another sweep or
+anything else is refused), ``mismatch.json`` (``{"config", "versions", "wall_s", "swept", "grid_points",
+"rows", "nominal", "reproduces_run", "summary"}``; ``rows``: one per grid point x class x seed with
+``in_grid`` true, then the nominal point if the grid lacks it and the structural variant's, ``in_grid``
+false; ``reproduces_run``: whether the nominal point gives the run's own held-out figures of summary.json),
+``mismatch.md`` (the range table), ``figures/mismatch_*.png`` and ``recording.rrd`` (both need the ``viz``
+extra and are skipped with a message without it).
+
+Every input is checked before anything is computed or written; bad input raises ``ValueError`` naming the
+field and the allowed values (the CLI prints one line and exits with code 2).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import sys
+import time
+from pathlib import Path
+from typing import Annotated, Optional
+
+import tyro
+
+from train import runio
+
+SWEEP_KIND = "mismatch"
+RUN_KINDS = ("train", "compare")
+
+
+@dataclasses.dataclass
+class Args:
+    """Evaluate a run's trained classes on true MJX plants whose parameters differ from the observer's."""
+
+    runs: Path
+    """Folder of a `youla train`/`youla compare` run (config.json and checkpoints/)."""
+    out: Path
+    """Output folder of the sweep (new or empty, or one holding this same sweep)."""
+    param: Annotated[tuple[str, ...], tyro.conf.UseAppendAction] = ()
+    """NAME=LO:HI:N scale factors of the nominal value, repeatable (full product grid); NAME one of
+    pole_mass, pole_length, cart_mass, damping, gear."""
+    star: bool = False
+    """One parameter at a time: each --param swept with the others at 1 (the union of the axes through
+    nominal) instead of the full product grid; one compiled program for all of them."""
+    rigid_pole: bool = True
+    """Also evaluate the structural variant models/cartpole_rigid_pole.xml (distributed-mass pole)."""
+    policies: Optional[str] = None
+    """Comma-separated classes of the run to evaluate (default: all of the run's)."""
+    eval_batch: Optional[int] = None
+    """Held-out initial states per point (default: the run's eval_batch; another value draws another set,
+    so the nominal point no longer reproduces the run's held-out figures)."""
+    chunk: Optional[int] = None
+    """Grid points per compiled call (default: as many as keep a call under 32768 rollouts)."""
+    no_recording: bool = False
+    """Skip the Rerun recording DIR2/recording.rrd."""
+    rerun_connect: Optional[str] = None
+    """Also stream the recording to a viewer at this loopback address (e.g. rerun+http://127.0.0.1:9876/proxy)."""
+    cache_dir: Optional[Path] = None
+    """Persistent JAX compilation cache (default $YOULA_CACHE_DIR or ~/.cache/youla_mjx/jax)."""
+    no_cache: bool = False
+    matmul_precision: str = "highest"
+    """highest, high or default (as the run used: see its config.json)."""
+
+
+# ------------------------------------------------------------------------------------------- validation
+
+
+def parse_param(text: str) -> tuple[str, float, float, int]:
+    """``NAME=LO:HI:N`` -> ``(name, lo, hi, n)`` (format only; values are checked by ``check_specs``)."""
+    name, sep, rng = text.partition("=")
+    parts = rng.split(":")
+    if not sep or len(parts) != 3 or not name.strip():
+        raise ValueError(f"param: expected NAME=LO:HI:N (e.g. pole_mass=0.5:3:6), got '{text}'")
+    try:
+        lo, hi = float(parts[0]), float(parts[1])
+    except ValueError:
+        raise ValueError(f"param: LO and HI must be numbers in '{text}'") from None
+    try:
+        n = int(parts[2])
+    except ValueError:
+        raise ValueError(f"param: N must be an integer >= 1 in '{text}'") from None
+    return name.strip(), lo, hi, n
+
+
+def _train_config(run_cfg: dict, runs: Path):
+    from youla_mjx.trainer import TrainConfig
+
+    fields = {f.name for f in dataclasses.fields(TrainConfig)} - {"policy"}
+    d = {k: v for k, v in run_cfg.items() if k in fields}
+    for k in ("x0_mean", "weights"):
+        if d.get(k) is not None:
+            d[k] = tuple(d[k])
+    for k in ("randomize", "policy_kwargs"):
+        if k in d:
+            d[k] = tuple(tuple(item) for item in d[k])
+    try:
+        return TrainConfig(**d)
+    except TypeError as err:
+        raise ValueError(f"runs: {runs}/config.json is not a youla_mjx run config ({err})") from None
+
+
+@dataclasses.dataclass
+class Plan:
+    """Everything validated before the sweep runs."""
+
+    specs: list
+    policies: list
+    run_cfg: dict
+    base: object          # TrainConfig of the run (policy field: the first class)
+    model_path: Path
+    eval_batch: int
+    config: dict          # the sweep's resolved configuration (DIR2/config.json)
+
+
+def plan(args: Args) -> Plan:
+    """Check every input (no JAX work, nothing written). Raises ``ValueError``."""
+    from train.app import parse_policies
+    from youla_mjx import mismatch
+    from youla_mjx.policies import LEARNABLE
+
+    specs = mismatch.check_specs([parse_param(p) for p in args.param])
+    if not specs and not args.rigid_pole:
+        raise ValueError("param: give at least one NAME=LO:HI:N (or keep the rigid-pole variant)")
+    if args.matmul_precision not in ("highest", "high", "default"):
+        raise ValueError(f"matmul_precision: unknown '{args.matmul_precision}' (allowed: highest, high, default)")
+    for name in ("eval_batch", "chunk"):
+        v = getattr(args, name)
+        if v is not None and (not isinstance(v, int) or isinstance(v, bool) or v < 1):
+            raise ValueError(f"{name}: must be an integer >= 1, got {v!r}")
+    runs = Path(args.runs)
+    cfg_path = runs / "config.json"
+    if not runs.is_dir():
+        raise ValueError(f"runs: {runs} is not a folder (give the --out folder of `youla train` or `youla compare`)")
+    if not cfg_path.is_file():
+        raise ValueError(f"runs: {runs} has no config.json (not a `youla train`/`youla compare` run folder)")
+    run_cfg = runio.read_json(cfg_path)
+    if not isinstance(run_cfg, dict) or "policies" not in run_cfg:
+        raise ValueError(f"runs: {cfg_path} is not a training run's config (no 'policies')")
+    if run_cfg.get("kind") not in RUN_KINDS:
+        raise ValueError(f"runs: {runs} holds a '{run_cfg.get('kind')}' folder, not a training run "
+                         f"(allowed kinds: {', '.join(RUN_KINDS)})")
+    available = list(run_cfg["policies"])
+    policies = parse_policies(args.policies) if args.policies is not None else available
+    for p in policies:
+        if p not in available:
+            raise ValueError(f"policies: '{p}' is not in the run {runs} (allowed: {', '.join(available)})")
+    missing = [p for p in policies if p in LEARNABLE and not (runs / "checkpoints" / f"{p}.ckpt").is_file()]
+    if missing:
+        raise ValueError(f"runs: {runs}/checkpoints has no checkpoint of {', '.join(missing)} "
+                         "(the run did not get that far; re-run it to finish, or pick --policies)")
+    base = dataclasses.replace(_train_config(run_cfg, runs), policy=policies[0]).validate()
+    model_path = Path(run_cfg.get("model") or "")
+    if not model_path.is_file():
+        raise ValueError(f"runs: the run's model '{run_cfg.get('model')}' is not a file")
+    eval_batch = args.eval_batch or base.eval_batch
+    out = Path(args.out)
+    if out.resolve() == runs.resolve():
+        raise ValueError("out: must differ from --runs (the sweep gets its own folder)")
+    config = {
+        "kind": SWEEP_KIND, "runs": str(runs.resolve()), "params": [list(s) for s in specs],
+        "design": "star" if args.star else "grid", "rigid_pole": bool(args.rigid_pole), "policies": policies, "eval_batch": eval_batch,
+        "collision_slack": mismatch.COLLISION_SLACK, "matmul_precision": args.matmul_precision,
+        "model": str(model_path), "run_config": run_cfg}
+    return Plan(specs, policies, run_cfg, base, model_path, eval_batch, config)
+
+
+# ----------------------------------------------------------------------------------------------- the run
+
+
+def load_class(problem, cfg, runs: Path):
+    """``(params stacked over seeds, static)`` of one class from its checkpoint (``lqr``: no parameters)."""
+    import equinox as eqx
+
+    from youla_mjx import trainer
+    from youla_mjx.policies import make_policy
+
+    if cfg.policy == "lqr":
+        return eqx.partition(make_policy("lqr", key=None), eqx.is_inexact_array)
+    params, static = trainer.init_policies(problem)
+    template = trainer.init_state(problem, params)
+    expect = {"policy": cfg.policy, "config": cfg.to_dict()}
+    state, header = runio.load_checkpoint(runs / "checkpoints" / f"{cfg.policy}.ckpt", template, expect)
+    if int(header.get("epoch", -1)) < cfg.epochs:
+        print(f"youla mismatch: warning: {cfg.policy} checkpoint is at epoch {header.get('epoch')} of "
+              f"{cfg.epochs} (an interrupted run): evaluating it as it is", file=sys.stderr)
+    return state.params, static
+
+
+def run(args: Args) -> dict:
+    """Validate, load, sweep, write (module docstring). Returns the ``mismatch.json`` object."""
+    p = plan(args)
+    from train.app import versions
+    from train.cli import setup_jax
+
+    setup_jax(cache_dir=args.cache_dir, no_cache=args.no_cache, matmul_precision=args.matmul_precision)
+    from youla_mjx import mismatch, model as model_lib
+
+    try:
+        cp = model_lib.load(p.model_path)
+        rigid = model_lib.load(model_lib.RIGID_POLE_MODEL) if args.rigid_pole else None
+    except model_lib.ModelError as err:
+        raise ValueError(f"model: {err}") from None
+    runs = Path(args.runs)
+    classes = {}
+    for name in p.policies:
+        cfg = dataclasses.replace(p.base, policy=name).validate()
+        problem = mismatch.mjx_problem(dataclasses.replace(cfg, eval_batch=p.eval_batch), cp)
+        classes[name] = (problem, *load_class(problem, cfg, runs))
+    out = Path(args.out)
+    resumed = runio.claim_folder(out, p.config)
+    if resumed:
+        print(f"youla mismatch: {out} holds this sweep already; recomputing it", file=sys.stderr)
+
+    swept = [s[0] for s in p.specs]
+    design = mismatch.star if args.star else mismatch.grid
+    scales = design(p.specs) if p.specs else {}
+    G = len(next(iter(scales.values()))) if scales else 1
+    others = [rigid] if rigid is not None else []
+    rows_all = []
+    t0 = time.perf_counter()
+    for name, (problem, params, static) in classes.items():
+        t = time.perf_counter()
+        rows = mismatch.sweep(problem, name, static, params, scales, others=others, chunk=args.chunk)
+        rows_all += rows
+        n_seeds = len({r["seed"] for r in rows})
+        print(f"youla mismatch: {name}: {n_seeds} seed(s) x {G} grid point(s)"
+              f"{' + ' + ', '.join(o.path.name for o in others) if others else ''} x "
+              f"{int(problem.eval_x0.shape[0])} initial states in {time.perf_counter() - t:.1f} s",
+              file=sys.stderr, flush=True)
+    wall = time.perf_counter() - t0
+    grid_rows = [r for r in rows_all if r["in_grid"]]
+    nominal = list(mismatch.nominal_rows(rows_all, cp.path.name).values())
+    summary = mismatch.summarize(rows_all, swept, plant_model=cp.path.name)
+    check = reproduces_run(nominal, runs, p)
+    if check["ok"] is False:
+        print(f"youla mismatch: warning: the nominal point does not reproduce the run's held-out figures "
+              f"({check['note']})", file=sys.stderr)
+    result = {"config": p.config, "versions": versions(), "wall_s": wall, "swept": swept,
+              "grid_points": G, "rows": rows_all, "nominal": nominal, "reproduces_run": check,
+              "summary": summary}
+    runio.write_json(out / "mismatch.json", result)
+    runio.atomic_write(out / "mismatch.md", report(result).encode())
+    write_viz(out, result, grid_rows, swept, cp, args)
+    print(report(result))
+    print(f"youla mismatch: results in {out}/ (mismatch.json, mismatch.md, figures/, recording.rrd)")
+    return result
+
+
+REPRODUCE_RTOL = 1e-4  # float32 runs: the same program compiled in another process, fused differently
+
+
+def reproduces_run(nominal: list, runs: Path, p: Plan) -> dict:
+    """Compare the nominal point with the run's own held-out figures (``summary.json``).
+
+    Returns ``{"ok": True | False | None, "note", "max_rel_cost_diff"}``: None when there is nothing to
+    compare (no summary.json, another --eval-batch, a run trained on the analytic plant). A False means the
+    checkpoints were evaluated differently than when the run ended, e.g. the policy code changed since.
+    """
+    path = runs / "summary.json"
+    if not path.is_file():
+        return {"ok": None, "note": "the run has no summary.json (unfinished)"}
+    if p.eval_batch != p.base.eval_batch:
+        return {"ok": None, "note": f"--eval-batch {p.eval_batch} differs from the run's {p.base.eval_batch}"}
+    if p.base.plant != "mjx":
+        return {"ok": None, "note": f"the run's held-out figures are on the {p.base.plant} plant"}
+    summ = runio.read_json(path).get("policies", {})
+    worst, bad = 0.0, []
+    for r in nominal:
+        seeds = summ.get(r["policy"], {}).get("seeds", [])
+        if r["seed"] >= len(seeds):
+            continue
+        s = seeds[r["seed"]]
+        rel = abs(r["eval_cost"] - s["eval_cost"]) / max(abs(s["eval_cost"]), 1e-12)
+        worst = max(worst, rel)
+        if (rel > REPRODUCE_RTOL or abs(r["collision_rate"] - s["collision_rate"]) > 1e-6
+                or abs(r["goal_rate"] - s["goal_rate"]) > 1e-6 or r["certified"] != s["certified"]):
+            bad.append(f"{r['policy']} seed {r['seed']}: cost {r['eval_cost']:.6g} vs {s['eval_cost']:.6g}, "
+                       f"collision {r['collision_rate']:.3g} vs {s['collision_rate']:.3g}, goal "
+                       f"{r['goal_rate']:.3g} vs {s['goal_rate']:.3g}")
+    if bad:
+        return {"ok": False, "max_rel_cost_diff": worst,
+                "note": "; ".join(bad) + " -- was the run made with other code (policies, cost, plant)?"}
+    return {"ok": True, "max_rel_cost_diff": worst, "note": "cost, collision and goal rates of every seed"}
+
+
+def write_viz(out: Path, result: dict, grid_rows: list, swept: list, cartpole, args: Args) -> None:
+    try:
+        from viz import figures
+    except ImportError as err:
+        print(f"youla mismatch: no figures ({err}); install the 'viz' extra", file=sys.stderr)
+    else:
+        if swept:
+            (out / "figures").mkdir(exist_ok=True)
+            for rows, names in _views(grid_rows, swept, result["config"].get("design")):
+                figures.mismatch_figures(rows, out / "figures", swept=names)
+    if args.no_recording:
+        return
+    try:
+        from viz.recording import RunRecording
+    except ImportError as err:
+        print(f"youla mismatch: no Rerun recording ({err}); install the 'viz' extra", file=sys.stderr)
+        return
+    rec = RunRecording(out / "recording.rrd", config=result["config"], cartpole=cartpole, kind=SWEEP_KIND,
+                       connect=args.rerun_connect, policies=result["config"]["policies"])
+    try:
+        for rows, names in _views(grid_rows, swept, result["config"].get("design")):
+            rec.log_mismatch(rows, names)
+    finally:
+        rec.close()
+
+
+def _views(grid_rows: list, swept: list, design: str | None):
+    """``[(rows, swept)]`` to draw: the whole grid, or for a star design each axis on its own (the other
+    parameters at 1), so that no curve is a single point."""
+    if design != "star" or len(swept) < 2:
+        return [(grid_rows, swept)]
+    return [([r for r in grid_rows if all(math.isclose(r["params"][o], 1.0) for o in swept if o != name)],
+             [name]) for name in swept]
+
+
+# -------------------------------------------------------------------------------------------- the report
+
+
+def _f(v, spec=".3g"):
+    return "—" if v is None or (isinstance(v, float) and not math.isfinite(v)) else format(v, spec)
+
+
+def _point(st: dict) -> str:
+    return (f"{st['certified']}/{st['n_seeds']} cert., margin {_f(st['worst_margin'], '.3f')}, "
+            f"coll. {_f(st['collision_rate'], '.2f')}, goal {_f(st['goal_rate'], '.2f')}, "
+            f"cost {_f(st['eval_cost'], '.3f')}" + (f", {st['diverged']} diverged" if st["diverged"] else ""))
+
+
+def _range(entry: dict, key: str, values: list) -> str:
+    r = entry[key]
+    if r is None:
+        return "none (fails at nominal" + (f": {entry['at_nominal']})" if key == "range" and entry.get(
+            "at_nominal") else ")")
+    lo = f"≤ {_f(r[0])}" if r[0] == values[0] and r[0] < 1 else _f(r[0])
+    hi = f"≥ {_f(r[1])}" if r[1] == values[-1] and r[1] > 1 else _f(r[1])
+    return f"{lo} – {hi}"
+
+
+def _break(b) -> str:
+    return "not reached" if b is None else f"{_f(b['scale'])}: {b['reason']}"
+
+
+def report(result: dict) -> str:
+    """``mismatch.md``: the range over which each class stays certified and collision-free, and the ends."""
+    cfg, summary, swept = result["config"], result["summary"], result["swept"]
+    rc = cfg["run_config"]
+    spec_txt = ", ".join(f"`{n}={lo:g}:{hi:g}:{k}`" for n, lo, hi, k in cfg["params"]) or "none"
+    lines = [
+        f"# youla mismatch: `{cfg['runs']}`", "",
+        f"Run: plant `{rc.get('plant')}`, preset `{rc.get('preset')}`, {rc.get('seeds')} seed(s) x "
+        f"{rc.get('epochs')} epochs" + (f", trained with randomization {rc.get('randomize')}" if rc.get(
+            "randomize") else "") + f". Swept (scale factors of the MJCF value): {spec_txt}; "
+        f"{result['grid_points']} grid point(s) ({'one parameter at a time' if cfg.get('design') == 'star' else 'full product'}), "
+        f"{cfg['eval_batch']} held-out initial states each, rollouts of "
+        f"{rc.get('goal_factor', 4) * rc.get('horizon_s', 5.0):g} s.",
+        "",
+        "True plant: MJX of the MJCF with the scaled parameters; the observer and K keep the nominal model. "
+        "*Margin*: log(spectral radius)/dt of the true closed loop's one-step map at the origin [1/s], "
+        "negative = certified decay; it rises toward 0 as the guarantee weakens (worst seed shown). "
+        "*Holds*: every seed certified (margin < 0 and the origin an equilibrium), no diverged rollout, and a "
+        f"collision rate at most {cfg['collision_slack']:g} above that seed's nominal one (about half the "
+        "initial states start with the tip touching obstacle 2, so collision rates are judged against "
+        "nominal). *Collision-free range*: the same without the certificate (for classes that are not "
+        "certified by construction).", ""]
+    if len(swept) > 1 and cfg.get("design") != "star":
+        lines += ["With several parameters, each range is the slice through the grid point nearest nominal "
+                  "(the others at their value nearest 1).", ""]
+    lines += ["## Nominal point (all scales 1)", "",
+              "| policy | seeds certified | worst margin [1/s] | eval cost | collision rate | goal rate | diverged seeds |",
+              "|---|---|---|---|---|---|---|"]
+    nominal = result["nominal"]
+    for pol in summary:
+        rs = [r for r in nominal if r["policy"] == pol]
+        ms = [r["stability_margin"] for r in rs]
+        worst = None if any(m is None for m in ms) else max(ms)
+        mean = lambda k: sum(r[k] for r in rs) / len(rs)
+        lines.append(f"| {pol} | {sum(r['certified'] for r in rs)}/{len(rs)} | {_f(worst, '.3f')} | "
+                     f"{mean('eval_cost'):.3f} | {mean('collision_rate'):.2f} | {mean('goal_rate'):.2f} | "
+                     f"{sum(r['diverged'] for r in rs)} |")
+    if swept:
+        lines += ["", "## Range of each parameter over which the class holds", "",
+                  "| policy | parameter | swept | certified and collision-free | breaks below | breaks above | "
+                  "collision-free (no certificate) |", "|---|---|---|---|---|---|---|"]
+        for pol, s in summary.items():
+            for name, e in s["params"].items():
+                v, (lo, hi, n) = e["values"], e["swept"]
+                lines.append(f"| {pol} | {name} | {_f(lo)} – {_f(hi)} ({n}) | {_range(e, 'range', v)} | "
+                             f"{_break(e['below']) if e['range'] else '—'} | "
+                             f"{_break(e['above']) if e['range'] else '—'} | {_range(e, 'safe_range', v)} |")
+        lines += ["", "## What happens at the ends of each sweep", "",
+                  "| policy | parameter | scale | seeds certified | worst margin [1/s] (change vs nominal) | "
+                  "eval cost | collision rate | goal rate | diverged seeds |", "|---|---|---|---|---|---|---|---|---|"]
+        for pol, s in summary.items():
+            for name, e in s["params"].items():
+                nm = e["nominal"]["worst_margin"]
+                for end, scale in (("lo", e["swept"][0]), ("hi", e["swept"][1])):
+                    st = e[end]
+                    dm = st["worst_margin"] - nm if math.isfinite(st["worst_margin"]) and math.isfinite(nm) else None
+                    trend = ("" if dm is None else " unchanged" if abs(dm) < 5e-4 else " weaker" if dm > 0
+                             else " stronger")
+                    dm = None if dm is None else (0.0 if abs(dm) < 5e-4 else dm)
+                    lines.append(f"| {pol} | {name} | {_f(scale)} | {st['certified']}/{st['n_seeds']} | "
+                                 f"{_f(st['worst_margin'], '.3f')} ({'—' if dm is None else format(dm, '+.3f')}{trend}) | "
+                                 f"{_f(st['eval_cost'], '.3f')} | {_f(st['collision_rate'], '.2f')} | "
+                                 f"{_f(st['goal_rate'], '.2f')} | {st['diverged']} |")
+    others = {m for s in summary.values() for m in s["other_models"]}
+    for m in sorted(others):
+        lines += ["", f"## Structural variant: `{m}`", "",
+                  "| policy | holds | collision-free | seeds certified | worst margin [1/s] | eval cost | "
+                  "collision rate | goal rate | diverged seeds |", "|---|---|---|---|---|---|---|---|---|"]
+        for pol, s in summary.items():
+            st = s["other_models"].get(m)
+            if st is None:
+                continue
+            lines.append(f"| {pol} | {'yes' if st['holds'] else 'no (' + str(st['reason']) + ')'} | "
+                         f"{'yes' if st['safe'] else 'no (' + str(st['safe_reason']) + ')'} | "
+                         f"{st['certified']}/{st['n_seeds']} | {_f(st['worst_margin'], '.3f')} | "
+                         f"{_f(st['eval_cost'], '.3f')} | {_f(st['collision_rate'], '.2f')} | "
+                         f"{_f(st['goal_rate'], '.2f')} | {st['diverged']} |")
+    rep = result.get("reproduces_run") or {}
+    if rep.get("ok") is not None:
+        lines += ["", ("The nominal point reproduces the run's held-out figures (summary.json): " + rep["note"] + "."
+                       if rep["ok"] else "**Warning**: the nominal point does not reproduce the run's held-out "
+                       f"figures (summary.json): {rep['note']}")]
+    lines += ["", f"Sweep wall time {result['wall_s']:.1f} s; precision {cfg['matmul_precision']}, devices "
+              f"{result['versions'].get('devices')}.", ""]
+    return "\n".join(lines)
+
+
+__all__ = ["Args", "run", "plan", "parse_param", "report"]

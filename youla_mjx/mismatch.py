@@ -1,0 +1,502 @@
+"""Model-mismatch studies: trained policies on true MJX plants that differ from the observer's model.
+
+The Youla observer and the gain ``K`` keep the *nominal* analytic model of the MJCF (``Problem.ctx``); only
+the true plant changes. A variant is a set of scale factors of the nominal ``pole_mass``, ``pole_length``,
+``cart_mass``, ``damping`` (slider) and ``gear`` (actuator) applied by :func:`youla_mjx.plant.mjx_variants`
+(MuJoCo's ``mj_setConst`` recomputes every derived field, so a variant equals a re-compiled edited MJCF),
+or another MJCF altogether (the structural variant ``models/cartpole_rigid_pole.xml``).
+
+For every (variant, seed) one compiled program computes, on the held-out initial states of the run
+(``Problem.eval_x0``, rollouts of ``goal_factor`` x the training horizon):
+
+* the certificate of the *true* closed loop (:func:`youla_mjx.certificate.margin_fn`, sampled form, the
+  variant model as plant parameters): ``stability_margin`` = log(spectral radius of the one-step map)/dt
+  [1/s], negative is stable; ``certified`` = margin < 0 and the origin is an equilibrium of the loop
+  (residual <= ``certificate.EQUILIBRIUM_TOL``);
+* ``eval_cost`` (mean training-horizon cost), ``collision_rate`` (tip inside an obstacle at any sample),
+  ``goal_rate``, and ``diverged`` (any rollout with a non-finite state or |x| > ``trainer.DIVERGENCE_BOUND``).
+
+The program is ``jit(vmap_G(vmap_S(evaluate)))``: vmap over the grid points with the ``in_axes`` tree of
+``mjx_variants`` (only the changed model fields are batched), over the seeds' stacked parameters, and over the
+initial states inside ``Problem.evaluate``. Grid points are processed in chunks of a fixed size (the last one
+padded), and the structural variant rides in the same batch (:func:`as_variant_of`), so a sweep of any size
+compiles once per class.
+
+Verdict of a sweep (:func:`holds`, :func:`summarize`). A (class, grid point) *holds* when every seed
+
+1. is certified on that true plant,
+2. has no diverged rollout, and
+3. has ``collision_rate <= nominal + COLLISION_SLACK`` where ``nominal`` is the same seed's collision rate
+   on the nominal plant (all scales 1, ``cartpole.xml``).
+
+Criterion 3 is relative because the collision rate counts the tip inside an obstacle at *any* sample, and
+the initial states x0 ~ N((-2, 0, 0, 0), 0.05^2 I) start with the tip near (-2, 0.5), on the rim of
+obstacle 2 (centre (-2, 0.4), R = 0.1): about half of them start touching it whatever the policy does (and
+short-trained policies graze it on nearly all), so an absolute "collision-free" would hold nowhere. The
+held-out states are the same at every grid point, so the comparison is paired; ``COLLISION_SLACK = 0.05``
+lets 5 % of them (13 of 256) go from a near miss to a touch before the point counts as colliding.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import math
+from typing import Mapping, Sequence
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from mujoco import mjx
+
+from youla_mjx import certificate, plant as plant_lib
+from youla_mjx.model import CartPole
+from youla_mjx.plant import PARAM_NAMES, MjxPlant
+from youla_mjx.trainer import Problem, TrainConfig
+
+COLLISION_SLACK = 0.05
+MAX_ROLLOUTS_PER_CALL = 32768  # grid points x seeds x initial states per compiled call (memory bound)
+METRICS = ("stability_margin", "equilibrium_residual", "eval_cost", "collision_rate", "goal_rate",
+           "diverged_rate")
+
+
+# --------------------------------------------------------------------------------------------- the grid
+
+
+def check_specs(specs: Sequence[tuple]) -> list[tuple[str, float, float, int]]:
+    """Validate ``[(name, lo, hi, n)]``: known names, each at most once, 0 < lo <= hi finite, integer n >= 1
+    (n = 1 needs lo == hi; lo == hi needs n = 1). Returns normalized tuples; raises ``ValueError``."""
+    out, seen = [], set()
+    for spec in specs:
+        if len(spec) != 4:
+            raise ValueError(f"param: expected (name, lo, hi, n), got {spec!r}")
+        name, lo, hi, n = spec
+        if name not in PARAM_NAMES:
+            raise ValueError(f"param: unknown plant parameter '{name}' (allowed: {', '.join(PARAM_NAMES)})")
+        if name in seen:
+            raise ValueError(f"param: '{name}' is given twice (one NAME=LO:HI:N per parameter)")
+        seen.add(name)
+        for what, v in (("LO", lo), ("HI", hi)):
+            if (not isinstance(v, (int, float, np.number)) or isinstance(v, bool) or not math.isfinite(v)
+                    or v <= 0):
+                raise ValueError(f"param: {name} {what} = {v!r}; scale factors must be finite and > 0 "
+                                 "(1 = the MJCF value)")
+        if not isinstance(n, (int, np.integer)) or isinstance(n, bool) or n < 1:
+            raise ValueError(f"param: {name} N = {n!r}; N must be an integer >= 1")
+        if lo > hi:
+            raise ValueError(f"param: {name}={lo}:{hi}:{n} has LO > HI")
+        if n == 1 and lo != hi:
+            raise ValueError(f"param: {name}={lo}:{hi}:1 has one value but LO != HI (use {name}={lo}:{lo}:1 "
+                             f"or N >= 2)")
+        if n > 1 and lo == hi:
+            raise ValueError(f"param: {name}={lo}:{hi}:{n} repeats one value {n} times (use N = 1)")
+        out.append((str(name), float(lo), float(hi), int(n)))
+    return out
+
+
+def grid(specs: Sequence[tuple]) -> dict[str, np.ndarray]:
+    """The full product grid of ``[(name, lo, hi, n)]`` (``n`` values from ``lo`` to ``hi`` inclusive each).
+
+    Returns ``{name: array of shape (G,)}``, G = prod(n), first spec varying slowest (C order).
+    """
+    specs = check_specs(specs)
+    if not specs:
+        raise ValueError("param: give at least one NAME=LO:HI:N")
+    axes = [np.linspace(lo, hi, n) for _, lo, hi, n in specs]
+    mesh = np.meshgrid(*axes, indexing="ij")
+    return {name: m.reshape(-1) for (name, *_), m in zip(specs, mesh)}
+
+
+def star(specs: Sequence[tuple]) -> dict[str, np.ndarray]:
+    """One-at-a-time design: each spec's values with every other parameter at 1 (the union of the axes
+    through nominal, the nominal point once). Returns ``{name: (G,)}``, G = sum(n) minus repeated nominals,
+    in spec order."""
+    specs = check_specs(specs)
+    if not specs:
+        raise ValueError("param: give at least one NAME=LO:HI:N")
+    names = [s[0] for s in specs]
+    points, seen_nominal = [], False
+    for name, lo, hi, n in specs:
+        for v in np.linspace(lo, hi, n):
+            if np.isclose(v, 1.0, rtol=0, atol=1e-12):
+                if seen_nominal:
+                    continue
+                seen_nominal = True
+            points.append({m: (float(v) if m == name else 1.0) for m in names})
+    return {m: np.array([pt[m] for pt in points]) for m in names}
+
+
+def with_nominal(scales: Mapping[str, np.ndarray]) -> tuple[dict[str, np.ndarray], int]:
+    """``scales`` with the all-ones point appended if it is not already a grid point; returns
+    ``(scales', index of the nominal point)``."""
+    scales = plant_lib.check_scales(scales)
+    names = list(scales)
+    G = len(next(iter(scales.values()))) if names else 1
+    ones = np.all([np.isclose(scales[n], 1.0, rtol=0, atol=1e-12) for n in names], axis=0) if names else [True]
+    hit = np.flatnonzero(ones)
+    if hit.size:
+        return scales, int(hit[0])
+    return {n: np.append(v, 1.0) for n, v in scales.items()}, G
+
+
+# ------------------------------------------------------------------------------------------- evaluation
+
+
+def mjx_problem(config: TrainConfig, cartpole: CartPole, **kw) -> Problem:
+    """The nominal Problem of a run with MJX as the true plant (as a sweep needs).
+
+    Domain randomization is dropped (evaluation never draws from the pool, and the held-out set depends only
+    on ``seed`` and ``eval_batch``); a run trained on the analytic plant is evaluated on MJX of its MJCF.
+    """
+    return Problem(dataclasses.replace(config, plant="mjx", randomize=()), cartpole, **kw)
+
+
+def _problem_on(problem: Problem, plant) -> Problem:
+    """The same Problem (nominal ``ctx``, task, held-out states, weights) with another true plant."""
+    if plant is problem.plant:
+        return problem
+    other = copy.copy(problem)
+    other.plant = plant
+    return other
+
+
+def _add_axis(tree):
+    return jax.tree.map(lambda a: a[None], tree)
+
+
+class ClassSweep:
+    """Compiled evaluation of one policy class on stacked true-plant variants.
+
+    ``problem``: the run's nominal Problem on the MJX plant (its ``ctx`` -- K and the observer's model -- is
+    used for every variant); ``static``: the non-array part of the class's ``eqx.partition``-ed policy;
+    ``plant``: the true plant (an :class:`MjxPlant`; default ``problem.plant``, i.e. the run's MJCF).
+
+    ``runner(params, models, in_axes)`` with ``params`` stacked over S seeds (leading axis; a class without
+    parameters, ``lqr``, counts as one seed) and ``models`` an ``mjx.Model`` whose ``in_axes == 0`` leaves
+    have a leading axis G returns ``{metric: array (G, S)}`` (``METRICS``), float64 numpy. One compiled
+    program per ``in_axes`` tree; grid points go through it ``chunk`` at a time.
+    """
+
+    def __init__(self, problem: Problem, static, plant=None):
+        plant = problem.plant if plant is None else plant
+        if not isinstance(plant, MjxPlant):
+            raise ValueError(f"mismatch sweeps need an MJX true plant, got '{getattr(plant, 'name', plant)}' "
+                             "(build the Problem with mismatch.mjx_problem)")
+        self.problem = _problem_on(problem, plant)
+        self.static = static
+        self.plant = plant
+        self.margin = certificate.margin_fn(static, problem.ctx, plant, form="sampled")
+        self._fns: dict = {}
+
+    def _point_seed(self, p, pp):
+        m, _ = self.problem.evaluate(eqx.combine(p, self.static), pparams=pp, n_show=0)
+        mg, res = self.margin(p, pp)
+        return {"stability_margin": mg, "equilibrium_residual": res, "eval_cost": m["cost"],
+                "collision_rate": m["collision_rate"], "goal_rate": m["goal_rate"],
+                "diverged_rate": m["diverged_rate"]}
+
+    def _fn(self, in_axes, seeded: bool):
+        flat = jax.tree.flatten(in_axes, is_leaf=lambda x: x is None)
+        key = (tuple(flat[0]), flat[1], seeded)
+        if key not in self._fns:
+            seeds = (jax.vmap(self._point_seed, in_axes=(0, None)) if seeded
+                     else lambda p, pp: _add_axis(self._point_seed(p, pp)))
+            batched = any(a == 0 for a in flat[0])
+            points = (jax.vmap(seeds, in_axes=(None, in_axes)) if batched
+                      else lambda p, pp: _add_axis(seeds(p, pp)))
+            self._fns[key] = jax.jit(points)
+        return self._fns[key]
+
+    def __call__(self, params, models, in_axes, *, chunk: int | None = None) -> dict[str, np.ndarray]:
+        leaves = jax.tree.leaves(params)
+        seeded = bool(leaves)
+        S = int(leaves[0].shape[0]) if seeded else 1
+        batched = [(lf, ax) for lf, ax in zip(jax.tree.leaves(models), jax.tree.leaves(
+            in_axes, is_leaf=lambda x: x is None)) if ax == 0]
+        if not batched:  # a single model: evaluate once
+            out = self._fn(in_axes, seeded)(params, models)
+            return {k: np.asarray(v, np.float64) for k, v in out.items()}
+        G = int(batched[0][0].shape[0])
+        B = int(self.problem.eval_x0.shape[0])
+        chunk = int(chunk or max(1, MAX_ROLLOUTS_PER_CALL // (S * B)))
+        chunk = max(1, min(chunk, G))
+        fn = self._fn(in_axes, seeded)
+        parts = []
+        for start in range(0, G, chunk):
+            idx = np.minimum(np.arange(start, start + chunk), G - 1)  # pad the last chunk: no recompile
+            sub = plant_lib.index_variants(models, in_axes, jnp.asarray(idx))
+            out = fn(params, sub)
+            n = min(chunk, G - start)
+            parts.append({k: np.asarray(v, np.float64)[:n] for k, v in out.items()})
+        return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+
+
+def _model_name(mj) -> str:
+    return mj.names.split(b"\x00", 1)[0].decode()
+
+
+def as_variant_of(cartpole: CartPole, other: CartPole):
+    """``other``'s ``mjx.Model`` with the pytree structure of ``cartpole``'s, or None when impossible.
+
+    An ``mjx.Model`` keeps the model's names as static metadata, so two MJCFs that differ only in
+    ``<mujoco model="...">`` cannot be stacked as they are. ``other`` is re-compiled from its file with
+    ``cartpole``'s model name (``MjSpec.modelname``; nothing else changes) and accepted when its pytree
+    structure then equals ``cartpole``'s and the addresses :class:`MjxPlant` reads (joints, actuator, tip
+    site) agree, so that ``MjxPlant(cartpole)`` with these parameters *is* ``MjxPlant(other)``.
+    """
+    same_addresses = (other.qpos_adr == cartpole.qpos_adr and other.qvel_adr == cartpole.qvel_adr
+                      and other.actuator_id == cartpole.actuator_id and other.body_ids == cartpole.body_ids)
+    if not same_addresses or not other.path.is_file():
+        return None
+    mj = other.mj
+    if _model_name(mj) != _model_name(cartpole.mj):
+        spec = mujoco.MjSpec.from_file(str(other.path))
+        spec.modelname = _model_name(cartpole.mj)
+        mj = spec.compile()
+    mx = mjx.put_model(mj)
+    return mx if jax.tree.structure(mx) == jax.tree.structure(mjx.put_model(cartpole.mj)) else None
+
+
+def _append(models, in_axes, G: int, extra: list):
+    """Stack more ``mjx.Model`` s (same structure) after the G variants of ``models``."""
+    if not extra:
+        return models, in_axes
+    axes = jax.tree.leaves(in_axes, is_leaf=lambda x: x is None) if in_axes is not None else None
+    leaves, treedef = jax.tree.flatten(models)
+    axes = axes if axes is not None else [None] * len(leaves)
+    extra_leaves = [jax.tree.leaves(m) for m in extra]
+    out, out_axes = [], []
+    for j, (leaf, ax) in enumerate(zip(leaves, axes)):
+        col = [np.asarray(e[j]) for e in extra_leaves]
+        if ax is None and all(np.array_equal(c, np.asarray(leaf)) for c in col):
+            out.append(leaf)
+            out_axes.append(None)
+            continue
+        base = leaf if ax == 0 else jnp.broadcast_to(leaf, (G,) + jnp.shape(leaf))
+        out.append(jnp.concatenate([base, jnp.stack([jnp.asarray(c, base.dtype) for c in col])]))
+        out_axes.append(0)
+    return jax.tree.unflatten(treedef, out), jax.tree.unflatten(treedef, out_axes)
+
+
+def stack_models(cartpole: CartPole, scales: Mapping[str, np.ndarray], others: Sequence = ()):
+    """``(models, in_axes, G)``: the variants ``{name: (G,)}`` of ``cartpole`` (``mjx_variants``), then the
+    ``mjx.Model`` s ``others`` (same pytree structure); one unbatched model when all of them are equal
+    (``in_axes`` all ``None``). ``G`` counts every stacked model."""
+    scales = plant_lib.check_scales(scales)
+    if scales:
+        G = len(next(iter(scales.values())))
+        models, axes = plant_lib.mjx_variants(cartpole, scales)
+    else:
+        G, models, axes = 1, mjx.put_model(cartpole.mj), None
+    models, axes = _append(models, axes, G, list(others))
+    return models, axes, G + len(others)
+
+
+def certified(margin, residual) -> np.ndarray:
+    """The verdict of the certificate: finite margin < 0 and residual <= ``EQUILIBRIUM_TOL``."""
+    margin, residual = np.asarray(margin), np.asarray(residual)
+    return np.isfinite(margin) & (margin < 0) & (residual <= certificate.EQUILIBRIUM_TOL)
+
+
+def to_rows(policy: str, scales: Mapping[str, np.ndarray], metrics: Mapping[str, np.ndarray],
+            plant_model: str, **extra) -> list[dict]:
+    """One row per (grid point, seed) in the ``mismatch.json`` schema (plus ``equilibrium_residual``,
+    ``diverged_rate`` and ``extra``); ``metrics``: ``{metric: (G, S)}``, ``scales``: ``{name: (G,)}``."""
+    margin = np.asarray(metrics["stability_margin"])
+    G, S = margin.shape
+    cert = certified(margin, metrics["equilibrium_residual"])
+    rows = []
+    for g in range(G):
+        point = {n: float(np.broadcast_to(v, (G,))[g]) for n, v in scales.items()}
+        for s in range(S):
+            rows.append({
+                "policy": policy, "seed": s, "params": dict(point), "plant_model": plant_model,
+                "certified": bool(cert[g, s]), "stability_margin": float(margin[g, s]),
+                "equilibrium_residual": float(metrics["equilibrium_residual"][g, s]),
+                "eval_cost": float(metrics["eval_cost"][g, s]),
+                "collision_rate": float(metrics["collision_rate"][g, s]),
+                "goal_rate": float(metrics["goal_rate"][g, s]),
+                "diverged": bool(metrics["diverged_rate"][g, s] > 0),
+                "diverged_rate": float(metrics["diverged_rate"][g, s]), **extra})
+    return rows
+
+
+def sweep(problem: Problem, policy: str, static, params, scales: Mapping[str, np.ndarray], *,
+          others: Sequence[CartPole] = (), include_nominal: bool = True, chunk: int | None = None,
+          runner: ClassSweep | None = None) -> list[dict]:
+    """Rows (:func:`to_rows`) of class ``policy`` on true MJX plants: the grid ``scales`` ``{name: (G,)}``
+    of the run's MJCF, then (``include_nominal``) the nominal point if the grid lacks it, then each MJCF in
+    ``others`` as it is (e.g. the rigid-pole model; ``params`` of its rows: every name at 1).
+
+    Rows carry ``in_grid`` (False for the appended nominal point and for ``others``). Every variant goes
+    through one compiled program; an MJCF of ``others`` that cannot be stacked with the run's
+    (:func:`as_variant_of`) gets a program of its own (``MjxPlant`` of that MJCF). ``runner``: a
+    :class:`ClassSweep` of this class on the run's MJCF to reuse (saves a compile).
+    """
+    cp = problem.cartpole
+    runner = runner or ClassSweep(problem, static)
+    scales = {n: np.asarray(v, np.float64) for n, v in plant_lib.check_scales(scales).items()}
+    G = len(next(iter(scales.values()))) if scales else 1
+    all_scales = with_nominal(scales)[0] if include_nominal else scales
+    n_points = len(next(iter(all_scales.values()))) if all_scales else 1
+    stackable, separate = [], []
+    for other in others:
+        mx = as_variant_of(cp, other)
+        (stackable if mx is not None else separate).append((other, mx))
+    models, axes, n_models = stack_models(cp, all_scales, [mx for _, mx in stackable])
+    metrics = runner(params, models, axes, chunk=chunk)
+    if metrics["stability_margin"].shape[0] != n_models:  # one unbatched model stands for every point
+        metrics = {k: np.repeat(v, n_models, axis=0) for k, v in metrics.items()}
+    ones = {n: np.ones(1) for n in scales}
+    rows = to_rows(policy, all_scales, {k: v[:n_points] for k, v in metrics.items()}, cp.path.name)
+    S = metrics["stability_margin"].shape[1]
+    for i, r in enumerate(rows):
+        r["in_grid"] = i < G * S
+    for j, (other, _) in enumerate(stackable):
+        k = n_points + j
+        rows += to_rows(policy, ones, {m: v[k:k + 1] for m, v in metrics.items()}, other.path.name,
+                        in_grid=False)
+    for other, _ in separate:
+        own = ClassSweep(problem, static, MjxPlant(other))
+        mo, ao, _ = stack_models(other, {})
+        rows += to_rows(policy, ones, own(params, mo, ao), other.path.name, in_grid=False)
+    return rows
+
+
+# ---------------------------------------------------------------------------------------------- verdicts
+
+
+def holds(row: dict, nominal: dict, slack: float = COLLISION_SLACK) -> tuple[bool, str | None]:
+    """Whether one (grid point, seed) row holds up against that seed's ``nominal`` row (module docstring);
+    returns ``(ok, reason)`` with ``reason`` one of ``"not certified"``, ``"diverged"``, ``"collisions"``."""
+    if not row["certified"]:
+        return False, "not certified"
+    return safe(row, nominal, slack)
+
+
+def safe(row: dict, nominal: dict, slack: float = COLLISION_SLACK) -> tuple[bool, str | None]:
+    """Criteria 2-3 only (no divergence, collision rate within ``slack`` of nominal): the verdict used for
+    classes that are not certified by construction (a biased residual moves the equilibrium)."""
+    if row["diverged"]:
+        return False, "diverged"
+    if not row["collision_rate"] <= nominal["collision_rate"] + slack + 1e-12:
+        return False, "collisions"
+    return True, None
+
+
+def nominal_rows(rows: Sequence[dict], plant_model: str = "cartpole.xml") -> dict[tuple[str, int], dict]:
+    """``{(policy, seed): row}`` at all scales 1 on ``plant_model``."""
+    out = {}
+    for r in rows:
+        if r["plant_model"] == plant_model and all(math.isclose(v, 1.0) for v in r["params"].values()):
+            out.setdefault((r["policy"], r["seed"]), r)
+    return out
+
+
+def _stats(rs: Sequence[dict]) -> dict:
+    margins = [r["stability_margin"] for r in rs]
+    finite = [m for m in margins if m is not None and math.isfinite(m)]
+    mean = lambda k: float(np.mean([r[k] for r in rs]))
+    return {"n_seeds": len(rs), "certified": sum(r["certified"] for r in rs),
+            "diverged": sum(r["diverged"] for r in rs),
+            "worst_margin": max(finite) if len(finite) == len(margins) else float("nan"),
+            "mean_margin": float(np.mean(finite)) if len(finite) == len(margins) else float("nan"),
+            "eval_cost": mean("eval_cost"), "collision_rate": mean("collision_rate"), "goal_rate": mean("goal_rate")}
+
+
+_REASONS = ("not certified", "diverged", "collisions")
+
+
+def _verdict(rs, nominal, check, slack):
+    """(ok, reasons) for all seeds of one point: every seed's first failing criterion, joined by ", "."""
+    why = {check(r, nominal[(r["policy"], r["seed"])], slack)[1] for r in rs} - {None}
+    return (not why), (", ".join(w for w in _REASONS if w in why) or None)
+
+
+def _interval(values, verdicts, anchor):
+    """The contiguous run of ``True`` verdicts containing index ``anchor``: ``(i_lo, i_hi)`` or None."""
+    if not verdicts[anchor][0]:
+        return None
+    lo = hi = anchor
+    while lo > 0 and verdicts[lo - 1][0]:
+        lo -= 1
+    while hi < len(values) - 1 and verdicts[hi + 1][0]:
+        hi += 1
+    return lo, hi
+
+
+def summarize(rows: Sequence[dict], swept: Sequence[str], *, slack: float = COLLISION_SLACK,
+              plant_model: str = "cartpole.xml") -> dict:
+    """Per class and swept parameter, the range of scales over which the class holds up.
+
+    For each parameter the slice through the grid point nearest nominal (the other swept parameters at
+    their grid value nearest 1) is scanned outward from the value nearest 1. Returns ``{policy: {"params":
+    {name: info}, "other_models": {plant_model: stats}}}`` with ``info``: ``values`` (the slice's scales,
+    the nominal point included when it lies on the slice), ``swept`` [lo, hi, n] of its grid values, ``at``
+    (the other parameters' values), ``range`` [lo, hi] over which every seed is certified,
+    not diverged and within ``slack`` of its nominal collision rate (None when that fails at nominal),
+    ``safe_range`` the same without the certificate, ``below``/``above`` the first failing scale beyond
+    ``range`` and why (None when the range reaches the end of the sweep), ``lo``/``hi``/``nominal``
+    (:func:`_stats` at the ends of the swept values and at nominal: seeds certified, worst and mean margin, mean
+    cost, collision rate, goal rate, diverged seeds). Requires the nominal point's rows (all scales 1 on
+    ``plant_model``).
+    """
+    nominal = nominal_rows(rows, plant_model)
+    grid_rows = [r for r in rows if r["plant_model"] == plant_model]
+    out: dict = {}
+    for policy in dict.fromkeys(r["policy"] for r in rows):
+        prow = [r for r in grid_rows if r["policy"] == policy]
+        seeds = sorted({r["seed"] for r in prow})
+        missing = [s for s in seeds if (policy, s) not in nominal]
+        if missing:
+            raise ValueError(f"summarize: no nominal row (all scales 1 on {plant_model}) for {policy} seeds "
+                             f"{missing}")
+        info = {}
+        for name in swept:
+            others = [o for o in swept if o != name]
+            at = {}
+            for o in others:  # grid values only: an appended nominal point must not pick the slice
+                vals = np.array(sorted({r["params"][o] for r in prow if r.get("in_grid", True)}))
+                at[o] = float(vals[np.argmin(abs(vals - 1.0))])
+            sl = [r for r in prow if all(math.isclose(r["params"][o], v) for o, v in at.items())]
+            values = sorted({r["params"][name] for r in sl})
+            by_val = [[r for r in sl if math.isclose(r["params"][name], v)] for v in values]
+            anchor = int(np.argmin([abs(v - 1.0) for v in values]))
+            swept_vals = sorted({r["params"][name] for r in sl if r.get("in_grid", True)}) or values
+            end = lambda v: _stats([r for r in sl if math.isclose(r["params"][name], v)])
+            entry = {"values": values, "at": at, "swept": [swept_vals[0], swept_vals[-1], len(swept_vals)],
+                     "nominal": _stats([nominal[(policy, s)] for s in seeds]),
+                     "lo": end(swept_vals[0]), "hi": end(swept_vals[-1])}
+            for key, check in (("range", holds), ("safe_range", safe)):
+                verdicts = [_verdict(rs, nominal, check, slack) for rs in by_val]
+                iv = _interval(values, verdicts, anchor)
+                entry[key] = None if iv is None else [values[iv[0]], values[iv[1]]]
+                if key == "range":
+                    entry["verdicts"] = [why for _, why in verdicts]
+                    if iv is None:
+                        entry["below"] = entry["above"] = None
+                        entry["at_nominal"] = verdicts[anchor][1]
+                    else:
+                        entry["at_nominal"] = None
+                        entry["below"] = (None if iv[0] == 0 else
+                                          {"scale": values[iv[0] - 1], "reason": verdicts[iv[0] - 1][1]})
+                        entry["above"] = (None if iv[1] == len(values) - 1 else
+                                          {"scale": values[iv[1] + 1], "reason": verdicts[iv[1] + 1][1]})
+            info[name] = entry
+        others_models = {}
+        for r in rows:
+            if r["policy"] == policy and r["plant_model"] != plant_model:
+                others_models.setdefault(r["plant_model"], []).append(r)
+        om = {}
+        for m, rs in others_models.items():
+            ok, why = _verdict(rs, nominal, holds, slack)
+            sok, swhy = _verdict(rs, nominal, safe, slack)
+            om[m] = {**_stats(rs), "holds": ok, "reason": why, "safe": sok, "safe_reason": swhy}
+        out[policy] = {"params": info, "other_models": om}
+    return out
+
+
+__all__ = ["COLLISION_SLACK", "ClassSweep", "check_specs", "grid", "star", "with_nominal", "mjx_problem", "sweep",
+           "stack_models", "as_variant_of", "to_rows", "certified", "holds", "safe", "nominal_rows", "summarize"]
