@@ -1,7 +1,8 @@
 """Model-mismatch sweeps (issue 6): the vmapped sweep, its physics, its verdicts and the `youla mismatch` CLI.
 
 Kept small: one Youla class (two freshly initialized seeds) on 8 held-out initial states and a 0.5 s
-horizon, one 2 x 2 grid. The Youla policies here use observer and LRU rates of 4-10 1/s, faster than the
+horizon, one 2 x 2 grid plus the rigid-pole MJCF, so two compiled programs in all (the vmapped sweep and
+the single-model evaluation); the real `youla compare` + `youla mismatch` round trip is marked slow. The Youla policies here use observer and LRU rates of 4-10 1/s, faster than the
 slowest mode of A + B K (-1.32 1/s), so that the plant block sets the certificate margin and the physics of
 a mismatch shows in it (with the default rates the slowest LRU mode, ~-0.6 1/s, sets the margin and a
 pole-mass mismatch leaves it unchanged).

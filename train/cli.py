@@ -71,7 +71,7 @@ class RunArgs:
     w_obstacle: Optional[float] = None
     w_control: Optional[float] = None
     w_terminal: Optional[float] = None
-    randomize: tuple[str, ...] = ()
+    randomize: Annotated[tuple[str, ...], tyro.conf.UseAppendAction] = ()
     """Domain randomization of the MJX true plant: NAME=LO:HI scale ranges (pole_mass, pole_length, ...)."""
     seed: int = 0
     chunk: int = 10

@@ -273,7 +273,7 @@ def _curve_figure(rows, param, fixed: dict, out_png) -> Path:
         if div:
             ax_c.plot(div, [0.97] * len(div), "x", color=color, ms=7, mew=2, transform=ax_c.get_xaxis_transform(),
                       clip_on=False)
-    ax_m.axhline(0.0, color="black", lw=0.8, ls="--", label="margin 0 (certificate lost below)")
+    ax_m.axhline(0.0, color="black", lw=0.8, ls="--", label="margin 0 (certificate lost above)")
     for ax in (ax_m, ax_c):
         ax.axvline(1.0, color="0.5", lw=0.8, ls=":")
         ax.set_xlabel(f"{param} scale (1 = MJCF value)")
