@@ -4,9 +4,9 @@
 #   1. youla bench, MJX plant, youla policy, batch 16384 and 65536 (target: >= 1e7 steps/s on one H100)
 #   2. youla compare --plant analytic (6 classes + lqr x 5 seeds x 300 epochs; target <= 20 s, compile included)
 #   3. youla compare --plant mjx (target <= 60 s, compile included)
-#   4. youla bench over batches 16 ... 65536 for both plants, with and without --remat (memory)
-#   5. float32 vs float64 gradient agreement on the GPU (matmul precision highest and default = TF32)
-#   6. cold vs warm compile of the MJX training step with a fresh persistent cache (targets 30 s / 3 s)
+#   4. cold vs warm compile of the MJX training step with a fresh persistent cache (targets 30 s / 3 s)
+#   5. youla bench over batches 16 ... 65536 for both plants, with and without --remat (memory), and
+#      float32 vs float64 gradient agreement on the GPU (matmul precision highest and default = TF32)
 #
 # Most important parts first; each part has its own time limit and the whole run stays under BUDGET_S
 # (default 560 s, for a 600 s command). Results go to $WORK as they come and are packed after every part
@@ -32,10 +32,10 @@ SUMMARY=$OUT/summary.txt
 : > "$SUMMARY"
 
 if [[ ${SMOKE:-0} == 1 ]]; then   # tiny sizes: the script's plumbing on a CPU
-  BIG=4,8; SWEEP=2,4; SMALL=2; EPOCHS=2; CMP=(--seeds 2 --epochs 4 --eval-every 2 --eval-batch 8 --batch 4
+  BIG=4,8; SWEEP=2,4; MSWEEP=2; SMALL=2; EPOCHS=2; CMP=(--seeds 2 --epochs 4 --eval-every 2 --eval-batch 8 --batch 4
     --horizon-s 0.25 --policies youla,residual_mlp,lqr); GB=4; H=(--horizon-s 0.25)
 else
-  BIG=16384,65536; SWEEP=16,256,4096,16384,65536; SMALL=16; EPOCHS=5; CMP=(); GB=256; H=()
+  BIG=16384,65536; SWEEP=16,256,4096,16384,65536; MSWEEP=16,256,4096; SMALL=16; EPOCHS=5; CMP=(); GB=256; H=()
 fi
 
 log() { echo "$*" | tee -a "$SUMMARY"; }
@@ -77,18 +77,22 @@ PY
 log "env: $(tr '\n' ' ' < "$WORK/env.log" | cut -c1-400)"
 
 mjx() { [[ ${SKIP_MJX:-0} == 1 ]] && { log "$1: skipped (SKIP_MJX=1)"; return 1; }; return 0; }
-mjx bench_mjx_large && part bench_mjx_large 200 youla bench --plant mjx --policy youla --batch "$BIG" --epochs "$EPOCHS" "${H[@]}" \
-  --out "$WORK/bench_mjx_large.json"
-part compare_analytic 150 youla compare --plant analytic --no-recording --quiet "${CMP[@]}" --out "$WORK/compare_analytic"
-mjx compare_mjx && part compare_mjx 240 youla compare --plant mjx --no-recording --quiet "${CMP[@]}" --out "$WORK/compare_mjx"
-part bench_analytic 120 youla bench --plant analytic --policy youla --batch "$SWEEP" --epochs "$EPOCHS" "${H[@]}" \
+mjx bench_mjx_large && part bench_mjx_large 200 youla bench --plant mjx --policy youla --batch "$BIG" --epochs "$EPOCHS" \
+  "${H[@]}" --out "$WORK/bench_mjx_large.json"
+part compare_analytic 150 youla compare --plant analytic --no-recording "${CMP[@]}" --out "$WORK/compare_analytic"
+mjx compare_mjx && part compare_mjx 240 youla compare --plant mjx --no-recording "${CMP[@]}" --out "$WORK/compare_mjx"
+mjx cache_mjx && part cache_mjx 150 youla bench --plant mjx --policy youla --batch "$SMALL" --epochs 2 "${H[@]}" \
+  --cache-test --no-cache --out "$WORK/cache_mjx.json"
+part bench_analytic 150 youla bench --plant analytic --policy youla --batch "$SWEEP" --epochs "$EPOCHS" "${H[@]}" \
   --grad-check --grad-batch "$GB" --out "$WORK/bench_analytic.json"
-mjx grad_mjx && part grad_mjx 90 youla bench --plant mjx --policy youla --batch "$SMALL" --epochs 2 "${H[@]}" --grad-check \
-  --grad-batch "$GB" --cache-test --no-cache --out "$WORK/grad_mjx.json"
-mjx bench_mjx_remat && part bench_mjx_remat 120 youla bench --plant mjx --policy youla --batch "$BIG" --epochs "$EPOCHS" "${H[@]}" --remat \
-  --out "$WORK/bench_mjx_remat.json"
-part bench_analytic_remat 60 youla bench --plant analytic --policy youla --batch "$BIG" --epochs "$EPOCHS" "${H[@]}" \
-  --remat --out "$WORK/bench_analytic_remat.json"
+mjx grad_mjx && part grad_mjx 200 youla bench --plant mjx --policy youla --batch "$SMALL" --epochs 2 "${H[@]}" \
+  --grad-check --grad-batch "$GB" --out "$WORK/grad_mjx.json"
+mjx bench_mjx_sweep && part bench_mjx_sweep 150 youla bench --plant mjx --policy youla --batch "$MSWEEP" \
+  --epochs "$EPOCHS" "${H[@]}" --out "$WORK/bench_mjx_sweep.json"
+mjx bench_mjx_remat && part bench_mjx_remat 150 youla bench --plant mjx --policy youla --batch "$BIG" \
+  --epochs "$EPOCHS" "${H[@]}" --remat --out "$WORK/bench_mjx_remat.json"
+part bench_analytic_remat 100 youla bench --plant analytic --policy youla --batch "$SWEEP" --epochs "$EPOCHS" \
+  "${H[@]}" --remat --out "$WORK/bench_analytic_remat.json"
 
 "$PY" - "$WORK" <<'PY' 2>&1 | tee -a "$SUMMARY"
 import json, pathlib, sys

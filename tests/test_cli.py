@@ -213,7 +213,7 @@ BAD_INPUT = {
     "randomize unknown name": (["train", "--plant", "mjx", "--randomize", "pole_mas=0.5:1.5"], "randomize",
                                "allowed"),
     "randomize scale <= 0": (["train", "--plant", "mjx", "--randomize", "pole_mass=0:1.5"], "randomize", "> 0"),
-    "randomize twice": (["train", "--plant", "mjx", "--randomize", "pole_mass=0.5:1", "pole_mass=1:2"],
+    "randomize twice": (["train", "--plant", "mjx", "--randomize", "pole_mass=0.5:1", "--randomize", "pole_mass=1:2"],
                         "randomize", "twice"),
     "randomize on the analytic plant": (["train", "--randomize", "pole_mass=0.5:1.5"], "randomize", "mjx"),
     "matmul precision": (["train", "--matmul-precision", "fast"], "matmul_precision", "allowed"),
