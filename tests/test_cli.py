@@ -19,46 +19,17 @@ import jax
 import numpy as np
 import pytest
 
+from _util import session_compilation_cache, restore_jax_config, snapshot  # noqa: F401  (restore_jax_config is an autouse fixture)
+
 from train import cli, runio
 
 
-def _session_compilation_cache() -> str:
-    """One persistent compilation cache per test session (set before anything compiles)."""
-    if not jax.config.jax_compilation_cache_dir:
-        path = tempfile.mkdtemp(prefix="youla_test_jax_cache_")
-        atexit.register(shutil.rmtree, path, ignore_errors=True)
-        jax.config.update("jax_compilation_cache_dir", path)
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
-        jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
-    return jax.config.jax_compilation_cache_dir
-
-
-_session_compilation_cache()
+session_compilation_cache()
 
 TINY = ["--preset", "reference", "--seeds", "2", "--epochs", "4", "--eval-every", "2", "--eval-batch", "8",
         "--batch", "4", "--chunk", "2", "--horizon-s", "0.5", "--no-cache", "--quiet"]
 SEED_KEYS = {"seed", "final_loss", "loss_curve", "eval_cost", "collision_rate", "goal_rate", "failed", "certified",
              "stability_margin", "epochs_to_3"}
-
-
-@pytest.fixture(autouse=True)
-def _restore_jax_config():
-    """``main`` sets process-wide JAX options (matmul precision, cache); give other tests theirs back."""
-    names = ("jax_default_matmul_precision", "jax_compilation_cache_dir",
-             "jax_persistent_cache_min_compile_time_secs", "jax_persistent_cache_min_entry_size_bytes")
-    saved = {n: getattr(jax.config, n) for n in names}
-    yield
-    for n, v in saved.items():
-        jax.config.update(n, v)
-
-
-def snapshot(folder: Path) -> dict:
-    """{relative path: sha256} of every file under ``folder`` ({} when it does not exist)."""
-    folder = Path(folder)
-    if not folder.exists():
-        return {}
-    return {str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest()
-            for p in sorted(folder.rglob("*")) if p.is_file()}
 
 
 class Compiles(logging.Handler):

@@ -29,23 +29,14 @@ import jax
 import numpy as np
 import pytest
 
+from _util import session_compilation_cache, restore_jax_config, snapshot  # noqa: F401  (restore_jax_config is an autouse fixture)
+
 from train import app, cli, runio
 
 REPO = Path(__file__).resolve().parent.parent
 
 
-def _session_compilation_cache() -> str:
-    """One persistent compilation cache per test session (set before anything compiles)."""
-    if not jax.config.jax_compilation_cache_dir:
-        path = tempfile.mkdtemp(prefix="youla_test_jax_cache_")
-        atexit.register(shutil.rmtree, path, ignore_errors=True)
-        jax.config.update("jax_compilation_cache_dir", path)
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
-        jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
-    return jax.config.jax_compilation_cache_dir
-
-
-CACHE = _session_compilation_cache()
+CACHE = session_compilation_cache()
 
 # Long enough (240 epochs, ~20 ms each) that a signal sent at the first checkpoint lands mid-training.
 EPOCHS, EVAL_EVERY = 240, 40
@@ -64,26 +55,7 @@ TINY = tiny()
 ENV = {**os.environ, "JAX_ENABLE_X64": "1", "MPLBACKEND": "Agg", "PYTHONUNBUFFERED": "1"}
 
 
-@pytest.fixture(autouse=True)
-def _restore_jax_config():
-    """``main`` sets process-wide JAX options (matmul precision, cache); give other tests theirs back."""
-    names = ("jax_default_matmul_precision", "jax_compilation_cache_dir",
-             "jax_persistent_cache_min_compile_time_secs", "jax_persistent_cache_min_entry_size_bytes")
-    saved = {n: getattr(jax.config, n) for n in names}
-    yield
-    for n, v in saved.items():
-        jax.config.update(n, v)
-
-
 # ------------------------------------------------------------------------------------------------ helpers
-
-
-def snapshot(folder: Path) -> dict:
-    folder = Path(folder)
-    if not folder.exists():
-        return {}
-    return {str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest()
-            for p in sorted(folder.rglob("*")) if p.is_file()}
 
 
 def main_quiet(argv) -> tuple[int, str]:

@@ -23,6 +23,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from _util import session_compilation_cache
+
 from train import runio
 from youla_mjx import certificate, cost, dynamics, trainer
 from youla_mjx.policies import make_policy
@@ -30,18 +32,7 @@ from youla_mjx.rollout import rollout
 from youla_mjx.trainer import TrainConfig, train
 
 
-def _session_compilation_cache() -> str:
-    """One persistent compilation cache per test session (set before anything compiles)."""
-    if not jax.config.jax_compilation_cache_dir:
-        path = tempfile.mkdtemp(prefix="youla_test_jax_cache_")
-        atexit.register(shutil.rmtree, path, ignore_errors=True)
-        jax.config.update("jax_compilation_cache_dir", path)
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
-        jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
-    return jax.config.jax_compilation_cache_dir
-
-
-_session_compilation_cache()
+session_compilation_cache()
 
 # Chunks of this run: epochs 0-2, 2-3 (evaluation + checkpoint), 3-5, 5-6 (end: evaluation + checkpoint).
 BASE = TrainConfig(policy="mlp", preset="reference", seeds=3, epochs=6, batch=4, eval_batch=8, eval_every=3,

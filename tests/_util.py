@@ -1,0 +1,44 @@
+"""Helpers shared by the test modules (imported as ``_util``; pytest puts tests/ on sys.path)."""
+
+from __future__ import annotations
+
+import atexit
+import hashlib
+import shutil
+import tempfile
+from pathlib import Path
+
+import jax
+import pytest
+
+JAX_CLI_OPTIONS = ("jax_default_matmul_precision", "jax_compilation_cache_dir",
+                   "jax_persistent_cache_min_compile_time_secs", "jax_persistent_cache_min_entry_size_bytes")
+
+
+def session_compilation_cache() -> str:
+    """One persistent compilation cache per test session (set before anything compiles), removed at exit."""
+    if not jax.config.jax_compilation_cache_dir:
+        path = tempfile.mkdtemp(prefix="youla_test_jax_cache_")
+        atexit.register(shutil.rmtree, path, ignore_errors=True)
+        jax.config.update("jax_compilation_cache_dir", path)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+        jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    return jax.config.jax_compilation_cache_dir
+
+
+@pytest.fixture(autouse=True)
+def restore_jax_config():
+    """``cli.main`` sets process-wide JAX options (matmul precision, cache); give other tests theirs back."""
+    saved = {n: getattr(jax.config, n) for n in JAX_CLI_OPTIONS}
+    yield
+    for n, v in saved.items():
+        jax.config.update(n, v)
+
+
+def snapshot(folder: Path) -> dict:
+    """{relative path: sha256} of every file under ``folder`` ({} when it does not exist)."""
+    folder = Path(folder)
+    if not folder.exists():
+        return {}
+    return {str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(folder.rglob("*")) if p.is_file()}
