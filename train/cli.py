@@ -85,6 +85,8 @@ class RunArgs:
     cache_dir: Optional[Path] = None
     no_cache: bool = False
     matmul_precision: str = "highest"
+    distributed: bool = False
+    """Multi-host: jax.distributed.initialize() first (docs/benchmarks.md, 'Several hosts')."""
     rerun_connect: Optional[str] = None
     """Also stream the recording to a viewer at this loopback address (e.g. rerun+http://127.0.0.1:9876/proxy)."""
     rerun_spawn: bool = False
@@ -150,7 +152,8 @@ def run_training(a: RunArgs, policies: list[str], kind: str) -> None:
 
     base = _base_config(a, policies[0])
     configs = app.class_configs(base, policies)
-    jax_info = setup_jax(cache_dir=a.cache_dir, no_cache=a.no_cache, matmul_precision=a.matmul_precision)
+    jax_info = setup_jax(cache_dir=a.cache_dir, no_cache=a.no_cache, matmul_precision=a.matmul_precision,
+                         distributed=a.distributed)
     cartpole = app.load_model(a.model)
     run_config = app.run_config_dict(base, policies, cartpole, {
         "matmul_precision": jax_info["matmul_precision"], "kind": kind})
