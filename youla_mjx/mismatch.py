@@ -14,7 +14,8 @@ For every (variant, seed) one compiled program computes, on the held-out initial
   [1/s], negative is stable; ``certified`` = margin < 0 and the origin is an equilibrium of the loop
   (residual <= ``certificate.EQUILIBRIUM_TOL``);
 * ``eval_cost`` (mean training-horizon cost), ``collision_rate`` (tip inside an obstacle at any sample),
-  ``goal_rate``, and ``diverged`` (any rollout with a non-finite state or |x| > ``trainer.DIVERGENCE_BOUND``).
+  ``goal_rate``, and ``diverged`` (any rollout that left |x| <= ``rollout.DIVERGENCE_BOUND``: the divergence
+  guard of :func:`youla_mjx.rollout.rollout` froze it there).
 
 The program is ``jit(vmap_G(vmap_S(evaluate)))``: vmap over the grid points with the ``in_axes`` tree of
 ``mjx_variants`` (only the changed model fields are batched), over the seeds' stacked parameters, and over the

@@ -7,6 +7,15 @@
 
 The carry is ``(x_k, cont_k, disc_{k-1})``; one step is :func:`closed_loop_step`, which the stability
 certificate linearizes too, so the certified map is exactly the simulated one.
+
+Divergence guard: a closed loop that is unstable (a true plant far from the observer's nominal model, say)
+grows exponentially and overflows float32 within a few seconds; one such rollout makes the batch loss and
+its gradient NaN, and training against randomized plants could then never take a step. :func:`rollout`
+therefore *freezes* a rollout at its last state inside ``bound`` (every entry of x and of the controller
+state finite and ``|.| <= bound``) and flags it (``Trajectory.ok``). The frozen rollout keeps paying the
+running cost of that state, so its loss is large but finite and its gradient (through the steps before the
+freeze, whose sensitivities are capped by the bound) points away from divergence. Rollouts that stay inside
+the bound -- every stable one -- are computed exactly as without the guard.
 """
 
 from __future__ import annotations
@@ -19,14 +28,28 @@ import jax.numpy as jnp
 from youla_mjx.policies import Context, Policy
 
 
+DIVERGENCE_BOUND = 1e3
+
+
 class Trajectory(NamedTuple):
     """``x`` (N+1, 4) states at t = k dt; ``u`` (N, 1) controls held over [t_k, t_k+1); ``xhat`` (N+1, 4)
-    the observer estimate (Youla classes; a copy of ``x`` otherwise); ``gate`` (N, 1) the MAD factor D."""
+    the observer estimate (Youla classes; a copy of ``x`` otherwise); ``gate`` (N, 1) the MAD factor D;
+    ``ok`` (N,) False from the step at which the divergence guard froze the rollout on."""
 
     x: jnp.ndarray
     u: jnp.ndarray
     xhat: jnp.ndarray
     gate: jnp.ndarray
+    ok: jnp.ndarray
+
+
+def _inside(tree, bound):
+    return jnp.all(jnp.stack([jnp.all(jnp.isfinite(a) & (jnp.abs(a) <= bound)) for a in jax.tree.leaves(tree)]))
+
+
+def diverged(tr: Trajectory, bound: float = DIVERGENCE_BOUND):
+    """A rollout diverged: the guard froze it, or (``bound`` raised) a state is non-finite or beyond ``bound``."""
+    return jnp.any(~tr.ok) | jnp.any(~jnp.isfinite(tr.x)) | jnp.any(jnp.abs(tr.x) > bound)
 
 
 def closed_loop_step(policy: Policy, ctx: Context, plant, params, carry):
@@ -57,19 +80,24 @@ def closed_loop_step(policy: Policy, ctx: Context, plant, params, carry):
     return (x1, c1, disc), (u, policy.gate(disc))
 
 
-def rollout(policy: Policy, ctx: Context, plant, params, x0, n_steps: int, *, remat: bool = False) -> Trajectory:
+def rollout(policy: Policy, ctx: Context, plant, params, x0, n_steps: int, *, remat: bool = False,
+            bound: float = DIVERGENCE_BOUND) -> Trajectory:
     """Simulate ``n_steps`` control steps from ``x0`` (shape (4,)). ``remat`` wraps the step in
-    ``jax.checkpoint`` (recompute in the backward pass: memory O(1) in the RK stages per step)."""
+    ``jax.checkpoint`` (recompute in the backward pass: memory O(1) in the RK stages per step). ``bound``:
+    the divergence guard (module docstring); ``float('inf')`` still freezes at the first non-finite state."""
     state = policy.init_state(x0, ctx)
 
     def body(carry, _):
         x, cont, _ = carry
         new, (u, gate) = closed_loop_step(policy, ctx, plant, params, carry)
+        ok = _inside(new[:2], bound)
+        new = jax.tree.map(lambda a, b: jnp.where(ok, a, b), new, carry)
         xhat = cont[:4] if policy.has_observer else x
-        return new, (x, u, xhat, gate)
+        return new, (x, u, xhat, gate, ok)
 
     if remat:
         body = jax.checkpoint(body)
-    (xN, cN, _), (xs, us, xh, gs) = jax.lax.scan(body, (x0, state.cont, state.disc), None, length=n_steps)
+    (xN, cN, _), (xs, us, xh, gs, ok) = jax.lax.scan(body, (x0, state.cont, state.disc), None, length=n_steps)
     xhN = cN[:4] if policy.has_observer else xN
-    return Trajectory(x=jnp.concatenate([xs, xN[None]]), u=us, xhat=jnp.concatenate([xh, xhN[None]]), gate=gs)
+    return Trajectory(x=jnp.concatenate([xs, xN[None]]), u=us, xhat=jnp.concatenate([xh, xhN[None]]), gate=gs,
+                      ok=ok)

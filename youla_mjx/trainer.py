@@ -33,7 +33,7 @@ from youla_mjx import certificate, cost, plant as plant_lib, sharding
 from youla_mjx.cost import CostWeights
 from youla_mjx.model import CartPole
 from youla_mjx.policies import LEARNABLE, POLICIES, Context, make_context, make_policy, count_params
-from youla_mjx.rollout import rollout
+from youla_mjx.rollout import DIVERGENCE_BOUND, diverged, rollout  # noqa: F401  (re-exported)
 
 EVAL_KEY_OFFSET = 1_000_003
 LOSS_THRESHOLD = 3.0  # the paper's sample-efficiency measure: first epoch with loss below 3.0
@@ -244,7 +244,7 @@ class Problem:
             L = self.plant.tip_length(pp)
             c = cost.trajectory_cost(tr.x[:N + 1], tr.u[:N], self.plant.dt, self.task, L, self.weights)
             return (c, cost.collided(tr.x, self.task, L), cost.reached_goal(tr.x, self.plant.dt),
-                    diverged(tr.x), tr)
+                    diverged(tr), tr)
 
         c, col, goal, div, tr = jax.vmap(one, in_axes=(0, p_axes))(x0s, pparams)
         metrics = {"cost": jnp.mean(c), "collision_rate": jnp.mean(col), "goal_rate": jnp.mean(goal),
@@ -253,12 +253,6 @@ class Problem:
         return metrics, show
 
 
-DIVERGENCE_BOUND = 1e3
-
-
-def diverged(xs):
-    """A rollout diverged: a non-finite state, or |x| beyond ``DIVERGENCE_BOUND`` at any sample."""
-    return jnp.any(~jnp.isfinite(xs)) | jnp.any(jnp.abs(xs) > DIVERGENCE_BOUND)
 
 
 def make_optimizer(lr: float):
