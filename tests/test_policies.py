@@ -342,3 +342,57 @@ def test_rollout_gradient_plain(name, cartpole, ctx):
     _assert_every_entry_moves(g, name)
     batch = lambda a: jnp.stack([fns["loss"](jax.tree.map(lambda l: l[0], a), x0)])
     _fd_check(batch, _stack([arrays]), _stack([g]), np.random.default_rng(1), name)
+
+
+# --------------------------------------------------------------------------------------------------------------
+# divergence guard (youla_mjx.rollout): an unstable loop is frozen inside the bound, a stable one is untouched
+
+
+@pytest.fixture(scope="module")
+def guard_setup(cartpole):
+    from youla_mjx.plant import scale_phys
+
+    ctx = make_context(cartpole)
+    plant = AnalyticPlant(cartpole.dt)
+    policy = make_policy("youla", key=jax.random.PRNGKey(3))
+    arrays, static = eqx.partition(policy, eqx.is_inexact_array)
+    x0 = jnp.asarray(X0S[0])
+
+    def run(arrays, phys, bound):
+        return rollout.rollout(eqx.combine(arrays, static), ctx, plant, phys, x0, 200, bound=bound)
+
+    run = eqx.filter_jit(run)
+    # The observer keeps the nominal model; a cart twice as heavy destabilizes u = K x_hat within 5 s.
+    return run, arrays, cartpole.phys, scale_phys(cartpole.phys, {"cart_mass": 2.0})
+
+
+def test_guard_leaves_a_stable_rollout_bit_identical(guard_setup):
+    run, arrays, nominal, _ = guard_setup
+    guarded, raw = run(arrays, nominal, rollout.DIVERGENCE_BOUND), run(arrays, nominal, None)
+    assert bool(np.all(guarded.ok)) and not bool(rollout.diverged(guarded))
+    for a, b in zip(guarded[:4], raw[:4]):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_guard_freezes_a_diverging_rollout_inside_the_bound_with_finite_gradients(guard_setup):
+    run, arrays, _, heavy = guard_setup
+    raw = run(arrays, heavy, None)
+    assert np.nanmax(np.abs(np.asarray(raw.x))) > 1e6          # the raw loop really diverges
+    bound = rollout.DIVERGENCE_BOUND
+    tr = run(arrays, heavy, bound)
+    ok, x = np.asarray(tr.ok), np.asarray(tr.x)
+    k = int(np.argmin(ok))                                       # first frozen step
+    assert not ok.all() and not ok[k:].any() and ok[:k].all()    # frozen for good once frozen
+    assert np.all(np.isfinite(x)) and np.abs(x).max() <= bound
+    np.testing.assert_array_equal(x[:k + 1], np.asarray(raw.x)[:k + 1])   # identical up to the freeze
+    assert np.all(x[k + 1:] == x[k])                             # then held at the last state inside
+    assert bool(rollout.diverged(tr))
+
+    def loss(a, bound):
+        return jnp.sum(run(a, heavy, bound).x ** 2)
+
+    g = jax.grad(loss)(arrays, bound)
+    assert all(np.all(np.isfinite(np.asarray(leaf))) for leaf in jax.tree.leaves(g))
+    assert any(np.any(np.asarray(leaf) != 0) for leaf in jax.tree.leaves(g))
+    g_raw = jax.grad(loss)(arrays, None)
+    assert not all(np.all(np.isfinite(np.asarray(leaf))) for leaf in jax.tree.leaves(g_raw))

@@ -350,12 +350,13 @@ def test_debug_nans_reports_the_first_nonfinite_step(poisoned_run, cartpole):
     first = d["first_nonfinite_state"]
     assert first["t"] == pytest.approx(first["step"] * cartpole.dt)
     assert "first_nonfinite_gradient" in d and d["first_nonfinite_gradient"]["step"] <= first["step"]
+    assert d["first_guard_freeze"]["step"] <= first["step"]   # where the guarded training rollout froze
     # Check the report against a rollout of the poisoned seed-1 policy from the reported initial state.
     problem = trainer.Problem(BASE, cartpole)
     _, static = trainer.init_policies(problem)
     policy = eqx.combine(jax.tree.map(lambda a: jnp.asarray(a[1]), start.params), static)
     xs = np.asarray(rollout(policy, problem.ctx, problem.plant, problem.nominal_params,
-                            jnp.asarray(first["x0"]), problem.n_steps).x)
+                            jnp.asarray(first["x0"]), problem.n_steps, bound=None).x)  # the raw dynamics
     k = first["step"]
     assert not np.all(np.isfinite(xs[k])) and np.all(np.isfinite(xs[:k]))
     np.testing.assert_array_equal(xs[k - 1], first["state_before"])

@@ -78,6 +78,10 @@ class RunArgs:
     """Epochs per compiled call."""
     remat: bool = False
     """jax.checkpoint over rollout steps (less memory, more compute)."""
+    clip_norm: Optional[float] = None
+    """Clip each seed's gradient to this global norm before Adam (off by default; helps --randomize)."""
+    divergence_bound: float = 1e3
+    """A rollout whose state leaves |x| <= this bound is frozen there and counted as diverged."""
     debug_nans: bool = False
     """Report the first time step and state at which a rollout or its gradient stopped being finite."""
     quick: bool = False
@@ -144,7 +148,8 @@ def _base_config(a: RunArgs, policy: str):
         policy=policy, plant=a.plant, preset=a.preset, seeds=q.get("seeds", a.seeds), epochs=q.get("epochs", a.epochs),
         lr=a.lr, batch=a.batch, eval_every=q.get("eval_every", a.eval_every),
         eval_batch=q.get("eval_batch", a.eval_batch), horizon_s=a.horizon_s, weights=weights, seed=a.seed,
-        chunk=a.chunk, remat=a.remat, randomize=parse_randomize(a.randomize), debug_nans=a.debug_nans).validate()
+        chunk=a.chunk, remat=a.remat, randomize=parse_randomize(a.randomize), debug_nans=a.debug_nans,
+        clip_norm=a.clip_norm, divergence_bound=a.divergence_bound).validate()
 
 
 def run_training(a: RunArgs, policies: list[str], kind: str) -> None:

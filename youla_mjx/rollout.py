@@ -81,17 +81,21 @@ def closed_loop_step(policy: Policy, ctx: Context, plant, params, carry):
 
 
 def rollout(policy: Policy, ctx: Context, plant, params, x0, n_steps: int, *, remat: bool = False,
-            bound: float = DIVERGENCE_BOUND) -> Trajectory:
+            bound: float | None = DIVERGENCE_BOUND) -> Trajectory:
     """Simulate ``n_steps`` control steps from ``x0`` (shape (4,)). ``remat`` wraps the step in
     ``jax.checkpoint`` (recompute in the backward pass: memory O(1) in the RK stages per step). ``bound``:
-    the divergence guard (module docstring); ``float('inf')`` still freezes at the first non-finite state."""
+    the divergence guard (module docstring); ``float('inf')`` still freezes at the first non-finite state,
+    ``None`` turns the guard off (the raw dynamics, for diagnostics)."""
     state = policy.init_state(x0, ctx)
 
     def body(carry, _):
         x, cont, _ = carry
         new, (u, gate) = closed_loop_step(policy, ctx, plant, params, carry)
-        ok = _inside(new[:2], bound)
-        new = jax.tree.map(lambda a, b: jnp.where(ok, a, b), new, carry)
+        if bound is None:
+            ok = jnp.ones((), bool)
+        else:
+            ok = _inside(new[:2], bound)
+            new = jax.tree.map(lambda a, b: jnp.where(ok, a, b), new, carry)
         xhat = cont[:4] if policy.has_observer else x
         return new, (x, u, xhat, gate, ok)
 

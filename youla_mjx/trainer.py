@@ -64,6 +64,8 @@ class TrainConfig:
     randomize_pool: int = 256
     policy_kwargs: tuple[tuple[str, int | float], ...] = ()
     debug_nans: bool = False
+    clip_norm: float | None = None    # clip each seed's gradient to this global norm before Adam (None: off)
+    divergence_bound: float = 1e3     # rollouts freeze once |x| leaves this bound (rollout.rollout)
 
     def cost_weights(self) -> CostWeights:
         return CostWeights(*self.weights) if self.weights is not None else cost.PRESETS[self.preset]
@@ -81,7 +83,7 @@ class TrainConfig:
             v = getattr(self, name)
             if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < 1:
                 raise ValueError(f"{name}: must be an integer >= 1, got {v!r}")
-        for name in ("lr", "horizon_s", "x0_std"):
+        for name in ("lr", "horizon_s", "x0_std", "divergence_bound"):
             v = getattr(self, name)
             if not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
                 raise ValueError(f"{name}: must be a finite number > 0, got {v!r}")
@@ -97,6 +99,9 @@ class TrainConfig:
             plant_lib.check_scales({name: [lo, hi]})
             if lo > hi:
                 raise ValueError(f"randomize: {name}={lo}:{hi} has lo > hi")
+        if self.clip_norm is not None and not (isinstance(self.clip_norm, (int, float))
+                                                and math.isfinite(self.clip_norm) and self.clip_norm > 0):
+            raise ValueError(f"clip_norm: must be a finite number > 0 or None, got {self.clip_norm!r}")
         if self.randomize and self.plant != "mjx":
             raise ValueError("randomize: domain randomization trains against MJX true plants (use --plant mjx)")
         if not isinstance(self.seed, int) or self.seed < 0:
@@ -104,9 +109,17 @@ class TrainConfig:
         return self
 
     def to_dict(self) -> dict:
+        """The config as written beside checkpoints. Fields added after the first runs (``LATE_DEFAULTS``)
+        appear only when they differ from their default, so the runs made before them still resume and load."""
         d = dataclasses.asdict(self)
+        for k, v in LATE_DEFAULTS.items():
+            if d[k] == v:
+                del d[k]
         d["cost_weights"] = self.cost_weights()._asdict()
         return d
+
+
+LATE_DEFAULTS = {"clip_norm": None, "divergence_bound": 1e3}
 
 
 class TrainState(NamedTuple):
@@ -220,7 +233,8 @@ class Problem:
 
     # cost --------------------------------------------------------------------------------------------
     def rollout_cost(self, policy, x0, pparams, n_steps=None):
-        tr = rollout(policy, self.ctx, self.plant, pparams, x0, n_steps or self.n_steps, remat=self.config.remat)
+        tr = rollout(policy, self.ctx, self.plant, pparams, x0, n_steps or self.n_steps, remat=self.config.remat,
+                     bound=self.config.divergence_bound)
         return cost.trajectory_cost(tr.x, tr.u, self.plant.dt, self.task, self.plant.tip_length(pparams),
                                     self.weights)
 
@@ -240,11 +254,11 @@ class Problem:
         N = self.n_steps
 
         def one(x0, pp):
-            tr = rollout(policy, self.ctx, self.plant, pp, x0, self.n_eval_steps)
+            tr = rollout(policy, self.ctx, self.plant, pp, x0, self.n_eval_steps, bound=self.config.divergence_bound)
             L = self.plant.tip_length(pp)
             c = cost.trajectory_cost(tr.x[:N + 1], tr.u[:N], self.plant.dt, self.task, L, self.weights)
             return (c, cost.collided(tr.x, self.task, L), cost.reached_goal(tr.x, self.plant.dt),
-                    diverged(tr), tr)
+                    diverged(tr, self.config.divergence_bound), tr)
 
         c, col, goal, div, tr = jax.vmap(one, in_axes=(0, p_axes))(x0s, pparams)
         metrics = {"cost": jnp.mean(c), "collision_rate": jnp.mean(col), "goal_rate": jnp.mean(goal),
@@ -255,9 +269,13 @@ class Problem:
 
 
 
-def make_optimizer(lr: float):
-    """Adam with non-finite updates skipped (and counted) by ``optax.apply_if_finite``."""
-    return optax.apply_if_finite(optax.adam(lr), max_consecutive_errors=2 ** 30)
+def make_optimizer(lr: float, clip_norm: float | None = None):
+    """Adam with non-finite updates skipped (and counted) by ``optax.apply_if_finite``; with ``clip_norm``,
+    the gradient is first clipped to that global norm (``optax.clip_by_global_norm``), which keeps the
+    exploding gradients of nearly diverged rollouts (randomized plants) from throwing the parameters off."""
+    inner = optax.adam(lr) if clip_norm is None else optax.chain(optax.clip_by_global_norm(clip_norm),
+                                                                 optax.adam(lr))
+    return optax.apply_if_finite(inner, max_consecutive_errors=2 ** 30)
 
 
 def init_policies(problem: Problem, n_seeds: int | None = None):
@@ -277,7 +295,7 @@ def init_policies(problem: Problem, n_seeds: int | None = None):
 
 def init_state(problem: Problem, params) -> TrainState:
     cfg = problem.config
-    opt = make_optimizer(cfg.lr)
+    opt = make_optimizer(cfg.lr, cfg.clip_norm)
     opt_state = jax.vmap(opt.init)(params)
     E, S = cfg.epochs, cfg.seeds
     nan = jnp.full((E, S), jnp.nan, problem.dtype)
@@ -293,7 +311,7 @@ def make_train_chunk(problem: Problem, static, plan: "sharding.Plan | None" = No
     ``plan.place``.
     """
     cfg = problem.config
-    opt = make_optimizer(cfg.lr)
+    opt = make_optimizer(cfg.lr, cfg.clip_norm)
 
     def seed_epoch(params, opt_state, s, epoch):
         key = problem.seed_key(s)
@@ -368,8 +386,10 @@ def lqr_losses(problem: Problem, epoch: int):
 def nonfinite_diagnostics(problem: Problem, static, params_seed, seed: int, epoch: int) -> dict:
     """Where the rollout or its sensitivity first stops being finite, for one seed at one epoch.
 
-    Re-runs the epoch's batch forward; the forward-mode tangent of every state along a random parameter
-    direction (``jax.jvp``) finds the first step at which the gradient information goes non-finite.
+    Re-runs the epoch's batch forward without the divergence guard (the raw dynamics); the forward-mode
+    tangent of every state along a random parameter direction (``jax.jvp``) finds the first step at which
+    the gradient information goes non-finite. ``first_guard_freeze``: the first step at which the guarded
+    training rollout would have frozen (a state beyond ``divergence_bound``).
     """
     policy = eqx.combine(params_seed, static)
     key = problem.seed_key(seed)
@@ -378,7 +398,7 @@ def nonfinite_diagnostics(problem: Problem, static, params_seed, seed: int, epoc
     tangent = jax.tree.map(lambda a: jax.random.normal(jax.random.PRNGKey(0), a.shape, a.dtype), params_seed)
 
     def traj(p, x0, ppi):
-        return rollout(eqx.combine(p, static), problem.ctx, problem.plant, ppi, x0, problem.n_steps).x
+        return rollout(eqx.combine(p, static), problem.ctx, problem.plant, ppi, x0, problem.n_steps, bound=None).x
 
     @jax.jit
     def run():
@@ -389,13 +409,14 @@ def nonfinite_diagnostics(problem: Problem, static, params_seed, seed: int, epoc
     out = {"seed": seed, "epoch": epoch}
     bad_x = ~np.isfinite(xs).all(-1)    # (B, N+1)
     bad_t = ~np.isfinite(dxs).all(-1)
-    for name, bad in (("state", bad_x), ("gradient", bad_t)):
+    bad_g = bad_x | (np.abs(np.nan_to_num(xs, nan=np.inf)) > problem.config.divergence_bound).any(-1)
+    for name, bad in (("nonfinite_state", bad_x), ("nonfinite_gradient", bad_t), ("guard_freeze", bad_g)):
         if bad.any():
             b, k = np.argwhere(bad)[np.argmin(np.argwhere(bad)[:, 1])]
-            out[f"first_nonfinite_{name}"] = {"step": int(k), "t": float(k * problem.plant.dt),
+            out[f"first_{name}"] = {"step": int(k), "t": float(k * problem.plant.dt),
                                               "rollout": int(b), "x0": xs[b, 0].tolist(),
                                               "state_before": xs[b, max(k - 1, 0)].tolist()}
-    if len(out) == 2:
+    if not (bad_x.any() or bad_t.any()):
         out["note"] = "rollout and its tangent are finite: the non-finite value arises in the cost or update"
     return out
 
