@@ -47,13 +47,42 @@ SCRIPT = textwrap.dedent(r"""
 """)
 
 
-@pytest.fixture(scope="module")
-def result():
+SWEEP_SCRIPT = textwrap.dedent(r"""
+    import json
+    import equinox as eqx, jax, jax.numpy as jnp, numpy as np
+    from youla_mjx import mismatch, model, plant
+    from youla_mjx.policies import make_policy
+    from youla_mjx.trainer import TrainConfig
+
+    assert len(jax.devices()) == 4, jax.devices()
+    cfg = TrainConfig(policy="residual_mlp", plant="mjx", preset="reference", seeds=2, epochs=1, eval_batch=4,
+                      horizon_s=0.25, goal_factor=1)
+    problem = mismatch.mjx_problem(cfg, model.load())
+    pols = eqx.filter_vmap(lambda k: make_policy("residual_mlp", key=k, width=8))(
+        jax.vmap(jax.random.PRNGKey)(jnp.arange(2)))
+    params, static = eqx.partition(pols, eqx.is_inexact_array)
+    models, axes = plant.mjx_variants(problem.cartpole, {"pole_mass": np.array([0.5, 1.0, 2.0, 3.0, 4.0])})
+    out = {}
+    for name, devices in (("four", None), ("one", jax.devices()[:1])):
+        runner = mismatch.ClassSweep(problem, static, devices=devices)
+        m = runner(params, models, axes, chunk=2)   # chunk 2 -> 4 on 4 devices: 2 calls, the last padded
+        out[name] = {"metrics": {k: np.asarray(v).tolist() for k, v in m.items()},
+                     "devices": runner.last_devices}
+    print("RESULT" + json.dumps(out))
+""")
+
+
+def _run_4_devices(script):
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu")
-    proc = subprocess.run([sys.executable, "-c", SCRIPT], capture_output=True, text=True, env=env, timeout=900)
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=env, timeout=900)
     assert proc.returncode == 0, proc.stderr[-4000:]
     line = next(l for l in proc.stdout.splitlines() if l.startswith("RESULT"))
     return json.loads(line[len("RESULT"):])
+
+
+@pytest.fixture(scope="module")
+def result():
+    return _run_4_devices(SCRIPT)
 
 
 def test_seed_sharding_matches_single_device(result):
@@ -93,3 +122,14 @@ def test_plan_modes():
     assert sharding.plan(5, 6, devices=devs).mode == "replicated"
     with pytest.raises(ValueError, match="seeds do not split"):
         sharding.plan(5, 16, devices=devs, mode="seeds")
+
+
+def test_mismatch_grid_points_are_split_over_the_devices_with_the_same_numbers():
+    import numpy as np
+
+    r = _run_4_devices(SWEEP_SCRIPT)
+    assert r["four"]["devices"] == 4 and r["one"]["devices"] == 1
+    for k, one in r["one"]["metrics"].items():
+        assert np.shape(one) == (5, 2), k   # 5 grid points x 2 seeds, padding dropped
+        # float32; the margin comes from eigenvalues of two differently compiled programs (seen: 1.2e-5)
+        np.testing.assert_allclose(r["four"]["metrics"][k], one, rtol=1e-4, atol=1e-6, err_msg=k)

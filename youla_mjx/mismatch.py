@@ -50,6 +50,7 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 from mujoco import mjx
 
 from youla_mjx import certificate, plant as plant_lib
@@ -178,9 +179,14 @@ class ClassSweep:
     parameters, ``lqr``, counts as one seed) and ``models`` an ``mjx.Model`` whose ``in_axes == 0`` leaves
     have a leading axis G returns ``{metric: array (G, S)}`` (``METRICS``), float64 numpy. One compiled
     program per ``in_axes`` tree; grid points go through it ``chunk`` at a time.
+
+    ``devices`` (default: this process's devices): with several, every chunk's grid points are split over
+    them (``jax.sharding.NamedSharding`` on a 1-D mesh, chunk rounded up to a multiple of the device count;
+    params and the unbatched model fields replicated) -- independent points, so no communication and the
+    same numbers as on one device. ``last_devices``: how many devices held the last chunk's output.
     """
 
-    def __init__(self, problem: Problem, static, plant=None):
+    def __init__(self, problem: Problem, static, plant=None, devices=None):
         plant = problem.plant if plant is None else plant
         if not isinstance(plant, MjxPlant):
             raise ValueError(f"mismatch sweeps need an MJX true plant, got '{getattr(plant, 'name', plant)}' "
@@ -190,6 +196,18 @@ class ClassSweep:
         self.plant = plant
         self.margin = certificate.margin_fn(static, problem.ctx, plant, form="sampled")
         self._fns: dict = {}
+        devices = list(jax.local_devices() if devices is None else devices)
+        self.mesh = Mesh(np.asarray(devices), ("points",)) if len(devices) > 1 else None
+        self.last_devices = 1
+
+    def _place(self, params, models, in_axes):
+        """Split the batched model leaves over the mesh, replicate everything else (several devices)."""
+        if self.mesh is None:
+            return params, models
+        rep, split = NamedSharding(self.mesh, P()), NamedSharding(self.mesh, P("points"))
+        models = jax.tree.map(lambda leaf, ax: jax.device_put(leaf, rep if ax is None else split), models,
+                              in_axes, is_leaf=lambda x: x is None)
+        return jax.device_put(params, rep), models
 
     def _point_seed(self, p, pp):
         m, _ = self.problem.evaluate(eqx.combine(p, self.static), pparams=pp, n_show=0)
@@ -223,12 +241,15 @@ class ClassSweep:
         B = int(self.problem.eval_x0.shape[0])
         chunk = int(chunk or max(1, MAX_ROLLOUTS_PER_CALL // (S * B)))
         chunk = max(1, min(chunk, G))
+        if self.mesh is not None:
+            chunk = -(-chunk // self.mesh.size) * self.mesh.size
         fn = self._fn(in_axes, seeded)
         parts = []
         for start in range(0, G, chunk):
             idx = np.minimum(np.arange(start, start + chunk), G - 1)  # pad the last chunk: no recompile
             sub = plant_lib.index_variants(models, in_axes, jnp.asarray(idx))
-            out = fn(params, sub)
+            out = fn(*self._place(params, sub, in_axes))
+            self.last_devices = len(jax.tree.leaves(out)[0].sharding.device_set)
             n = min(chunk, G - start)
             parts.append({k: np.asarray(v, np.float64)[:n] for k, v in out.items()})
         return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
