@@ -390,3 +390,17 @@ def test_summary_schema(base_run):
         assert seed["epochs_to_3"] == (below[0] if below else None)
         assert seed["certified"] == (seed["stability_margin"] < 0
                                      and seed["equilibrium_residual"] <= certificate.EQUILIBRIUM_TOL)
+
+
+def test_clip_norm_clips_the_gradient_before_adam():
+    params = {"w": jnp.zeros(3)}
+    g = {"w": jnp.array([30.0, 40.0, 0.0])}        # global norm 50
+    for clip, expect in ((None, g["w"]), (1.0, g["w"] / 50.0)):
+        opt = trainer.make_optimizer(1e-3, clip)
+        _, state = opt.update(g, opt.init(params), params)
+        # Adam's first moment after one step is (1 - b1) times the gradient it was given
+        (mu,) = [s.mu for s in jax.tree.leaves(state.inner_state, is_leaf=lambda s: hasattr(s, "mu"))
+                 if hasattr(s, "mu")]
+        np.testing.assert_allclose(mu["w"], 0.1 * expect, rtol=1e-6)
+    assert TrainConfig(clip_norm=1.0).validate().to_dict()["clip_norm"] == 1.0
+    assert "clip_norm" not in TrainConfig().to_dict() and "divergence_bound" not in TrainConfig().to_dict()
