@@ -269,6 +269,10 @@ class Problem:
 
 
 
+# optax >= 0.2.5 names it optax.tree.norm (optax.global_norm warns there); older releases only have the latter
+_tree_norm = getattr(getattr(optax, "tree", None), "norm", None) or optax.global_norm
+
+
 def make_optimizer(lr: float, clip_norm: float | None = None):
     """Adam with non-finite updates skipped (and counted) by ``optax.apply_if_finite``; with ``clip_norm``,
     the gradient is first clipped to that global norm (``optax.clip_by_global_norm``), which keeps the
@@ -326,7 +330,7 @@ def make_train_chunk(problem: Problem, static, plan: "sharding.Plan | None" = No
         loss, grads = jax.value_and_grad(loss_fn)(params)
         updates, new_opt = opt.update(grads, opt_state, params)
         new_params = optax.apply_updates(params, updates)
-        gnorm = optax.global_norm(grads)
+        gnorm = _tree_norm(grads)
         skipped = ~(jnp.isfinite(gnorm) & jnp.isfinite(loss))
         return new_params, new_opt, loss, gnorm, skipped
 
