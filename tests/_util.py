@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import atexit
 import hashlib
+import logging
 import shutil
 import tempfile
 from pathlib import Path
@@ -42,3 +43,34 @@ def snapshot(folder: Path) -> dict:
         return {}
     return {str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest()
             for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+class CompileLog(logging.Handler):
+    """The 'Compiling ...' records that ``jax.log_compiles`` emits while active (``with CompileLog() as log``)."""
+
+    def __init__(self):
+        super().__init__(logging.DEBUG)
+        self.messages = []
+
+    def emit(self, record):
+        msg = record.getMessage()
+        if msg.startswith("Compiling "):
+            self.messages.append(msg)
+
+    @property
+    def names(self) -> list[str]:
+        """The compiled functions' names, e.g. ``jit(chunk)``."""
+        return [m.split()[1] for m in self.messages]
+
+    def count(self, name) -> int:
+        return sum(1 for m in self.messages if m.startswith(f"Compiling {name}") or f"jit({name})" in m)
+
+    def __enter__(self):
+        logging.getLogger("jax").addHandler(self)
+        self._ctx = jax.log_compiles(True)
+        self._ctx.__enter__()
+        return self
+
+    def __exit__(self, *exc):
+        self._ctx.__exit__(*exc)
+        logging.getLogger("jax").removeHandler(self)

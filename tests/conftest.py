@@ -11,6 +11,8 @@ jax.config.update("jax_enable_x64", True)
 import pytest  # noqa: E402
 
 from youla_mjx import model  # noqa: E402
+from youla_mjx.plant import AnalyticPlant  # noqa: E402
+from youla_mjx.policies import make_context  # noqa: E402
 
 
 @pytest.fixture(scope="session")
@@ -23,3 +25,15 @@ def cartpole() -> model.CartPole:
 def rigid_cartpole() -> model.CartPole:
     """The structural-mismatch variant with a uniform rigid pole, ``models/cartpole_rigid_pole.xml``."""
     return model.load(model.RIGID_POLE_MODEL)
+
+
+@pytest.fixture(scope="session")
+def ctx(cartpole):
+    """The nominal controller context (K and the observer's model)."""
+    return make_context(cartpole)
+
+
+@pytest.fixture(scope="session")
+def analytic_plants(cartpole) -> dict:
+    """``{form: plant}`` for the analytic model, exact: the RK4 neural ODE (continuous) and the sampled-data loop."""
+    return {"continuous": AnalyticPlant(cartpole.dt), "sampled": AnalyticPlant(cartpole.dt, continuous=False)}

@@ -1,32 +1,16 @@
 """`youla bench` and the no-silent-recompile guarantee of the trainer's compiled chunk."""
 
 import json
-import logging
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from _util import CompileLog
 from youla_mjx import trainer
 
 ROW_KEYS = {"plant", "policy", "batch", "seeds", "epoch_s", "compile_s", "steps_per_s", "peak_mem_mb", "device"}
-
-
-class CompileLog(logging.Handler):
-    """Counts the 'Compiling ...' records that ``jax.log_compiles`` emits, per jitted function name."""
-
-    def __init__(self):
-        super().__init__(logging.DEBUG)
-        self.messages = []
-
-    def emit(self, record):
-        msg = record.getMessage()
-        if msg.startswith("Compiling "):
-            self.messages.append(msg)
-
-    def count(self, name):
-        return sum(1 for m in self.messages if m.startswith(f"Compiling {name}") or f"jit({name})" in m)
 
 
 @pytest.mark.parametrize("plant", ["analytic", "mjx"])
@@ -37,23 +21,17 @@ def test_epochs_after_the_first_reuse_the_compiled_chunk(cartpole, plant):
     params, static = trainer.init_policies(problem)
     state = trainer.init_state(problem, params)
     chunk = trainer.make_train_chunk(problem, static)
-    log = CompileLog()
-    logger = logging.getLogger("jax")
-    logger.addHandler(log)
-    try:
-        with jax.log_compiles(True):
-            state = chunk(state, jnp.int32(2))      # epoch 1-2: compiles once
-            jax.block_until_ready(state)
-            first = log.count("chunk")
-            state = chunk(state, jnp.int32(1))      # a short chunk: n is traced, same program
-            entries = chunk._cache_size()
-            # what a resume from a checkpoint passes in: host numpy arrays of the same dtypes (a second
-            # dispatch-cache entry for the argument kind, but the same executable: no compile logged)
-            state = jax.tree.map(np.asarray, state)
-            state = chunk(state, jnp.int32(2))
-            jax.block_until_ready(state)
-    finally:
-        logger.removeHandler(log)
+    with CompileLog() as log:
+        state = chunk(state, jnp.int32(2))      # epoch 1-2: compiles once
+        jax.block_until_ready(state)
+        first = log.count("chunk")
+        state = chunk(state, jnp.int32(1))      # a short chunk: n is traced, same program
+        entries = chunk._cache_size()
+        # what a resume from a checkpoint passes in: host numpy arrays of the same dtypes (a second
+        # dispatch-cache entry for the argument kind, but the same executable: no compile logged)
+        state = jax.tree.map(np.asarray, state)
+        state = chunk(state, jnp.int32(2))
+        jax.block_until_ready(state)
     assert first == 1, log.messages
     assert log.count("chunk") == 1, log.messages  # epoch 2 onward: no recompiles
     assert entries == 1

@@ -23,8 +23,8 @@ from mujoco import mjx
 
 from youla_mjx import certificate, dynamics, plant as plant_lib
 from youla_mjx.model import PhysParams
-from youla_mjx.plant import AnalyticPlant, MjxPlant
-from youla_mjx.policies import make_context, make_policy
+from youla_mjx.plant import MjxPlant
+from youla_mjx.policies import make_policy
 from youla_mjx.rollout import closed_loop_step
 
 from train.certify_app import CertifyArgs, run
@@ -88,27 +88,16 @@ def youla_spectrum(pol, A, B, K):
 
 
 @pytest.fixture(scope="module")
-def ctx(cartpole):
-    return make_context(cartpole)
-
-
-@pytest.fixture(scope="module")
-def analytic(cartpole):
-    """``{form: plant}``: the RK4 neural ODE (continuous) and the sampled-data loop, exact model."""
-    return {"continuous": AnalyticPlant(cartpole.dt), "sampled": AnalyticPlant(cartpole.dt, continuous=False)}
-
-
-@pytest.fixture(scope="module")
 def mjx_plant(cartpole):
     pl = MjxPlant(cartpole)
     return pl, pl.nominal_params()
 
 
 @pytest.fixture(scope="module")
-def lqr_margin(cartpole, ctx, analytic):
+def lqr_margin(cartpole, ctx, analytic_plants):
     """The certificate margin of u = K x: the plant modes that every Youla loop contains."""
     return {form: certificate.certify(make_policy("lqr", key=None), ctx, pl, cartpole.phys).margin
-            for form, pl in analytic.items()}
+            for form, pl in analytic_plants.items()}
 
 
 @pytest.fixture(scope="module")
@@ -124,11 +113,11 @@ def youla_draws():
 
 
 @pytest.fixture(scope="module")
-def analytic_margin_fns(ctx, analytic, youla_draws):
+def analytic_margin_fns(ctx, analytic_plants, youla_draws):
     """``{(name, form): jit(vmap(margin_fn))}`` on the analytic plants, batched over parameter sets."""
     return {(name, form): jax.jit(jax.vmap(certificate.margin_fn(youla_draws[name, WILD[0]][1], ctx, pl, form=form),
                                            in_axes=(0, None)))
-            for name in YOULA for form, pl in analytic.items()}
+            for name in YOULA for form, pl in analytic_plants.items()}
 
 
 @pytest.fixture(scope="module")
@@ -182,11 +171,11 @@ def test_youla_certified_for_every_draw(name, form, analytic_margins, youla_draw
     assert np.max(analytic_margins[name, form, "redrawn"][0]) > -eps - 1e-3
 
 
-def test_margin_fn_agrees_with_certify(cartpole, ctx, analytic, youla_draws, analytic_margins):
+def test_margin_fn_agrees_with_certify(cartpole, ctx, analytic_plants, youla_draws, analytic_margins):
     """The batched ``margin_fn`` and the numpy ``certify`` give one verdict and margin for the same draw."""
     arrays, static = youla_draws["youla_mad", "scaled"]
     for i in range(2):
-        cert = certificate.certify(one(arrays, static, i), ctx, analytic["continuous"], cartpole.phys)
+        cert = certificate.certify(one(arrays, static, i), ctx, analytic_plants["continuous"], cartpole.phys)
         assert cert.certified and cert.form == "continuous"
         np.testing.assert_allclose(cert.margin, analytic_margins["youla_mad", "continuous", "scaled"][0][i],
                                    rtol=1e-12, atol=1e-12)
@@ -196,7 +185,7 @@ def test_margin_fn_agrees_with_certify(cartpole, ctx, analytic, youla_draws, ana
     arrays, static = youla_draws["youla_mad", "extreme"]
     want = analytic_margins["youla_mad", "continuous", "extreme"][0]
     for i in range(2):
-        cert = certificate.certify(one(arrays, static, i), ctx, analytic["continuous"], cartpole.phys)
+        cert = certificate.certify(one(arrays, static, i), ctx, analytic_plants["continuous"], cartpole.phys)
         assert cert.certified and abs(cert.margin - want[i]) < MARGIN_ATOL["extreme"]
 
 
@@ -241,10 +230,10 @@ def test_model_mismatch_changes_the_certificate(cartpole, ctx, mjx_plant, mjx_ma
 # baselines are not certified by construction
 
 
-def test_residual_mlp_not_certified_for_wild_weights(cartpole, ctx, analytic):
+def test_residual_mlp_not_certified_for_wild_weights(cartpole, ctx, analytic_plants):
     """residual_mlp: with wild weights the origin is no equilibrium (biases), and even with the biases removed
     the linearization is unstable for many draws: stability is not built in."""
-    pl = analytic["continuous"]
+    pl = analytic_plants["continuous"]
     arrays, static = draw("residual_mlp", N_DRAWS, 5, "redrawn")
     f = jax.jit(jax.vmap(certificate.margin_fn(static, ctx, pl, form="continuous"), in_axes=(0, None)))
     margin, residual = (np.asarray(v) for v in f(arrays, cartpole.phys))
@@ -270,7 +259,7 @@ def test_residual_mlp_not_certified_for_wild_weights(cartpole, ctx, analytic):
 
 
 @pytest.mark.parametrize("name", YOULA)
-def test_continuous_spectrum_is_theorem_1(name, cartpole, ctx, analytic):
+def test_continuous_spectrum_is_theorem_1(name, cartpole, ctx, analytic_plants):
     """With the MAD gate held, the closed-loop Jacobian at the origin has exactly the eigenvalues of
     A + g(0) K, Lambda_x and Lambda_q (continuous time), also for wild weights."""
     A, B = dynamics.linearize(cartpole.phys)
@@ -280,17 +269,17 @@ def test_continuous_spectrum_is_theorem_1(name, cartpole, ctx, analytic):
         if i >= 2:
             arrays, static = draw(name, 1, 40 + i, "scaled")
             pol = one(arrays, static, 0)
-        J, res, _, form = certificate.linearize(pol, ctx, analytic["continuous"], cartpole.phys)
+        J, res, _, form = certificate.linearize(pol, ctx, analytic_plants["continuous"], cartpole.phys)
         assert form == "continuous" and J.shape == (4 + pol.n_cont,) * 2
         np.testing.assert_array_equal(res, 0.0)
         want = youla_spectrum(pol, A, B, K)
         assert match_spectra(np.linalg.eigvals(J), want) <= 1e-7 * np.max(np.abs(want))
 
 
-def test_spectrum_does_not_depend_on_the_gate(cartpole, ctx, analytic):
+def test_spectrum_does_not_depend_on_the_gate(cartpole, ctx, analytic_plants):
     """Whatever value the MAD gate's LSTM state holds, the spectrum is that of Theorem 1: D enters the
     Jacobian only through D dh_q, which couples (q, x - x_hat) into x but never x into (q, x - x_hat)."""
-    pl = analytic["continuous"]
+    pl = analytic_plants["continuous"]
     A, B = dynamics.linearize(cartpole.phys)
     pol = make_policy("youla_mad", key=jax.random.PRNGKey(0))
     z0 = jnp.zeros(4 + pol.n_cont)
@@ -312,11 +301,11 @@ def test_spectrum_does_not_depend_on_the_gate(cartpole, ctx, analytic):
 
 
 @pytest.mark.parametrize("form", [pytest.param("continuous", marks=pytest.mark.slow), "sampled"])
-def test_mad_lstm_block_is_exogenous(form, cartpole, ctx, analytic):
+def test_mad_lstm_block_is_exogenous(form, cartpole, ctx, analytic_plants):
     """youla_mad: the Jacobian of the full one-step map over (x, cont, lstm_state) is block lower triangular:
     the LSTM state does not move (x, x_hat, q) at the origin (h_q(0) = 0), while x drives the LSTM. The
     verdict block is the certificate's, and the LSTM block's spectrum is reported apart (exo_margin)."""
-    pl = analytic[form]
+    pl = analytic_plants[form]
     pol = make_policy("youla_mad", key=jax.random.PRNGKey(1))
     nz = 4 + pol.n_cont
 
@@ -327,8 +316,8 @@ def test_mad_lstm_block_is_exogenous(form, cartpole, ctx, analytic):
             return jnp.concatenate([x1, c1, d1])
         return jax.jacfwd(step)(jnp.concatenate([jnp.zeros(nz), disc]))
 
-    cert = certificate.certify(pol, ctx, analytic["sampled"], cartpole.phys, form="sampled")
-    J_cert, _, exo_cert, _ = certificate.linearize(pol, ctx, analytic["sampled"], cartpole.phys, form="sampled")
+    cert = certificate.certify(pol, ctx, analytic_plants["sampled"], cartpole.phys, form="sampled")
+    J_cert, _, exo_cert, _ = certificate.linearize(pol, ctx, analytic_plants["sampled"], cartpole.phys, form="sampled")
     rng = np.random.default_rng(2)
     for disc in [np.zeros(pol.n_disc), rng.normal(size=pol.n_disc)]:
         J = np.asarray(full_jacobian(jnp.asarray(disc)))
@@ -348,19 +337,19 @@ def test_mad_lstm_block_is_exogenous(form, cartpole, ctx, analytic):
 
 
 @pytest.mark.parametrize("name", ["residual_lstm", "lstm"])
-def test_lstm_state_is_in_the_verdict(name, cartpole, ctx, analytic):
+def test_lstm_state_is_in_the_verdict(name, cartpole, ctx, analytic_plants):
     """residual_lstm / lstm: the LSTM state drives u, so the verdict's Jacobian includes it (sampled form,
     linearized at the cell's fixed point for x = 0); a continuous form is refused."""
     pol = make_policy(name, key=jax.random.PRNGKey(0))
     with pytest.raises(ValueError, match="LSTM state in the loop"):
-        certificate.resolve_form(pol, analytic["continuous"], "continuous")
-    assert certificate.resolve_form(pol, analytic["continuous"]) == "sampled"
-    J, res, exo, form = certificate.linearize(pol, ctx, analytic["sampled"], cartpole.phys)
+        certificate.resolve_form(pol, analytic_plants["continuous"], "continuous")
+    assert certificate.resolve_form(pol, analytic_plants["continuous"]) == "sampled"
+    J, res, exo, form = certificate.linearize(pol, ctx, analytic_plants["sampled"], cartpole.phys)
     n = 4 + pol.n_disc
     assert form == "sampled" and J.shape == (n, n) and exo.size == 0
     assert np.max(np.abs(J[:4, 4:])) > 1e-4   # the LSTM state moves the plant
     assert np.max(np.abs(J[4:, :4])) > 1e-4   # and the plant moves the LSTM
-    cert = certificate.certify(pol, ctx, analytic["sampled"], cartpole.phys)
+    cert = certificate.certify(pol, ctx, analytic_plants["sampled"], cartpole.phys)
     assert cert.eigenvalues.shape == (n,) and np.isnan(cert.exo_margin)
     # At the cell's fixed point for x = 0 the read-out is not 0 (biases): the origin is no equilibrium of
     # the loop, so the baseline is not certified even at default weights.
@@ -368,21 +357,21 @@ def test_lstm_state_is_in_the_verdict(name, cartpole, ctx, analytic):
     np.testing.assert_allclose(np.linalg.norm(res), cert.equilibrium_residual, rtol=1e-12)
 
 
-def test_resolve_form(cartpole, ctx, analytic, mjx_plant):
+def test_resolve_form(cartpole, ctx, analytic_plants, mjx_plant):
     pol = make_policy("youla_mad", key=jax.random.PRNGKey(0))
-    assert certificate.resolve_form(pol, analytic["continuous"]) == "continuous"
-    assert certificate.resolve_form(pol, analytic["sampled"]) == "sampled"
+    assert certificate.resolve_form(pol, analytic_plants["continuous"]) == "continuous"
+    assert certificate.resolve_form(pol, analytic_plants["sampled"]) == "sampled"
     assert certificate.resolve_form(pol, mjx_plant[0]) == "sampled"
     with pytest.raises(ValueError, match="allowed: continuous, sampled"):
-        certificate.resolve_form(pol, analytic["continuous"], "discrete")
+        certificate.resolve_form(pol, analytic_plants["continuous"], "discrete")
     with pytest.raises(ValueError, match="sampled-data"):
         certificate.resolve_form(pol, mjx_plant[0], "continuous")
     with pytest.raises(ValueError, match="LSTM state in the loop"):
         _, static = eqx.partition(make_policy("lstm", key=jax.random.PRNGKey(0)), eqx.is_inexact_array)
-        certificate.margin_fn(static, ctx, analytic["continuous"], form="continuous")
+        certificate.margin_fn(static, ctx, analytic_plants["continuous"], form="continuous")
 
 
-def test_lqr_certificate_is_the_linear_design(cartpole, ctx, analytic, lqr_margin):
+def test_lqr_certificate_is_the_linear_design(cartpole, ctx, analytic_plants, lqr_margin):
     """u = K x: continuous margin = max Re eig(A + g(0) K); sampled = log rho(d/dx RK4 step(x, K x)) / dt."""
     A, B = dynamics.linearize(cartpole.phys)
     K = np.asarray(ctx.K)
@@ -397,11 +386,11 @@ def test_lqr_certificate_is_the_linear_design(cartpole, ctx, analytic, lqr_margi
 
 
 @pytest.mark.parametrize("name", YOULA + ("lqr",))
-def test_empirical_decay_matches_margin_analytic(name, cartpole, ctx, analytic):
+def test_empirical_decay_matches_margin_analytic(name, cartpole, ctx, analytic_plants):
     """From small random perturbations of the origin, the fitted decay rate is -margin (continuous form)."""
     pol = make_policy(name, key=jax.random.PRNGKey(0))
-    cert = certificate.certify(pol, ctx, analytic["continuous"], cartpole.phys)
-    rate = certificate.empirical_decay_rate(pol, ctx, analytic["continuous"], cartpole.phys,
+    cert = certificate.certify(pol, ctx, analytic_plants["continuous"], cartpole.phys)
+    rate = certificate.empirical_decay_rate(pol, ctx, analytic_plants["continuous"], cartpole.phys,
                                             key=jax.random.PRNGKey(1))
     assert cert.certified
     assert rate == pytest.approx(cert.decay_rate, rel=0.07)

@@ -10,7 +10,6 @@ from __future__ import annotations
 import atexit
 import hashlib
 import json
-import logging
 import shutil
 import tempfile
 from pathlib import Path
@@ -19,7 +18,7 @@ import jax
 import numpy as np
 import pytest
 
-from _util import session_compilation_cache, restore_jax_config, snapshot  # noqa: F401  (restore_jax_config is an autouse fixture)
+from _util import CompileLog, session_compilation_cache, restore_jax_config, snapshot  # noqa: F401  (restore_jax_config is an autouse fixture)
 
 from train import cli, runio
 
@@ -30,29 +29,6 @@ TINY = ["--preset", "reference", "--seeds", "2", "--epochs", "4", "--eval-every"
         "--batch", "4", "--chunk", "2", "--horizon-s", "0.5", "--no-cache", "--quiet"]
 SEED_KEYS = {"seed", "final_loss", "loss_curve", "eval_cost", "collision_rate", "goal_rate", "failed", "certified",
              "stability_margin", "epochs_to_3"}
-
-
-class Compiles(logging.Handler):
-    """Names of the functions XLA compiles while active (``jax.log_compiles``)."""
-
-    def __init__(self):
-        super().__init__(logging.DEBUG)
-        self.names = []
-
-    def emit(self, record):
-        msg = record.getMessage()
-        if msg.startswith("Compiling "):
-            self.names.append(msg.split()[1])
-
-    def __enter__(self):
-        logging.getLogger("jax").addHandler(self)
-        self._ctx = jax.log_compiles()
-        self._ctx.__enter__()
-        return self
-
-    def __exit__(self, *exc):
-        self._ctx.__exit__(*exc)
-        logging.getLogger("jax").removeHandler(self)
 
 
 def run_main(capsys, argv):
@@ -119,7 +95,7 @@ def test_rerun_resumes_without_training(trained, capsys):
     argv, out, _ = trained
     before = json.loads((out / "summary.json").read_text())
     ckpt_before = (out / "checkpoints" / "mlp.ckpt").read_bytes()
-    with Compiles() as compiles:
+    with CompileLog() as compiles:
         code, _, err = run_main(capsys, argv)
     assert code == 0, err
     assert "resuming the run" in err and "mlp from epoch 4/4" in err

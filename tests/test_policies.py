@@ -18,7 +18,7 @@ import pytest
 
 from youla_mjx import cost, policies, rollout
 from youla_mjx.plant import AnalyticPlant
-from youla_mjx.policies import LEARNABLE, POLICIES, make_context, make_policy
+from youla_mjx.policies import LEARNABLE, POLICIES, make_policy
 
 YOULA = ("youla_mad", "youla")
 N_GRAD_STEPS = 20  # 0.5 s at dt = 0.025
@@ -52,17 +52,6 @@ def randomly_scaled(name, key, lo=1.0, hi=10.0):
 def rk4_factor(z):
     """Stability polynomial of classical RK4: one step of y' = lam y multiplies y by R(lam dt)."""
     return 1 + z + z ** 2 / 2 + z ** 3 / 6 + z ** 4 / 24
-
-
-@pytest.fixture(scope="module")
-def ctx(cartpole):
-    return make_context(cartpole)
-
-
-@pytest.fixture(scope="module")
-def plants(cartpole):
-    """``{form: plant}`` for the analytic model: the RK4 neural ODE and the sampled-data loop."""
-    return {"continuous": AnalyticPlant(cartpole.dt), "sampled": AnalyticPlant(cartpole.dt, continuous=False)}
 
 
 @functools.lru_cache(maxsize=None)
@@ -127,7 +116,7 @@ def test_youla_control_is_Kx_when_the_estimate_is_exact(name, ctx):
         assert not np.array_equal(pol.action(cont_off, disc, x, ctx), ctx.K @ x)
 
 
-def test_mad_gate_is_bounded(ctx, plants, cartpole):
+def test_mad_gate_is_bounded(ctx, analytic_plants, cartpole):
     """||D|| <= 1 (Theorem 1) for any LSTM state and wild weights, and it moves along a rollout; D = 1 for
     classes without MAD."""
     rng = np.random.default_rng(1)
@@ -136,7 +125,7 @@ def test_mad_gate_is_bounded(ctx, plants, cartpole):
         for _ in range(5):
             disc = jnp.asarray(rng.normal(size=pol.n_disc) * 10)
             assert np.all(np.abs(np.asarray(pol.gate(disc))) <= 1.0)
-    run = _rollout_fn(plants["continuous"], 80)
+    run = _rollout_fn(analytic_plants["continuous"], 80)
     traj = run(make_policy("youla_mad", key=jax.random.PRNGKey(0)), ctx, cartpole.phys, jnp.asarray(X0S[0]))
     gate = np.asarray(traj.gate)
     assert np.all(np.abs(gate) < 1.0) and np.std(gate) > 1e-3
@@ -144,10 +133,10 @@ def test_mad_gate_is_bounded(ctx, plants, cartpole):
     np.testing.assert_array_equal(traj.gate, np.ones((80, 1)))
 
 
-def test_lstm_state_is_carried_through_the_rollout(ctx, plants, cartpole):
+def test_lstm_state_is_carried_through_the_rollout(ctx, analytic_plants, cartpole):
     """residual_lstm keeps its recurrent state between control steps (the paper's code resets it each call)."""
     pol = make_policy("residual_lstm", key=jax.random.PRNGKey(0))
-    traj = _rollout_fn(plants["continuous"], 10)(pol, ctx, cartpole.phys, jnp.asarray(X0S[0]))
+    traj = _rollout_fn(analytic_plants["continuous"], 10)(pol, ctx, cartpole.phys, jnp.asarray(X0S[0]))
     zero = jnp.zeros(pol.n_disc)
     no_cont = jnp.zeros(pol.n_cont)
     reset = jnp.stack([pol.action(no_cont, pol.update_disc(zero, x), x, ctx) for x in traj.x[:-1]])
@@ -181,10 +170,10 @@ def test_interface_shapes(ctx, cartpole):
 
 @pytest.mark.parametrize("form", ["continuous", "sampled"])
 @pytest.mark.parametrize("name", YOULA + ("lqr",))
-def test_loop_started_at_the_origin_stays_there(name, form, ctx, plants, cartpole):
+def test_loop_started_at_the_origin_stays_there(name, form, ctx, analytic_plants, cartpole):
     """x(0) = 0 gives x_hat(0) = 0, q(0) = 0 and then x = x_hat = 0, u = 0 exactly, also for wild weights
     (the MAD gate's LSTM moves, but it multiplies h_q(0) = 0)."""
-    run = _rollout_fn(plants[form], 100)
+    run = _rollout_fn(analytic_plants[form], 100)
     for i in range(2):
         pol = make_policy(name, key=jax.random.PRNGKey(i))
         if i == 1:
@@ -196,14 +185,14 @@ def test_loop_started_at_the_origin_stays_there(name, form, ctx, plants, cartpol
 
 
 @pytest.mark.parametrize("name", YOULA)
-def test_estimation_error_decays_at_lambda_x_continuous(name, ctx, plants, cartpole):
+def test_estimation_error_decays_at_lambda_x_continuous(name, ctx, analytic_plants, cartpole):
     """Analytic plant = observer model: e = x - x_hat obeys e_dot = Lambda_x e (Proposition 1's proof).
 
     RK4 of the joint (x, x_hat) field is linear in e, so one step multiplies e by exactly R(lambda dt), the
     RK4 stability polynomial (to rounding); R(lambda dt) = exp(lambda dt) to RK4's O((lambda dt)^5).
     """
     dt, n = cartpole.dt, 80
-    run = _rollout_fn(plants["continuous"], n)
+    run = _rollout_fn(analytic_plants["continuous"], n)
     for i, x0 in enumerate(X0S[:2]):
         pol = make_policy(name, key=jax.random.PRNGKey(i))
         traj = run(pol, ctx, cartpole.phys, jnp.asarray(x0))
@@ -220,11 +209,11 @@ def test_estimation_error_decays_at_lambda_x_continuous(name, ctx, plants, cartp
 
 
 @pytest.mark.parametrize("name", YOULA)
-def test_estimation_error_decays_exactly_sampled(name, ctx, plants, cartpole):
+def test_estimation_error_decays_exactly_sampled(name, ctx, analytic_plants, cartpole):
     """Sampled data, exact model: e_{k+1} = exp(Lambda_x dt) e_k to ~1e-12 per step (policies.py docstring),
     also for wild weights."""
     dt = cartpole.dt
-    run = _rollout_fn(plants["sampled"], 80)
+    run = _rollout_fn(analytic_plants["sampled"], 80)
     for i in range(3):
         pol = make_policy(name, key=jax.random.PRNGKey(i))
         x0 = X0S[i]
@@ -349,11 +338,10 @@ def test_rollout_gradient_plain(name, cartpole, ctx):
 
 
 @pytest.fixture(scope="module")
-def guard_setup(cartpole):
+def guard_setup(cartpole, ctx, analytic_plants):
     from youla_mjx.plant import scale_phys
 
-    ctx = make_context(cartpole)
-    plant = AnalyticPlant(cartpole.dt)
+    plant = analytic_plants["continuous"]
     policy = make_policy("youla", key=jax.random.PRNGKey(3))
     arrays, static = eqx.partition(policy, eqx.is_inexact_array)
     x0 = jnp.asarray(X0S[0])

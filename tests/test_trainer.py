@@ -12,7 +12,6 @@ from __future__ import annotations
 import atexit
 import copy
 import dataclasses
-import logging
 import math
 import shutil
 import tempfile
@@ -23,7 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from _util import session_compilation_cache
+from _util import CompileLog, session_compilation_cache
 
 from train import runio
 from youla_mjx import certificate, cost, dynamics, trainer
@@ -51,29 +50,14 @@ def assert_trees_equal(a, b):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))  # exact (NaN == NaN)
 
 
-class _Messages(logging.Handler):
-    def __init__(self):
-        super().__init__(logging.DEBUG)
-        self.messages = []
-
-    def emit(self, record):
-        self.messages.append(record.getMessage())
-
-
 @pytest.fixture(scope="module")
 def base_run(cartpole):
     """An uninterrupted run of BASE: result, in-memory checkpoints, progress events, compile log."""
     ckpts, events = [], []
-    handler = _Messages()
-    logger = logging.getLogger("jax")
-    logger.addHandler(handler)
-    try:
-        with jax.log_compiles():
-            res = train(BASE, cartpole, progress_fn=events.append,
-                        checkpoint_fn=lambda st, hist: ckpts.append((numpy_tree(st), copy.deepcopy(hist))))
-    finally:
-        logger.removeHandler(handler)
-    return {"result": res, "ckpts": ckpts, "events": events, "compiles": handler.messages}
+    with CompileLog() as log:
+        res = train(BASE, cartpole, progress_fn=events.append,
+                    checkpoint_fn=lambda st, hist: ckpts.append((numpy_tree(st), copy.deepcopy(hist))))
+    return {"result": res, "ckpts": ckpts, "events": events, "compiles": log.messages}
 
 
 # --------------------------------------------------------------------------------------------------- cost
