@@ -11,8 +11,9 @@
 #   remat_mjx, remat_analytic, horizon_analytic   memory with and without --remat, against batch and horizon
 #
 # Each part has its own time limit and the whole run stays under BUDGET_S (default 560 s, for a 600 s
-# command); ONLY=part,part runs a subset (prefixes: ONLY=horizon runs every horizon_ part) (a lent machine's command is limited to 10 minutes, so the whole
-# benchmark takes two or three calls). Results go to $WORK as they come and are packed after every part
+# command). A lent machine's command is limited to 10 minutes, so the whole benchmark takes two or three
+# calls: ONLY=part,part runs a subset, by name prefix (ONLY=horizon runs every horizon_ part); BIG, SWEEP,
+# MSWEEP and HORIZONS override the sizes. Results go to $WORK as they come and are packed after every part
 # into $OUT/gpu_bench.tgz; $OUT/summary.txt holds the parts' status and the headline numbers.
 #
 # Usage on the device machine (repository root; wheels carried in .whl/, see docs/benchmarks.md):

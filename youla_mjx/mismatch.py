@@ -200,14 +200,16 @@ class ClassSweep:
         self.mesh = Mesh(np.asarray(devices), ("points",)) if len(devices) > 1 else None
         self.last_devices = 1
 
-    def _place(self, params, models, in_axes):
-        """Split the batched model leaves over the mesh, replicate everything else (several devices)."""
+    def _place(self, tree, in_axes=None):
+        """On several devices: split the ``in_axes == 0`` leaves of ``tree`` over the mesh and replicate the
+        rest (``in_axes=None``: replicate all of it); on one device, ``tree`` as it is."""
         if self.mesh is None:
-            return params, models
+            return tree
         rep, split = NamedSharding(self.mesh, P()), NamedSharding(self.mesh, P("points"))
-        models = jax.tree.map(lambda leaf, ax: jax.device_put(leaf, rep if ax is None else split), models,
-                              in_axes, is_leaf=lambda x: x is None)
-        return jax.device_put(params, rep), models
+        if in_axes is None:
+            return jax.device_put(tree, rep)
+        return jax.tree.map(lambda leaf, ax: jax.device_put(leaf, rep if ax is None else split), tree, in_axes,
+                            is_leaf=lambda x: x is None)
 
     def _point_seed(self, p, pp):
         m, _ = self.problem.evaluate(eqx.combine(p, self.static), pparams=pp, n_show=0)
@@ -244,11 +246,12 @@ class ClassSweep:
         if self.mesh is not None:
             chunk = -(-chunk // self.mesh.size) * self.mesh.size
         fn = self._fn(in_axes, seeded)
+        params = self._place(params)
         parts = []
         for start in range(0, G, chunk):
             idx = np.minimum(np.arange(start, start + chunk), G - 1)  # pad the last chunk: no recompile
             sub = plant_lib.index_variants(models, in_axes, jnp.asarray(idx))
-            out = fn(*self._place(params, sub, in_axes))
+            out = fn(params, self._place(sub, in_axes))
             self.last_devices = len(jax.tree.leaves(out)[0].sharding.device_set)
             n = min(chunk, G - start)
             parts.append({k: np.asarray(v, np.float64)[:n] for k, v in out.items()})

@@ -33,7 +33,7 @@ from youla_mjx import certificate, cost, plant as plant_lib, sharding
 from youla_mjx.cost import CostWeights
 from youla_mjx.model import CartPole
 from youla_mjx.policies import LEARNABLE, POLICIES, Context, make_context, make_policy, count_params
-from youla_mjx.rollout import DIVERGENCE_BOUND, diverged, rollout  # noqa: F401  (re-exported)
+from youla_mjx.rollout import DIVERGENCE_BOUND, diverged, rollout
 
 EVAL_KEY_OFFSET = 1_000_003
 LOSS_THRESHOLD = 3.0  # the paper's sample-efficiency measure: first epoch with loss below 3.0
@@ -65,7 +65,7 @@ class TrainConfig:
     policy_kwargs: tuple[tuple[str, int | float], ...] = ()
     debug_nans: bool = False
     clip_norm: float | None = None    # clip each seed's gradient to this global norm before Adam (None: off)
-    divergence_bound: float = 1e3     # rollouts freeze once |x| leaves this bound (rollout.rollout)
+    divergence_bound: float = DIVERGENCE_BOUND  # rollouts freeze once |x| leaves this bound (rollout.rollout)
 
     def cost_weights(self) -> CostWeights:
         return CostWeights(*self.weights) if self.weights is not None else cost.PRESETS[self.preset]
@@ -109,17 +109,18 @@ class TrainConfig:
         return self
 
     def to_dict(self) -> dict:
-        """The config as written beside checkpoints. Fields added after the first runs (``LATE_DEFAULTS``)
+        """The config as written beside checkpoints. Fields added after the first runs (``LATE_FIELDS``)
         appear only when they differ from their default, so the runs made before them still resume and load."""
         d = dataclasses.asdict(self)
-        for k, v in LATE_DEFAULTS.items():
-            if d[k] == v:
+        defaults = {f.name: f.default for f in dataclasses.fields(self)}
+        for k in LATE_FIELDS:
+            if d[k] == defaults[k]:
                 del d[k]
         d["cost_weights"] = self.cost_weights()._asdict()
         return d
 
 
-LATE_DEFAULTS = {"clip_norm": None, "divergence_bound": 1e3}
+LATE_FIELDS = ("clip_norm", "divergence_bound")
 
 
 class TrainState(NamedTuple):
@@ -265,8 +266,6 @@ class Problem:
                    "diverged_rate": jnp.mean(div)}
         show = {"x": tr.x[:n_show], "u": tr.u[:n_show], "xhat": tr.xhat[:n_show]}
         return metrics, show
-
-
 
 
 # optax >= 0.2.5 names it optax.tree.norm (optax.global_norm warns there); older releases only have the latter
