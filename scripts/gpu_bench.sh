@@ -9,6 +9,9 @@
 #   cache_mjx         cold vs warm compile of the MJX training step, fresh persistent cache (targets 30 s / 3 s)
 #   grad_mjx          float32 vs float64 gradients through MJX on the GPU
 #   remat_mjx, remat_analytic, horizon_analytic   memory with and without --remat, against batch and horizon
+#   latency_*        the per-step latency levers at the compare's size (5 seeds x batch 16): lax.scan unroll
+#                    (--unroll K) and XLA's CUDA-graph command buffers for loops (XLA_FLAGS below); xla_help
+#                    saves the GPU backend's own list of XLA flags and their defaults (it exits 1 after printing them)
 #
 # Each part has its own time limit and the whole run stays under BUDGET_S (default 560 s, for a 600 s
 # command). A lent machine's command is limited to 10 minutes, so the whole benchmark takes two or three
@@ -47,7 +50,8 @@ BIG=${BIG:-$D_BIG}; SWEEP=${SWEEP:-$D_SWEEP}; MSWEEP=${MSWEEP:-$D_MSWEEP}; HORIZ
 log() { echo "$*" | tee -a "$SUMMARY"; }
 pack() { tar czf "$OUT/gpu_bench.tgz.tmp" -C "$WORK" --exclude=jax_cache . 2>/dev/null && mv "$OUT/gpu_bench.tgz.tmp" "$OUT/gpu_bench.tgz"; }
 
-# part NAME LIMIT_S COMMAND... (youla ... = this checkout's CLI): run with a time limit (cut to what the budget has left), log to $WORK/NAME.log
+# part NAME LIMIT_S [VAR=VALUE ...] COMMAND... (youla ... = this checkout's CLI): run with a time limit (cut to
+# what the budget has left) and the given environment, log to $WORK/NAME.log
 part() {
   local name=$1 limit=$2; shift 2
   if [[ -n ${ONLY:-} ]]; then   # a part runs if its name starts with one of ONLY's entries
@@ -58,8 +62,9 @@ part() {
   if (( left < 30 )); then log "$name: skipped (budget spent)"; return; fi
   (( limit > left )) && limit=$left
   local t0=$(date +%s%N)
+  local envs=(); while [[ $1 == *=* ]]; do envs+=("$1"); shift; done
   [[ $1 == youla ]] && set -- "$PY" -m train.cli "${@:2}"   # the CLI of this checkout
-  timeout -k 10 "$limit" "$@" > "$WORK/$name.log" 2>&1
+  timeout -k 10 "$limit" env "${envs[@]}" "$@" > "$WORK/$name.log" 2>&1
   local rc=$? ms=$(( ($(date +%s%N) - t0) / 1000000 ))
   log "$name: rc=$rc wall=$(( ms / 1000 )).$(printf '%03d' $(( ms % 1000 )))s (limit ${limit}s)$( (( rc == 124 || rc == 137 )) && echo ' TIMED OUT')"
   pack
@@ -84,6 +89,22 @@ for m in ("rerun", "matplotlib"):
 PY
 } > "$WORK/env.log" 2>&1
 log "env: $(tr '\n' ' ' < "$WORK/env.log" | cut -c1-400)"
+
+# the latency levers (run first when named in ONLY: they decide the compare's settings)
+CB="--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL"   # loops as CUDA graphs (conditional nodes)
+LAT=(bench --policy youla --seeds "${LSEEDS:-5}" --batch "$SMALL" --epochs "$EPOCHS" "${H[@]}")
+part xla_help 60 XLA_FLAGS=--help "$PY" -c "import jax; jax.numpy.zeros(1).block_until_ready()"
+for u in ${UNROLLS:-1 4}; do
+  part "latency_analytic_u$u" 120 youla "${LAT[@]}" --plant analytic --unroll "$u" --out "$WORK/latency_analytic_u$u.json"
+  part "latency_analytic_cb_u$u" 120 "XLA_FLAGS=$CB" youla "${LAT[@]}" --plant analytic --unroll "$u" \
+    --out "$WORK/latency_analytic_cb_u$u.json"
+done
+for u in ${MUNROLLS:-1}; do
+  [[ ${SKIP_MJX:-0} == 1 ]] && break
+  part "latency_mjx_u$u" 200 youla "${LAT[@]}" --plant mjx --unroll "$u" --out "$WORK/latency_mjx_u$u.json"
+  part "latency_mjx_cb_u$u" 200 "XLA_FLAGS=$CB" youla "${LAT[@]}" --plant mjx --unroll "$u" \
+    --out "$WORK/latency_mjx_cb_u$u.json"
+done
 
 mjx() { [[ ${SKIP_MJX:-0} == 1 ]] && { log "$1: skipped (SKIP_MJX=1)"; return 1; }; return 0; }
 mjx bench_mjx && part bench_mjx 300 youla bench --plant mjx --policy youla --batch "$MSWEEP" --epochs "$EPOCHS" \
@@ -114,7 +135,8 @@ for f in sorted(w.glob("*.json")):
         if "error" in r:
             print(f"{f.stem}: batch {r['batch']}: {r['error'][:200]}")
         else:
-            print(f"{f.stem}: {r['plant']} {r['policy']} batch {r['batch']} remat {r['remat']}: epoch {r['epoch_s']*1e3:.1f} ms, "
+            print(f"{f.stem}: {r['plant']} {r['policy']} seeds {r['seeds']} batch {r['batch']} remat {r['remat']} "
+                  f"unroll {r.get('unroll', 1)}: epoch {r['epoch_s']*1e3:.1f} ms, "
                   f"{r['steps_per_s']:.3g} steps/s, compile {r['compile_s']:.1f} s, peak {r['peak_mem_mb']:.0f} MB, "
                   f"program {r.get('program_mem_mb') or 0:.0f} MB, {r['device']}")
     if "cache_test" in d:
@@ -131,5 +153,6 @@ for s in sorted(w.glob("compare_*/summary.json")):
     print(f"{s.parent.name}: app wall {d.get('wall_s', 0):.1f} s; " + ", ".join(
         f"{k} {v['final_loss']['mean']:.3f} ({v.get('wall_s', 0):.1f}s)" for k, v in d["policies"].items()))
 PY
+grep -iE "command_buffer|while_loop|graph_min|graph_level" "$WORK/xla_help.log" > "$WORK/xla_flags_gpu.txt" 2>/dev/null
 pack
 log "total $(( $(date +%s) - START )) s"

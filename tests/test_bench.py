@@ -39,6 +39,41 @@ def test_epochs_after_the_first_reuse_the_compiled_chunk(cartpole, plant):
     assert np.isfinite(np.asarray(state.loss)[:5]).all()
 
 
+@pytest.mark.parametrize("plant, policy", [("analytic", "residual_mlp"),
+                                           pytest.param("mjx", "youla_mad", marks=pytest.mark.slow)])  # ~7 min
+def test_remat_and_unroll_change_neither_loss_nor_gradient(cartpole, plant, policy):
+    """The speed/memory knobs of the rollout loop compute the same function (float64): ``remat`` recomputes the
+    step in the backward pass, ``unroll`` puts several steps in one loop iteration (7 steps, unroll 3: a
+    remainder iteration too). The rollout loop is the same for every class; in the default suite a small one
+    (an unrolled Youla step takes XLA:CPU minutes to compile)."""
+    import equinox as eqx
+
+    def loss_and_grad(**knobs):
+        cfg = trainer.TrainConfig(policy=policy, plant=plant, seeds=1, batch=2, epochs=1, horizon_s=7 * cartpole.dt,
+                                  **knobs)
+        problem = trainer.Problem(cfg, cartpole)
+        params, static = trainer.init_policies(problem)
+        p0 = jax.tree.map(lambda a: a[0], params)
+        x0s = problem.epoch_x0(problem.seed_key(0), 0)
+        f = lambda p: problem.batch_loss(eqx.combine(p, static), x0s, problem.nominal_params)
+        return jax.jit(jax.value_and_grad(f))(p0)
+
+    ref_loss, ref_grad = loss_and_grad()
+    assert np.isfinite(float(ref_loss))
+    for knobs in ({"remat": True}, {"unroll": 3}, {"remat": True, "unroll": 7}):
+        loss, grad = loss_and_grad(**knobs)
+        assert float(loss) == pytest.approx(float(ref_loss), rel=1e-12), knobs
+        for g, r in zip(jax.tree.leaves(grad), jax.tree.leaves(ref_grad)):
+            np.testing.assert_allclose(np.asarray(g), np.asarray(r), rtol=1e-9, atol=1e-12, err_msg=str(knobs))
+
+
+def test_unroll_must_be_a_positive_integer():
+    with pytest.raises(ValueError, match="unroll"):
+        trainer.TrainConfig(unroll=0).validate()
+    assert "unroll" not in trainer.TrainConfig().to_dict()       # runs made before the knob still resume
+    assert trainer.TrainConfig(unroll=4).to_dict()["unroll"] == 4
+
+
 def test_bench_writes_rows_and_table(tmp_path, capsys):
     from train.cli import main
 

@@ -1,7 +1,7 @@
 """``youla bench``: how fast one training epoch runs, what it costs to compile, and how much memory it takes.
 
     youla bench --plant {analytic,mjx} --policy NAME --batch B[,B2,...] --seeds S --epochs E --out FILE.json
-                [--remat] [--horizon-s T] [--matmul-precision P] [--cache-test] [--grad-check] [--distributed]
+                [--remat] [--unroll K] [--horizon-s T] [--matmul-precision P] [--cache-test] [--grad-check] [--distributed]
 
 For every batch size it builds the trainer's own compiled chunk (``youla_mjx.trainer.make_train_chunk``:
 rollout forward + backward + Adam update of all seeds, one program) and measures
@@ -64,6 +64,8 @@ class Args:
     """JSON file for the rows (default: print the table only)."""
     remat: bool = False
     """jax.checkpoint over rollout steps."""
+    unroll: int = 1
+    """Rollout steps per compiled loop iteration (lax.scan unroll)."""
     horizon_s: float = 5.0
     preset: str = "paper"
     matmul_precision: str = "highest"
@@ -173,7 +175,7 @@ def build(a: Args, batch: int, cartpole, epochs_total: int):
 
     cfg = trainer.TrainConfig(policy=a.policy, plant=a.plant, preset=a.preset, seeds=a.seeds,
                               epochs=epochs_total, batch=batch, horizon_s=a.horizon_s, chunk=1,
-                              remat=a.remat).validate()
+                              remat=a.remat, unroll=a.unroll).validate()
     problem = trainer.Problem(cfg, cartpole)
     params, static = trainer.init_policies(problem)
     state = trainer.init_state(problem, params)
@@ -224,6 +226,7 @@ def measure_row(a: Args, batch: int, cartpole) -> dict:
         "first_call_s": t_first - t_start,
         "epoch_min_s": float(np.min(wall)), "epoch_cpu_s": float(np.median(cpu)),
         "program_mem_mb": program_mem_mb(compiled), "n_steps": n_steps, "horizon_s": a.horizon_s, "remat": a.remat,
+        "unroll": a.unroll, "xla_flags": os.environ.get("XLA_FLAGS", ""),
         "matmul_precision": a.matmul_precision, "dtype": str(problem.dtype), "timed_epochs": a.epochs,
         "sharding": plan.mode if plan is not None else "none",
         "final_loss": [float(v) for v in loss[-1]], "loss_finite": bool(np.isfinite(loss).all()),

@@ -78,6 +78,9 @@ class RunArgs:
     """Epochs per compiled call."""
     remat: bool = False
     """jax.checkpoint over rollout steps (less memory, more compute)."""
+    unroll: int = 1
+    """Rollout steps per compiled loop iteration (lax.scan unroll): same results, longer compile; on a GPU
+    fewer loop iterations cut per-step latency (docs/benchmarks.md)."""
     clip_norm: Optional[float] = None
     """Clip each seed's gradient to this global norm before Adam (off by default; helps --randomize)."""
     divergence_bound: float = 1e3
@@ -148,7 +151,7 @@ def _base_config(a: RunArgs, policy: str):
         policy=policy, plant=a.plant, preset=a.preset, seeds=q.get("seeds", a.seeds), epochs=q.get("epochs", a.epochs),
         lr=a.lr, batch=a.batch, eval_every=q.get("eval_every", a.eval_every),
         eval_batch=q.get("eval_batch", a.eval_batch), horizon_s=a.horizon_s, weights=weights, seed=a.seed,
-        chunk=a.chunk, remat=a.remat, randomize=parse_randomize(a.randomize), debug_nans=a.debug_nans,
+        chunk=a.chunk, remat=a.remat, unroll=a.unroll, randomize=parse_randomize(a.randomize), debug_nans=a.debug_nans,
         clip_norm=a.clip_norm, divergence_bound=a.divergence_bound).validate()
 
 

@@ -81,9 +81,11 @@ def closed_loop_step(policy: Policy, ctx: Context, plant, params, carry):
 
 
 def rollout(policy: Policy, ctx: Context, plant, params, x0, n_steps: int, *, remat: bool = False,
-            bound: float | None = DIVERGENCE_BOUND) -> Trajectory:
+            bound: float | None = DIVERGENCE_BOUND, unroll: int = 1) -> Trajectory:
     """Simulate ``n_steps`` control steps from ``x0`` (shape (4,)). ``remat`` wraps the step in
-    ``jax.checkpoint`` (recompute in the backward pass: memory O(1) in the RK stages per step). ``bound``:
+    ``jax.checkpoint`` (recompute in the backward pass: memory O(1) in the RK stages per step). ``unroll``:
+    steps per iteration of the compiled loop (``lax.scan(unroll=...)``; same results, fewer loop iterations --
+    on a GPU each iteration is a host round trip for the loop condition -- and a longer compile). ``bound``:
     the divergence guard (module docstring); ``float('inf')`` still freezes at the first non-finite state,
     ``None`` turns the guard off (the raw dynamics, for diagnostics)."""
     state = policy.init_state(x0, ctx)
@@ -101,7 +103,8 @@ def rollout(policy: Policy, ctx: Context, plant, params, x0, n_steps: int, *, re
 
     if remat:
         body = jax.checkpoint(body)
-    (xN, cN, _), (xs, us, xh, gs, ok) = jax.lax.scan(body, (x0, state.cont, state.disc), None, length=n_steps)
+    (xN, cN, _), (xs, us, xh, gs, ok) = jax.lax.scan(body, (x0, state.cont, state.disc), None, length=n_steps,
+                                                   unroll=unroll)
     xhN = cN[:4] if policy.has_observer else xN
     return Trajectory(x=jnp.concatenate([xs, xN[None]]), u=us, xhat=jnp.concatenate([xh, xhN[None]]), gate=gs,
                       ok=ok)

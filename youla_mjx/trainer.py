@@ -66,6 +66,7 @@ class TrainConfig:
     debug_nans: bool = False
     clip_norm: float | None = None    # clip each seed's gradient to this global norm before Adam (None: off)
     divergence_bound: float = DIVERGENCE_BOUND  # rollouts freeze once |x| leaves this bound (rollout.rollout)
+    unroll: int = 1                   # rollout steps per compiled loop iteration (lax.scan unroll; same results)
 
     def cost_weights(self) -> CostWeights:
         return CostWeights(*self.weights) if self.weights is not None else cost.PRESETS[self.preset]
@@ -79,7 +80,7 @@ class TrainConfig:
         if self.preset not in cost.PRESETS:
             raise ValueError(f"preset: unknown '{self.preset}' (allowed: {', '.join(cost.PRESETS)})")
         for name in ("seeds", "epochs", "batch", "eval_every", "eval_batch", "goal_factor", "chunk",
-                     "randomize_pool"):
+                     "randomize_pool", "unroll"):
             v = getattr(self, name)
             if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < 1:
                 raise ValueError(f"{name}: must be an integer >= 1, got {v!r}")
@@ -120,7 +121,7 @@ class TrainConfig:
         return d
 
 
-LATE_FIELDS = ("clip_norm", "divergence_bound")
+LATE_FIELDS = ("clip_norm", "divergence_bound", "unroll")
 
 
 class TrainState(NamedTuple):
@@ -235,7 +236,7 @@ class Problem:
     # cost --------------------------------------------------------------------------------------------
     def rollout_cost(self, policy, x0, pparams, n_steps=None):
         tr = rollout(policy, self.ctx, self.plant, pparams, x0, n_steps or self.n_steps, remat=self.config.remat,
-                     bound=self.config.divergence_bound)
+                     bound=self.config.divergence_bound, unroll=self.config.unroll)
         return cost.trajectory_cost(tr.x, tr.u, self.plant.dt, self.task, self.plant.tip_length(pparams),
                                     self.weights)
 
@@ -255,7 +256,8 @@ class Problem:
         N = self.n_steps
 
         def one(x0, pp):
-            tr = rollout(policy, self.ctx, self.plant, pp, x0, self.n_eval_steps, bound=self.config.divergence_bound)
+            tr = rollout(policy, self.ctx, self.plant, pp, x0, self.n_eval_steps, bound=self.config.divergence_bound,
+                         unroll=self.config.unroll)
             L = self.plant.tip_length(pp)
             c = cost.trajectory_cost(tr.x[:N + 1], tr.u[:N], self.plant.dt, self.task, L, self.weights)
             return (c, cost.collided(tr.x, self.task, L), cost.reached_goal(tr.x, self.plant.dt),
