@@ -237,6 +237,34 @@ def test_all_seeds_train_in_one_compiled_program(base_run, cartpole):
     assert [int(c[0].epoch) for c in base_run["ckpts"]] == [3, 6]
 
 
+def test_prepare_in_a_thread_compiles_ahead_and_train_reuses_it(base_run, cartpole):
+    """``trainer.prepare`` (run in another thread, as ``youla compare`` does for the next class) compiles the
+    chunk and the evaluator ahead; ``train(prepared=...)`` then compiles neither again and computes the same."""
+    import threading
+
+    out = {}
+
+    def ahead_of_time():
+        with jax.log_compiles(True):  # a thread-local JAX option: CompileLog sets it for this thread only
+            out["p"] = trainer.prepare(BASE, cartpole)
+
+    with CompileLog() as log:
+        t = threading.Thread(target=ahead_of_time)
+        t.start()
+        t.join()
+        ahead = list(log.messages)
+        res = train(BASE, cartpole, prepared=out["p"])
+    during = log.messages[len(ahead):]
+    assert any(m.startswith("Compiling jit(chunk)") for m in ahead), ahead
+    assert any(m.startswith("Compiling jit(evaluate)") for m in ahead), ahead
+    assert not [m for m in during if m.startswith(("Compiling jit(chunk)", "Compiling jit(evaluate)"))], during
+    assert res.prepare_s > 0 and res.summary()["prepare_s"] == res.prepare_s
+    assert_trees_equal(res.state, base_run["result"].state)
+    assert [s.lqr_loss for s in res.seeds] == [s.lqr_loss for s in base_run["result"].seeds]
+    with pytest.raises(ValueError, match="prepared"):
+        train(dataclasses.replace(BASE, epochs=5), cartpole, prepared=out["p"])
+
+
 def test_resume_through_checkpoint_files_is_bit_identical(base_run, cartpole, tmp_path):
     path = tmp_path / "mlp.ckpt"
     expect = {"policy": BASE.policy, "config": BASE.to_dict()}

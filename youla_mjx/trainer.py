@@ -164,6 +164,7 @@ class TrainResult:
     wall_s: float
     state: TrainState | None
     diagnostics: list            # non-finite diagnostics (debug_nans)
+    prepare_s: float = 0.0       # wall time of trainer.prepare (ahead of train when passed in, else in wall_s)
 
     def summary(self) -> dict:
         finals = np.array([s.final_loss for s in self.seeds], dtype=float)
@@ -171,7 +172,7 @@ class TrainResult:
         stat = {"mean": float(fin.mean()) if fin.size else float("nan"),
                 "min": float(fin.min()) if fin.size else float("nan"),
                 "max": float(fin.max()) if fin.size else float("nan")}
-        return {"n_params": self.n_params, "final_loss": stat, "wall_s": self.wall_s,
+        return {"n_params": self.n_params, "final_loss": stat, "wall_s": self.wall_s, "prepare_s": self.prepare_s,
                 "seeds": [dataclasses.asdict(s) for s in self.seeds], "eval_history": self.eval_history,
                 "diagnostics": self.diagnostics}
 
@@ -434,9 +435,57 @@ def _first_below(curve, thr):
     return int(idx[0]) + 1 if idx.size else None
 
 
+@dataclasses.dataclass
+class Prepared:
+    """What :func:`train` compiles and computes before its first epoch, built by :func:`prepare`.
+
+    ``prepare`` can run in another thread while an earlier class trains (``youla compare`` does this): XLA
+    compiles outside the GIL, so the next class's programs are ready when it starts. ``prepare_s``: the wall
+    time ``prepare`` took (tracing, compiling, the LQR reference losses).
+    """
+
+    config: TrainConfig
+    problem: Problem
+    n_show: int
+    static: object = None
+    state: TrainState | None = None        # the initial state, not placed on a device mesh
+    plan: "sharding.Plan | None" = None
+    chunk_fn: Callable | None = None
+    evaluate: Callable | None = None
+    lqr: np.ndarray | None = None          # LQR's loss on each seed's last training batch
+    prepare_s: float = 0.0
+
+
+def prepare(config: TrainConfig, cartpole: CartPole, *, n_show: int = 4, precompile: bool = True) -> Prepared:
+    """Build the problem, the initial state and the compiled programs of a run (see :class:`Prepared`).
+
+    With ``precompile`` the training chunk and the evaluator are lowered and compiled now, ahead of time, for
+    the initial state's types (JAX keeps the executables, so :func:`train`'s first calls only look them up),
+    and the LQR reference losses are computed; otherwise they compile at their first call, inside ``train``.
+    """
+    t0 = time.perf_counter()
+    cfg = config.validate()
+    problem = Problem(cfg, cartpole)
+    if cfg.policy == "lqr":
+        return Prepared(cfg, problem, n_show, prepare_s=time.perf_counter() - t0)
+    params, static = init_policies(problem)
+    state = init_state(problem, params)
+    plan = sharding.plan(cfg.seeds, cfg.batch)  # None on one device
+    chunk_fn = make_train_chunk(problem, static, plan)
+    evaluate, _ = make_evaluator(problem, static, n_show)
+    lqr = None
+    if precompile:
+        placed = plan.place(state) if plan is not None else state
+        chunk_fn.lower(placed, jnp.int32(1)).compile()
+        evaluate.lower(placed.params).compile()
+        lqr = lqr_losses(problem, cfg.epochs - 1)
+    return Prepared(cfg, problem, n_show, static, state, plan, chunk_fn, evaluate, lqr, time.perf_counter() - t0)
+
+
 def train(config: TrainConfig, cartpole: CartPole, *, progress_fn: Callable | None = None,
           checkpoint_fn: Callable | None = None, restore_fn: Callable | None = None,
-          should_stop: Callable[[], bool] | None = None, n_show: int = 4) -> TrainResult:
+          should_stop: Callable[[], bool] | None = None, n_show: int = 4,
+          prepared: Prepared | None = None) -> TrainResult:
     """Train ``config.seeds`` seeds of ``config.policy`` (see module docstring).
 
     ``progress_fn(event: dict)`` receives ``{"kind": "train", "policy", "epochs": (n,), "loss": (n, S),
@@ -444,26 +493,30 @@ def train(config: TrainConfig, cartpole: CartPole, *, progress_fn: Callable | No
     every evaluation (``"diagnostic"`` events with ``debug_nans``). ``checkpoint_fn(state, eval_history)``
     is called at every evaluation and at the end; ``restore_fn(template_state)`` may return a saved
     ``(state, eval_history)`` (same structure as the template) to continue from; ``should_stop()`` is polled between chunks (e.g. SIGINT):
-    the run then checkpoints and returns early with ``state`` set (``result.seeds`` empty).
+    the run then checkpoints and returns early with ``state`` set (``result.seeds`` empty). ``prepared``: the
+    output of :func:`prepare` for the same config (made ahead, e.g. in another thread); by default it is
+    made here, compiling at first use. ``TrainResult.wall_s`` counts from here, so work done in ``prepare``
+    ahead of the call is not in it (``TrainResult.prepare_s`` says how long that took).
     """
     t_start = time.perf_counter()
     cfg = config.validate()
-    problem = Problem(cfg, cartpole)
+    if prepared is None:
+        prepared = prepare(cfg, cartpole, n_show=n_show, precompile=False)
+    elif prepared.config != cfg or prepared.n_show != n_show:
+        raise ValueError("prepared: made for another config or n_show (trainer.prepare(config, ...) of this run)")
+    problem = prepared.problem
     emit = progress_fn or (lambda event: None)
     if cfg.policy == "lqr":
-        return _evaluate_lqr(problem, emit, t_start, n_show)
+        return dataclasses.replace(_evaluate_lqr(problem, emit, t_start, n_show), prepare_s=prepared.prepare_s)
 
-    params, static = init_policies(problem)
-    state, history = init_state(problem, params), None
+    static, plan, chunk_fn, evaluate = prepared.static, prepared.plan, prepared.chunk_fn, prepared.evaluate
+    state, history = prepared.state, None
     if restore_fn is not None:
         restored = restore_fn(state)
         if restored is not None:
             state, history = restored
-    plan = sharding.plan(cfg.seeds, cfg.batch)  # None on one device
     if plan is not None:
         state = plan.place(state)
-    chunk_fn = make_train_chunk(problem, static, plan)
-    evaluate, form = make_evaluator(problem, static, n_show)
     history = history or {"epochs": [], "cost": [], "collision_rate": [], "goal_rate": [], "certified": [],
                           "stability_margin": []}
     diagnostics = []
@@ -512,12 +565,12 @@ def train(config: TrainConfig, cartpole: CartPole, *, progress_fn: Callable | No
         if checkpoint_fn:
             checkpoint_fn(state, history)
         return TrainResult(cfg.policy, count_params(eqx.combine(jax.tree.map(lambda a: a[0], state.params), static)),
-                           [], history, {}, time.perf_counter() - t_start, state, diagnostics)
+                           [], history, {}, time.perf_counter() - t_start, state, diagnostics, prepared.prepare_s)
 
     rec, show = run_eval(state)
     if checkpoint_fn:
         checkpoint_fn(state, history)
-    lqr = lqr_losses(problem, cfg.epochs - 1)
+    lqr = prepared.lqr if prepared.lqr is not None else lqr_losses(problem, cfg.epochs - 1)
     loss = np.asarray(state.loss, np.float64)
     gnorm = np.asarray(state.grad_norm, np.float64)
     skipped = np.asarray(state.skipped)
@@ -540,7 +593,7 @@ def train(config: TrainConfig, cartpole: CartPole, *, progress_fn: Callable | No
     t = np.arange(problem.n_eval_steps + 1) * problem.plant.dt
     rollouts = {"t": t, **{k: np.asarray(v) for k, v in show.items()}}
     return TrainResult(cfg.policy, count_params(policy0), seeds, history, rollouts,
-                       time.perf_counter() - t_start, state, diagnostics)
+                       time.perf_counter() - t_start, state, diagnostics, prepared.prepare_s)
 
 
 def _evaluate_lqr(problem: Problem, emit, t_start, n_show) -> TrainResult:
