@@ -11,6 +11,7 @@ import dataclasses
 import platform
 import signal
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -20,7 +21,7 @@ import numpy as np
 from train import runio
 from youla_mjx import model as model_lib
 from youla_mjx.policies import LEARNABLE
-from youla_mjx.trainer import TrainConfig, TrainResult, train
+from youla_mjx.trainer import TrainConfig, TrainResult, prepare, train
 
 DEFAULT_COMPARE = ("youla_mad", "youla", "residual_mlp", "residual_lstm", "mlp", "lstm", "lqr")
 
@@ -138,10 +139,12 @@ def run_classes(configs: list[TrainConfig], cartpole, out: Path, *, run_config: 
     t0 = time.perf_counter()
     summary = {"config": run_config, "versions": versions(), "policies": {}}
     rollouts = {}
+    ahead = Ahead(configs, cartpole)
     try:
         with Interrupt() as intr:
-            for cfg in configs:
-                res = train_one(cfg, cartpole, out, recording, intr, quiet=quiet)
+            for i, cfg in enumerate(configs):
+                prepared = ahead.take(i)  # class i's programs; class i+1's now compile while class i trains
+                res = train_one(cfg, cartpole, out, recording, intr, quiet=quiet, prepared=prepared)
                 if res is None:  # interrupted
                     if recording is not None:
                         recording.close()
@@ -164,6 +167,41 @@ def run_classes(configs: list[TrainConfig], cartpole, out: Path, *, run_config: 
     save_rollouts(out / "rollouts.npz", rollouts)
     make_figures(out, summary, rollouts, cartpole)
     return summary
+
+
+class Ahead:
+    """Prepares (``trainer.prepare``: builds and compiles) the next class in a background thread while the
+    current one trains: XLA compiles outside the GIL, so with several classes most compile time is hidden.
+    The thread is a daemon: an interrupted run exits without waiting for a compile it no longer needs."""
+
+    def __init__(self, configs: list[TrainConfig], cartpole):
+        self.configs, self.cartpole = configs, cartpole
+        self.pending: dict[int, tuple[threading.Thread, dict]] = {}
+
+    def _start(self, i: int) -> None:
+        if i >= len(self.configs) or i in self.pending:
+            return
+        box: dict = {}
+
+        def work():
+            try:
+                box["prepared"] = prepare(self.configs[i], self.cartpole)
+            except BaseException as err:  # raised again in the main thread by take()
+                box["error"] = err
+
+        t = threading.Thread(target=work, name=f"youla-prepare-{self.configs[i].policy}", daemon=True)
+        t.start()
+        self.pending[i] = (t, box)
+
+    def take(self, i: int):
+        """Class i's ``Prepared`` (waits for it), and starts preparing class i+1."""
+        self._start(i)
+        t, box = self.pending.pop(i)
+        t.join()
+        self._start(i + 1)
+        if "error" in box:
+            raise box["error"]
+        return box["prepared"]
 
 
 def ckpt_path(out: Path, cfg: TrainConfig) -> Path:
@@ -250,7 +288,7 @@ def _replay(recording, policy: str, state, history: dict) -> None:
             if history.get(k)})
 
 
-def train_one(cfg: TrainConfig, cartpole, out: Path, recording, intr, quiet=False) -> TrainResult | None:
+def train_one(cfg: TrainConfig, cartpole, out: Path, recording, intr, quiet=False, prepared=None) -> TrainResult | None:
     ckpt = ckpt_path(out, cfg)
     expect = ckpt_expect(cfg)
 
@@ -271,7 +309,7 @@ def train_one(cfg: TrainConfig, cartpole, out: Path, recording, intr, quiet=Fals
     prog = Progress(cfg.policy, cfg.epochs if cfg.policy != "lqr" else 0, recording, quiet)
     try:
         res = train(cfg, cartpole, progress_fn=prog, checkpoint_fn=save, restore_fn=restore,
-                    should_stop=lambda: intr.flag)
+                    should_stop=lambda: intr.flag, prepared=prepared)
     finally:
         prog.close()
     if intr.flag and not res.seeds:
