@@ -16,7 +16,8 @@
 # Each part has its own time limit and the whole run stays under BUDGET_S (default 560 s, for a 600 s
 # command). A lent machine's command is limited to 10 minutes, so the whole benchmark takes two or three
 # calls: ONLY=part,part runs a subset, by name prefix (ONLY=horizon runs every horizon_ part); BIG, SWEEP,
-# MSWEEP and HORIZONS override the sizes. Results go to $WORK as they come and are packed after every part
+# MSWEEP and HORIZONS override the sizes, UNROLLS/MUNROLLS the latency parts' unroll factors, CMP_ARGS adds
+# flags to both compares; an exported XLA_FLAGS applies to every part but the latency_ ones that set their own. Results go to $WORK as they come and are packed after every part
 # into $OUT/gpu_bench.tgz; $OUT/summary.txt holds the parts' status and the headline numbers.
 #
 # Usage on the device machine (repository root; wheels carried in .whl/, see docs/benchmarks.md):
@@ -45,6 +46,8 @@ else
   D_BIG=16384,65536; D_SWEEP=16,256,4096,16384,65536; D_MSWEEP=16,4096,16384,65536; SMALL=16; EPOCHS=5; CMP=()
   GB=256; H=(); D_HORIZONS="5 20"
 fi
+read -ra CMP_EXTRA <<< "${CMP_ARGS:-}"   # extra flags for both compares, e.g. CMP_ARGS="--unroll 4"
+CMP+=("${CMP_EXTRA[@]}")
 BIG=${BIG:-$D_BIG}; SWEEP=${SWEEP:-$D_SWEEP}; MSWEEP=${MSWEEP:-$D_MSWEEP}; HORIZONS=${HORIZONS:-$D_HORIZONS}
 
 log() { echo "$*" | tee -a "$SUMMARY"; }
@@ -151,7 +154,8 @@ for f in sorted(w.glob("*.json")):
 for s in sorted(w.glob("compare_*/summary.json")):
     d = json.loads(s.read_text())
     print(f"{s.parent.name}: app wall {d.get('wall_s', 0):.1f} s; " + ", ".join(
-        f"{k} {v['final_loss']['mean']:.3f} ({v.get('wall_s', 0):.1f}s)" for k, v in d["policies"].items()))
+        f"{k} {v['final_loss']['mean']:.3f} ({v.get('wall_s', 0):.1f}s, prepared in {v.get('prepare_s', 0):.1f}s)"
+        for k, v in d["policies"].items()))
 PY
 grep -iE "command_buffer|while_loop|graph_min|graph_level" "$WORK/xla_help.log" > "$WORK/xla_flags_gpu.txt" 2>/dev/null
 pack

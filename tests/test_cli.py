@@ -210,3 +210,21 @@ def test_non_empty_folder_without_a_run_is_refused(tmp_path, capsys):
     code, _, err = run_main(capsys, ["train", "--policy", "mlp", *TINY, "--out", str(out)])
     assert code == 2 and "not empty" in err and len(err.strip().splitlines()) == 1
     assert snapshot(out) == {"notes.txt": hashlib.sha256(b"my thesis").hexdigest()}
+
+
+def test_compare_prepares_ahead_in_order_and_reraises_errors_in_the_main_thread(cartpole):
+    """``app.Ahead``: class i's programs are built while class i-1 trains (up to ``depth`` ahead, in order); a
+    failure while preparing reaches the caller of ``take`` as the original exception."""
+    from train import app
+    from youla_mjx.trainer import TrainConfig
+
+    good = [TrainConfig(policy=p, seeds=1, epochs=2, batch=2, eval_batch=4, eval_every=2, horizon_s=0.25)
+            for p in ("mlp", "lqr", "mlp")]
+    ahead = app.Ahead(good, cartpole, depth=2)
+    first = ahead.take(0)
+    assert first.config == good[0] and first.chunk_fn is not None and first.lqr is not None
+    assert sorted(ahead.pending) == [1, 2]
+    assert ahead.take(1).config.policy == "lqr" and ahead.take(2).config == good[2] and not ahead.pending
+    bad = [TrainConfig(policy="mlp", horizon_s=1e-4)]  # shorter than one step: prepare raises
+    with pytest.raises(ValueError, match="horizon_s"):
+        app.Ahead(bad, cartpole).take(0)

@@ -8,6 +8,7 @@ checkpoints, the progress bar and the optional Rerun recording to the trainer's 
 from __future__ import annotations
 
 import dataclasses
+import os
 import platform
 import signal
 import sys
@@ -170,12 +171,14 @@ def run_classes(configs: list[TrainConfig], cartpole, out: Path, *, run_config: 
 
 
 class Ahead:
-    """Prepares (``trainer.prepare``: builds and compiles) the next class in a background thread while the
-    current one trains: XLA compiles outside the GIL, so with several classes most compile time is hidden.
-    The thread is a daemon: an interrupted run exits without waiting for a compile it no longer needs."""
+    """Prepares (``trainer.prepare``: builds and compiles) the next ``depth`` classes in background threads while
+    the current one trains: XLA compiles outside the GIL, so with several classes most compile time is hidden.
+    Default depth: 1 on a machine of up to 4 cores (compiling competes with training for them), else 3. The
+    threads are daemons: an interrupted run exits without waiting for compiles it no longer needs."""
 
-    def __init__(self, configs: list[TrainConfig], cartpole):
+    def __init__(self, configs: list[TrainConfig], cartpole, depth: int | None = None):
         self.configs, self.cartpole = configs, cartpole
+        self.depth = depth if depth is not None else (1 if (os.cpu_count() or 1) <= 4 else 3)
         self.pending: dict[int, tuple[threading.Thread, dict]] = {}
 
     def _start(self, i: int) -> None:
@@ -194,11 +197,12 @@ class Ahead:
         self.pending[i] = (t, box)
 
     def take(self, i: int):
-        """Class i's ``Prepared`` (waits for it), and starts preparing class i+1."""
+        """Class i's ``Prepared`` (waits for it); starts preparing the classes up to i + depth."""
         self._start(i)
         t, box = self.pending.pop(i)
         t.join()
-        self._start(i + 1)
+        for j in range(i + 1, i + 1 + self.depth):
+            self._start(j)
         if "error" in box:
             raise box["error"]
         return box["prepared"]
