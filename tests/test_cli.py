@@ -228,3 +228,19 @@ def test_compare_prepares_ahead_in_order_and_reraises_errors_in_the_main_thread(
     bad = [TrainConfig(policy="mlp", horizon_s=1e-4)]  # shorter than one step: prepare raises
     with pytest.raises(ValueError, match="horizon_s"):
         app.Ahead(bad, cartpole).take(0)
+
+
+def test_a_second_run_reads_its_traced_programs_from_the_cache(capsys, tmp_path):
+    """With the persistent cache on (the default), the traced chunk and evaluator are kept beside it
+    (``<cache>/youla_programs``): a second run of the same config reads them back, with the same results."""
+    argv = [a for a in TINY if a != "--no-cache"] + ["--cache-dir", str(tmp_path / "cache")]
+    runs = []
+    for name in ("first", "second"):
+        code, _, err = run_main(capsys, ["train", "--policy", "mlp", *argv, "--no-recording", "--out",
+                                         str(tmp_path / name)])
+        assert code == 0, err
+        runs.append(json.loads((tmp_path / name / "summary.json").read_text())["policies"]["mlp"])
+    assert runs[0]["programs"] == {"train_chunk": "exported", "evaluate": "exported"}
+    assert runs[1]["programs"] == {"train_chunk": "loaded", "evaluate": "loaded"}
+    assert len(list((tmp_path / "cache" / "youla_programs").glob("*.jaxexport"))) == 2
+    assert [s["loss_curve"] for s in runs[0]["seeds"]] == [s["loss_curve"] for s in runs[1]["seeds"]]

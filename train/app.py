@@ -120,8 +120,9 @@ class Progress:
 
 
 def run_classes(configs: list[TrainConfig], cartpole, out: Path, *, run_config: dict, recording_opts: dict,
-                quiet=False) -> dict:
-    """Train each config (one class each) into ``out``, resuming from checkpoints; returns the summary."""
+                quiet=False, store=None) -> dict:
+    """Train each config (one class each) into ``out``, resuming from checkpoints; returns the summary.
+    ``store``: where traced programs are kept between runs (``runio.program_store``; None: trace every time)."""
     out = Path(out)
     preflight(configs, cartpole)
     resumed = runio.claim_folder(out, run_config)
@@ -140,7 +141,7 @@ def run_classes(configs: list[TrainConfig], cartpole, out: Path, *, run_config: 
     t0 = time.perf_counter()
     summary = {"config": run_config, "versions": versions(), "policies": {}}
     rollouts = {}
-    ahead = Ahead(configs, cartpole)
+    ahead = Ahead(configs, cartpole, store=store)
     try:
         with Interrupt() as intr:
             for i, cfg in enumerate(configs):
@@ -176,8 +177,8 @@ class Ahead:
     Default depth: 1 on a machine of up to 4 cores (compiling competes with training for them), else 3. The
     threads are daemons: an interrupted run exits without waiting for compiles it no longer needs."""
 
-    def __init__(self, configs: list[TrainConfig], cartpole, depth: int | None = None):
-        self.configs, self.cartpole = configs, cartpole
+    def __init__(self, configs: list[TrainConfig], cartpole, depth: int | None = None, store=None):
+        self.configs, self.cartpole, self.store = configs, cartpole, store
         self.depth = depth if depth is not None else (1 if (os.cpu_count() or 1) <= 4 else 3)
         self.pending: dict[int, tuple[threading.Thread, dict]] = {}
 
@@ -188,7 +189,7 @@ class Ahead:
 
         def work():
             try:
-                box["prepared"] = prepare(self.configs[i], self.cartpole)
+                box["prepared"] = prepare(self.configs[i], self.cartpole, store=self.store)
             except BaseException as err:  # raised again in the main thread by take()
                 box["error"] = err
 

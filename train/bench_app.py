@@ -18,9 +18,11 @@ rollout forward + backward + Adam update of all seeds, one program) and measures
   mark (``getrusage``) on CPU -- and ``program_mem_mb``: XLA's own account of the compiled program (arguments,
   outputs and temporaries; the per-configuration figure, e.g. with and without ``--remat``);
 
-``--cache-test`` also measures the persistent compilation cache: the first batch size is compiled in two fresh
+``--cache-test`` also measures the caches of a CLI run: the first batch size is compiled in two fresh
 processes sharing an empty cache folder (``compile_cold_s``, ``compile_warm_s``, and their split into
-``trace_lower_s`` + XLA ``xla_compile_s``). ``--grad-check`` compares the epoch-0 gradient in float32 (matmul
+``trace_lower_s`` + XLA ``xla_compile_s``), through the program store (``youla_mjx.aot``: the cold process
+traces and exports the chunk, the warm one reads it back instead of tracing) and the persistent
+compilation cache (the warm process reads XLA's executable). ``--grad-check`` compares the epoch-0 gradient in float32 (matmul
 precision ``highest`` and ``default``, which is TF32 on NVIDIA GPUs) with float64, in separate processes.
 
 JSON (written atomically after every row): ``{"rows": [{"plant", "policy", "batch", "seeds", "epoch_s",
@@ -255,28 +257,33 @@ def _run_child(fn: str, spec: dict, timeout: float = 1800) -> dict:
 
 
 def _compile_child(spec: dict) -> dict:
-    """In a fresh process: trace+lower, XLA compile (persistent cache at spec['cache_dir']), first call."""
+    """In a fresh process, what a CLI run does before its first epoch: the training chunk through the program
+    store (traced and exported, or read back) and the persistent compilation cache, both at
+    spec['cache_dir']; then lowering, XLA compile (or cache hit) and the first call."""
     import jax
     import jax.numpy as jnp
 
     from train.cli import setup_jax
 
-    setup_jax(cache_dir=Path(spec["cache_dir"]), no_cache=False, matmul_precision=spec["matmul_precision"],
-              x64=spec["x64"])
+    info = setup_jax(cache_dir=Path(spec["cache_dir"]), no_cache=False, matmul_precision=spec["matmul_precision"],
+                     x64=spec["x64"])
     a = Args(**{k: v for k, v in spec["args"].items() if k in {f.name for f in dataclasses.fields(Args)}})
     a.sharding = "none"
-    from youla_mjx import model as model_lib
+    from youla_mjx import model as model_lib, trainer
 
     cartpole = model_lib.load(a.model) if a.model else model_lib.load()
+    t_setup = time.perf_counter()
     problem, static, state, chunk, _ = build(a, spec["batch"], cartpole, 3)
     t0 = time.perf_counter()
-    lowered = chunk.lower(state, jnp.int32(1))
+    program, how = trainer.stored_chunk(problem, chunk, state, runio.program_store(info["compilation_cache"]))
+    lowered = program.lower(state, jnp.int32(1))
     t1 = time.perf_counter()
     compiled = lowered.compile()
     t2 = time.perf_counter()
     jax.block_until_ready(compiled(state, jnp.int32(1)))
     t3 = time.perf_counter()
-    return {"trace_lower_s": t1 - t0, "xla_compile_s": t2 - t1, "first_epoch_s": t3 - t2, "total_s": t3 - t0}
+    return {"setup_s": t0 - t_setup, "trace_lower_s": t1 - t0, "xla_compile_s": t2 - t1, "first_epoch_s": t3 - t2,
+            "total_s": t3 - t0, "program": how}
 
 
 def cache_test(a: Args, batch: int) -> dict:

@@ -165,8 +165,11 @@ def run_training(a: RunArgs, policies: list[str], kind: str) -> None:
     cartpole = app.load_model(a.model)
     run_config = app.run_config_dict(base, policies, cartpole, {
         "matmul_precision": jax_info["matmul_precision"], "kind": kind})
+    from train import runio
+
     summary = app.run_classes(configs, cartpole, a.out, run_config=run_config, quiet=a.quiet, recording_opts={
-        "disabled": a.no_recording, "connect": a.rerun_connect, "spawn": a.rerun_spawn, "kind": kind})
+        "disabled": a.no_recording, "connect": a.rerun_connect, "spawn": a.rerun_spawn, "kind": kind},
+        store=runio.program_store(jax_info["compilation_cache"]))
     print(app.table(summary))
     print(f"youla: results in {a.out}/ (summary.json, table.md, checkpoints/, figures/, recording.rrd)")
 

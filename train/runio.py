@@ -19,6 +19,7 @@ import io
 import json
 import math
 import os
+import sys
 import tempfile
 from pathlib import Path
 
@@ -66,6 +67,41 @@ def atomic_write(path: Path, data: bytes) -> None:
         if isinstance(err, OSError) and err.filename is None:  # e.g. ENOSPC from write(): say which file
             err.filename = str(path)
         raise
+
+
+class ProgramFiles:
+    """A ``youla_mjx.aot`` program store: one file per traced program, ``<folder>/<key>.jaxexport``, beside the
+    persistent compilation cache. A cache, safe to delete: an unreadable file reads as missing, and a file
+    that cannot be written (read-only folder, full disk) is skipped with one warning."""
+
+    SUFFIX = ".jaxexport"
+
+    def __init__(self, folder: Path):
+        self.folder = Path(folder)
+        self.warned = False
+
+    def path(self, key: str) -> Path:
+        return self.folder / f"{key}{self.SUFFIX}"
+
+    def get(self, key: str) -> bytes | None:
+        try:
+            return self.path(key).read_bytes()
+        except OSError:
+            return None
+
+    def put(self, key: str, data: bytes) -> None:
+        try:
+            atomic_write(self.path(key), data)
+        except OSError as err:
+            if not self.warned:
+                self.warned = True
+                print(f"youla: cannot keep traced programs in {self.folder} ({err.strerror or err}); "
+                      "later runs will trace again", file=sys.stderr)
+
+
+def program_store(compilation_cache: str | Path | None) -> ProgramFiles | None:
+    """The CLI's program store: ``<compilation cache>/youla_programs`` (none when the cache is off)."""
+    return ProgramFiles(Path(compilation_cache) / "youla_programs") if compilation_cache else None
 
 
 def _clean(obj):

@@ -29,7 +29,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from youla_mjx import certificate, cost, plant as plant_lib, sharding
+from youla_mjx import aot, certificate, cost, plant as plant_lib, sharding
 from youla_mjx.cost import CostWeights
 from youla_mjx.model import CartPole
 from youla_mjx.policies import LEARNABLE, POLICIES, Context, make_context, make_policy, count_params
@@ -165,6 +165,7 @@ class TrainResult:
     state: TrainState | None
     diagnostics: list            # non-finite diagnostics (debug_nans)
     prepare_s: float = 0.0       # wall time of trainer.prepare (ahead of train when passed in, else in wall_s)
+    programs: dict = dataclasses.field(default_factory=dict)  # how each program was made (Prepared.programs)
 
     def summary(self) -> dict:
         finals = np.array([s.final_loss for s in self.seeds], dtype=float)
@@ -173,6 +174,7 @@ class TrainResult:
                 "min": float(fin.min()) if fin.size else float("nan"),
                 "max": float(fin.max()) if fin.size else float("nan")}
         return {"n_params": self.n_params, "final_loss": stat, "wall_s": self.wall_s, "prepare_s": self.prepare_s,
+                "programs": self.programs,
                 "seeds": [dataclasses.asdict(s) for s in self.seeds], "eval_history": self.eval_history,
                 "diagnostics": self.diagnostics}
 
@@ -454,14 +456,38 @@ class Prepared:
     evaluate: Callable | None = None
     lqr: np.ndarray | None = None          # LQR's loss on each seed's last training batch
     prepare_s: float = 0.0
+    programs: dict = dataclasses.field(default_factory=dict)  # {program: how aot.load_or_export made it}
 
 
-def prepare(config: TrainConfig, cartpole: CartPole, *, n_show: int = 4, precompile: bool = True) -> Prepared:
+def describe(problem: Problem) -> dict:
+    """What a run's programs are a function of, besides the code (``aot.fingerprint``): the whole config, the
+    compiled model (its MJB bytes), the task and the dtype."""
+    import hashlib
+
+    import mujoco
+
+    mj = problem.cartpole.mj
+    mjb = np.zeros(mujoco.mj_sizeModel(mj), np.uint8)
+    mujoco.mj_saveModel(mj, None, mjb)
+    return {"config": dataclasses.asdict(problem.config), "model_mjb_sha256": hashlib.sha256(mjb.tobytes()).hexdigest(),
+            "phys": repr(problem.cartpole.phys), "task": repr(problem.task), "dtype": str(problem.dtype)}
+
+
+def stored_chunk(problem: Problem, chunk_fn, state: TrainState, store: "aot.ProgramStore"):
+    """``(chunk, how)``: the training chunk through ``aot.load_or_export`` (traced once per config and code)."""
+    return aot.load_or_export(chunk_fn, (state, jnp.int32(1)), store=store, name="train_chunk",
+                              description=describe(problem), out_tree=jax.tree.structure(state))
+
+
+def prepare(config: TrainConfig, cartpole: CartPole, *, n_show: int = 4, precompile: bool = True,
+            store: "aot.ProgramStore | None" = None) -> Prepared:
     """Build the problem, the initial state and the compiled programs of a run (see :class:`Prepared`).
 
     With ``precompile`` the training chunk and the evaluator are lowered and compiled now, ahead of time, for
     the initial state's types (JAX keeps the executables, so :func:`train`'s first calls only look them up),
     and the LQR reference losses are computed; otherwise they compile at their first call, inside ``train``.
+    ``store`` (``youla_mjx.aot``): keep the traced programs between processes, so that a later run of the
+    same config and code skips tracing them (one device and one process only; elsewhere it is not used).
     """
     t0 = time.perf_counter()
     cfg = config.validate()
@@ -473,13 +499,19 @@ def prepare(config: TrainConfig, cartpole: CartPole, *, n_show: int = 4, precomp
     plan = sharding.plan(cfg.seeds, cfg.batch)  # None on one device
     chunk_fn = make_train_chunk(problem, static, plan)
     evaluate, _ = make_evaluator(problem, static, n_show)
+    programs = {}
+    if store is not None and plan is None and jax.process_count() == 1:
+        chunk_fn, programs["train_chunk"] = stored_chunk(problem, chunk_fn, state, store)
+        evaluate, programs["evaluate"] = aot.load_or_export(evaluate, (state.params,), store=store, name="evaluate",
+                                                            description={**describe(problem), "n_show": n_show})
     lqr = None
     if precompile:
         placed = plan.place(state) if plan is not None else state
         chunk_fn.lower(placed, jnp.int32(1)).compile()
         evaluate.lower(placed.params).compile()
         lqr = lqr_losses(problem, cfg.epochs - 1)
-    return Prepared(cfg, problem, n_show, static, state, plan, chunk_fn, evaluate, lqr, time.perf_counter() - t0)
+    return Prepared(cfg, problem, n_show, static, state, plan, chunk_fn, evaluate, lqr, time.perf_counter() - t0,
+                    programs)
 
 
 def train(config: TrainConfig, cartpole: CartPole, *, progress_fn: Callable | None = None,
@@ -565,7 +597,8 @@ def train(config: TrainConfig, cartpole: CartPole, *, progress_fn: Callable | No
         if checkpoint_fn:
             checkpoint_fn(state, history)
         return TrainResult(cfg.policy, count_params(eqx.combine(jax.tree.map(lambda a: a[0], state.params), static)),
-                           [], history, {}, time.perf_counter() - t_start, state, diagnostics, prepared.prepare_s)
+                           [], history, {}, time.perf_counter() - t_start, state, diagnostics, prepared.prepare_s,
+                           prepared.programs)
 
     rec, show = run_eval(state)
     if checkpoint_fn:
@@ -593,7 +626,8 @@ def train(config: TrainConfig, cartpole: CartPole, *, progress_fn: Callable | No
     t = np.arange(problem.n_eval_steps + 1) * problem.plant.dt
     rollouts = {"t": t, **{k: np.asarray(v) for k, v in show.items()}}
     return TrainResult(cfg.policy, count_params(policy0), seeds, history, rollouts,
-                       time.perf_counter() - t_start, state, diagnostics, prepared.prepare_s)
+                       time.perf_counter() - t_start, state, diagnostics, prepared.prepare_s,
+                           prepared.programs)
 
 
 def _evaluate_lqr(problem: Problem, emit, t_start, n_show) -> TrainResult:

@@ -1,0 +1,133 @@
+"""Traced programs kept between processes (``youla_mjx.aot``, issue 7's warm start): a program read back from
+the store is not traced again and computes exactly what the traced one does; anything the program depends
+on changes the key; a damaged entry is replaced; what ``jax.export`` refuses runs as before."""
+
+from __future__ import annotations
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from _util import restore_jax_config  # noqa: F401  (autouse)
+
+from train import runio
+from youla_mjx import aot, trainer
+from youla_mjx.trainer import TrainConfig
+
+
+class DictStore:
+    def __init__(self):
+        self.data, self.puts = {}, 0
+
+    def get(self, key):
+        return self.data.get(key)
+
+    def put(self, key, blob):
+        self.puts += 1
+        self.data[key] = blob
+
+
+def counted(traces):
+    @jax.jit
+    def f(tree, n):
+        traces.append(1)  # runs once per trace, never when a program is read back
+        return {"y": jnp.tanh(tree["a"]) * n, "z": (tree["b"] ** 2).sum()}
+
+    return f
+
+
+ARGS = ({"a": jnp.arange(3.0), "b": jnp.ones((2, 2))}, jnp.int32(3))
+
+
+def test_a_stored_program_is_not_traced_again_and_gives_the_same_result():
+    store, traces = DictStore(), []
+    g1, how1 = aot.load_or_export(counted(traces), ARGS, store=store, name="f", description={"v": 1})
+    out1 = g1(*ARGS)
+    assert how1 == "exported" and len(traces) == 1 and store.puts == 1
+    g2, how2 = aot.load_or_export(counted(traces), ARGS, store=store, name="f", description={"v": 1})
+    out2 = g2(*ARGS)
+    assert how2 == "loaded" and len(traces) == 1 and store.puts == 1
+    ref = counted([])(*ARGS)
+    for o in (out1, out2):
+        assert set(o) == {"y", "z"}
+        np.testing.assert_array_equal(np.asarray(o["y"]), np.asarray(ref["y"]))
+        np.testing.assert_array_equal(np.asarray(o["z"]), np.asarray(ref["z"]))
+
+
+@pytest.mark.parametrize("change", ["description", "name", "shape", "dtype"])
+def test_what_the_program_depends_on_changes_the_key(change):
+    base = aot.fingerprint("f", {"v": 1}, ARGS)
+    name, desc, args = "f", {"v": 1}, ARGS
+    if change == "description":
+        desc = {"v": 2}
+    elif change == "name":
+        name = "g"
+    elif change == "shape":
+        args = ({"a": jnp.arange(4.0), "b": jnp.ones((2, 2))}, jnp.int32(3))
+    else:
+        args = ({"a": jnp.arange(3.0), "b": jnp.ones((2, 2))}, jnp.float64(3))
+    assert aot.fingerprint(name, desc, args) != base
+    assert aot.fingerprint("f", {"v": 1}, ARGS) == base  # and nothing else does
+
+
+def test_the_key_covers_matmul_precision_and_the_package_source(monkeypatch):
+    base = aot.fingerprint("f", {}, ARGS)
+    with jax.default_matmul_precision("default"):
+        assert aot.fingerprint("f", {}, ARGS) != base
+    monkeypatch.setattr(aot, "source_fingerprint", lambda: "edited")
+    assert aot.fingerprint("f", {}, ARGS) != base
+
+
+def test_a_damaged_entry_is_traced_again_and_replaced():
+    store, traces = DictStore(), []
+    key = aot.fingerprint("f", {}, ARGS)
+    store.data[key] = b"not a program"
+    g, how = aot.load_or_export(counted(traces), ARGS, store=store, name="f", description={})
+    assert how == "exported" and len(traces) == 1 and store.data[key] != b"not a program"
+    np.testing.assert_array_equal(np.asarray(g(*ARGS)["z"]), 4.0)
+
+
+def test_a_program_jax_export_refuses_runs_unchanged():
+    @jax.jit
+    def f(x):
+        return jax.pure_callback(lambda v: np.asarray(v) * 2, jax.ShapeDtypeStruct(x.shape, x.dtype), x)
+
+    store = DictStore()
+    g, how = aot.load_or_export(f, (jnp.ones(2),), store=store, name="cb", description={})
+    assert g is f and how.startswith("not exportable") and not store.data
+    np.testing.assert_array_equal(np.asarray(g(jnp.ones(2))), [2.0, 2.0])
+
+
+def test_prepared_training_from_the_store_equals_the_traced_run(cartpole, tmp_path):
+    """The trainer's chunk and evaluator through a file store: a second ``prepare`` reads both back, and the
+    run is bit-identical to one without a store."""
+    cfg = TrainConfig(policy="residual_mlp", preset="reference", seeds=2, epochs=4, batch=3, eval_batch=4,
+                      eval_every=2, chunk=2, horizon_s=0.25, policy_kwargs=(("width", 8),))
+    store = runio.ProgramFiles(tmp_path / "programs")
+    first = trainer.prepare(cfg, cartpole, store=store)
+    assert first.programs == {"train_chunk": "exported", "evaluate": "exported"}
+    assert len(list((tmp_path / "programs").glob("*.jaxexport"))) == 2
+    second = trainer.prepare(cfg, cartpole, store=store)
+    assert second.programs == {"train_chunk": "loaded", "evaluate": "loaded"}
+    res = trainer.train(cfg, cartpole, prepared=second)
+    ref = trainer.train(cfg, cartpole)
+    assert res.programs == second.programs and ref.programs == {}
+    for a, b in zip(jax.tree.leaves(res.state), jax.tree.leaves(ref.state)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert json.dumps(res.summary()["programs"])
+    assert [s.eval_cost for s in res.seeds] == [s.eval_cost for s in ref.seeds]
+
+
+def test_an_unwritable_store_warns_once_and_training_goes_on(tmp_path, capsys):
+    blocker = tmp_path / "not_a_folder"
+    blocker.write_bytes(b"user data")          # the store's folder path is taken by a file
+    store = runio.ProgramFiles(blocker)
+    g, how = aot.load_or_export(counted([]), ARGS, store=store, name="f", description={})
+    aot.load_or_export(counted([]), ARGS, store=store, name="f", description={"v": 9})
+    assert how == "exported"
+    assert capsys.readouterr().err.count("cannot keep traced programs") == 1
+    assert blocker.read_bytes() == b"user data"
+    np.testing.assert_array_equal(np.asarray(g(*ARGS)["z"]), 4.0)
