@@ -1,17 +1,16 @@
 #!/usr/bin/env bash
-# The whole GPU benchmark of issue 7 (docs/benchmarks.md has the results), most important parts first:
+# The whole GPU benchmark of issue 7 (docs/benchmarks.md has the results), in this order:
 #
+#   xla_help          the GPU backend's own list of XLA flags and their defaults (the process exits 1 after it)
+#   latency_*         the per-step latency levers at the compare's size (5 seeds x batch 16): lax.scan unroll
+#                     (--unroll K) and XLA's CUDA-graph command buffers for loops (XLA_FLAGS below)
+#   grad_mjx          float32 vs float64 gradients through MJX on the GPU (matmul precision highest and default)
+#   cache_mjx         cold vs warm compile of the MJX training step, fresh caches (targets 30 s / 3 s)
 #   bench_mjx         youla bench, MJX plant, youla, batch 16 ... 65536 (target >= 1e7 steps/s at >= 16k, one H100)
 #   compare_analytic  youla compare --plant analytic (6 classes + lqr x 5 seeds x 300 epochs; target <= 20 s)
 #   bench_analytic    youla bench, analytic plant, batch 16 ... 65536, and float32 vs float64 gradients
-#                     (matmul precision highest and default = TF32)
 #   compare_mjx       youla compare --plant mjx (target <= 60 s, compile included)
-#   cache_mjx         cold vs warm compile of the MJX training step, fresh persistent cache (targets 30 s / 3 s)
-#   grad_mjx          float32 vs float64 gradients through MJX on the GPU
 #   remat_mjx, remat_analytic, horizon_analytic   memory with and without --remat, against batch and horizon
-#   latency_*        the per-step latency levers at the compare's size (5 seeds x batch 16): lax.scan unroll
-#                    (--unroll K) and XLA's CUDA-graph command buffers for loops (XLA_FLAGS below); xla_help
-#                    saves the GPU backend's own list of XLA flags and their defaults (it exits 1 after printing them)
 #
 # Each part has its own time limit and the whole run stays under BUDGET_S (default 560 s, for a 600 s
 # command). A lent machine's command is limited to 10 minutes, so the whole benchmark takes two or three
@@ -110,16 +109,16 @@ for u in ${MUNROLLS:-1}; do
 done
 
 mjx() { [[ ${SKIP_MJX:-0} == 1 ]] && { log "$1: skipped (SKIP_MJX=1)"; return 1; }; return 0; }
+mjx grad_mjx && part grad_mjx 240 youla bench --plant mjx --policy youla --batch "$SMALL" --epochs 2 "${H[@]}" \
+  --grad-check --grad-batch "$GB" --out "$WORK/grad_mjx.json"
+mjx cache_mjx && part cache_mjx 200 youla bench --plant mjx --policy youla --batch "$SMALL" --epochs 2 "${H[@]}" \
+  --cache-test --no-cache --out "$WORK/cache_mjx.json"
 mjx bench_mjx && part bench_mjx 300 youla bench --plant mjx --policy youla --batch "$MSWEEP" --epochs "$EPOCHS" \
   "${H[@]}" --out "$WORK/bench_mjx.json"
 part compare_analytic 150 youla compare --plant analytic --no-recording "${CMP[@]}" --out "$WORK/compare_analytic"
 part bench_analytic 150 youla bench --plant analytic --policy youla --batch "$SWEEP" --epochs "$EPOCHS" "${H[@]}" \
   --grad-check --grad-batch "$GB" --out "$WORK/bench_analytic.json"
 mjx compare_mjx && part compare_mjx 400 youla compare --plant mjx --no-recording "${CMP[@]}" --out "$WORK/compare_mjx"
-mjx cache_mjx && part cache_mjx 200 youla bench --plant mjx --policy youla --batch "$SMALL" --epochs 2 "${H[@]}" \
-  --cache-test --no-cache --out "$WORK/cache_mjx.json"
-mjx grad_mjx && part grad_mjx 150 youla bench --plant mjx --policy youla --batch "$SMALL" --epochs 2 "${H[@]}" \
-  --grad-check --grad-batch "$GB" --out "$WORK/grad_mjx.json"
 mjx remat_mjx && part remat_mjx 200 youla bench --plant mjx --policy youla --batch "$BIG" \
   --epochs "$EPOCHS" "${H[@]}" --remat --out "$WORK/remat_mjx.json"
 part remat_analytic 120 youla bench --plant analytic --policy youla --batch "$SWEEP" --epochs "$EPOCHS" \
