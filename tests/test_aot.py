@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from _util import restore_jax_config  # noqa: F401  (autouse)
+from _util import CompileLog, restore_jax_config  # noqa: F401  (restore_jax_config: autouse)
 
 from train import runio
 from youla_mjx import aot, trainer
@@ -112,7 +112,9 @@ def test_prepared_training_from_the_store_equals_the_traced_run(cartpole, tmp_pa
     assert len(list((tmp_path / "programs").glob("*.jaxexport"))) == 2
     second = trainer.prepare(cfg, cartpole, store=store)
     assert second.programs == {"train_chunk": "loaded", "evaluate": "loaded"}
-    res = trainer.train(cfg, cartpole, prepared=second)
+    with CompileLog() as log:  # prepare compiled both; three chunks and two evaluations reuse them
+        res = trainer.train(cfg, cartpole, prepared=second)
+    assert not [m for m in log.messages if "jit(program)" in m], log.messages
     ref = trainer.train(cfg, cartpole)
     assert res.programs == second.programs and ref.programs == {}
     for a, b in zip(jax.tree.leaves(res.state), jax.tree.leaves(ref.state)):

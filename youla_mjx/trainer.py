@@ -473,6 +473,13 @@ def describe(problem: Problem) -> dict:
             "phys": repr(problem.cartpole.phys), "task": repr(problem.task), "dtype": str(problem.dtype)}
 
 
+def place(state: TrainState, plan: "sharding.Plan | None") -> TrainState:
+    """The state on the device mesh of ``plan``, or committed to the one device: the chunk's outputs are
+    committed arrays, so its first call (and the evaluator's) then sees the same argument kind as later ones
+    and no program is compiled twice (an exported program would be: ``youla_mjx.aot``)."""
+    return plan.place(state) if plan is not None else jax.device_put(state, jax.devices()[0])
+
+
 def stored_chunk(problem: Problem, chunk_fn, state: TrainState, store: "aot.ProgramStore"):
     """``(chunk, how)``: the training chunk through ``aot.load_or_export`` (traced once per config and code)."""
     return aot.load_or_export(chunk_fn, (state, jnp.int32(1)), store=store, name="train_chunk",
@@ -506,7 +513,7 @@ def prepare(config: TrainConfig, cartpole: CartPole, *, n_show: int = 4, precomp
                                                             description={**describe(problem), "n_show": n_show})
     lqr = None
     if precompile:
-        placed = plan.place(state) if plan is not None else state
+        placed = place(state, plan)
         chunk_fn.lower(placed, jnp.int32(1)).compile()
         evaluate.lower(placed.params).compile()
         lqr = lqr_losses(problem, cfg.epochs - 1)
@@ -547,8 +554,7 @@ def train(config: TrainConfig, cartpole: CartPole, *, progress_fn: Callable | No
         restored = restore_fn(state)
         if restored is not None:
             state, history = restored
-    if plan is not None:
-        state = plan.place(state)
+    state = place(state, plan)
     history = history or {"epochs": [], "cost": [], "collision_rate": [], "goal_rate": [], "certified": [],
                           "stability_margin": []}
     diagnostics = []
