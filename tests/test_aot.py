@@ -73,9 +73,11 @@ def test_what_the_program_depends_on_changes_the_key(change):
     assert aot.fingerprint("f", {"v": 1}, ARGS) == base  # and nothing else does
 
 
-def test_the_key_covers_matmul_precision_and_the_package_source(monkeypatch):
+def test_the_key_covers_matmul_precision_prng_and_the_package_source(monkeypatch):
     base = aot.fingerprint("f", {}, ARGS)
     with jax.default_matmul_precision("default"):
+        assert aot.fingerprint("f", {}, ARGS) != base
+    with jax.threefry_partitionable(not jax.config.jax_threefry_partitionable):
         assert aot.fingerprint("f", {}, ARGS) != base
     monkeypatch.setattr(aot, "source_fingerprint", lambda: "edited")
     assert aot.fingerprint("f", {}, ARGS) != base

@@ -9,7 +9,7 @@ compiles it (a persistent-cache hit when that cache is on).
 
 The fingerprint covers what the program is a function of: the caller's ``description`` (the run's config
 and model), the source of this package, the versions of the libraries it traces through, the JAX options
-that change lowering (float64, default matmul precision), the platform and device kind, and the argument
+that change lowering or the random draws (float64, default matmul precision, PRNG implementation), the platform and device kind, and the argument
 structure, shapes and dtypes. A store is a cache: deleting it at any time only costs the next start its
 tracing. An entry that cannot be read is replaced.
 
@@ -29,6 +29,8 @@ from typing import Callable, Protocol
 import jax
 
 LIBRARIES = ("jax", "jaxlib", "mujoco", "mujoco-mjx", "optax", "equinox", "numpy")
+# JAX options that change what a trace computes (the random draws inside the training chunk)
+TRACE_OPTIONS = ("jax_default_prng_impl", "jax_threefry_partitionable")
 
 
 class ProgramStore(Protocol):
@@ -62,6 +64,7 @@ def fingerprint(name: str, description: dict, args: tuple) -> str:
     parts = {
         "name": name, "description": description, "source": source_fingerprint(), "versions": _versions(),
         "x64": bool(jax.config.jax_enable_x64), "matmul_precision": str(jax.config.jax_default_matmul_precision),
+        **{k: str(getattr(jax.config, k, None)) for k in TRACE_OPTIONS},
         "backend": jax.default_backend(), "device_kind": jax.devices()[0].device_kind, "tree": str(tree),
         "avals": [str(jax.typeof(a)) for a in leaves] if hasattr(jax, "typeof")
         else [str(jax.api_util.shaped_abstractify(a)) for a in leaves],
