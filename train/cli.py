@@ -79,8 +79,8 @@ class RunArgs:
     remat: bool = False
     """jax.checkpoint over rollout steps (less memory, more compute)."""
     unroll: int = 1
-    """Rollout steps per compiled loop iteration (lax.scan unroll): same results, longer compile; on a GPU
-    fewer loop iterations cut per-step latency (docs/benchmarks.md)."""
+    """Rollout steps per compiled loop iteration (lax.scan unroll): same results, longer compile; meant for
+    the GPU's per-step launch latency (slower on the CPU; docs/benchmarks.md)."""
     clip_norm: Optional[float] = None
     """Clip each seed's gradient to this global norm before Adam (off by default; helps --randomize)."""
     divergence_bound: float = 1e3

@@ -85,7 +85,7 @@ def rollout(policy: Policy, ctx: Context, plant, params, x0, n_steps: int, *, re
     """Simulate ``n_steps`` control steps from ``x0`` (shape (4,)). ``remat`` wraps the step in
     ``jax.checkpoint`` (recompute in the backward pass: memory O(1) in the RK stages per step). ``unroll``:
     steps per iteration of the compiled loop (``lax.scan(unroll=...)``; same results, fewer loop iterations --
-    on a GPU each iteration is a host round trip for the loop condition -- and a longer compile). ``bound``:
+    on a GPU each iteration launches the body's kernels anew -- and a longer compile). ``bound``:
     the divergence guard (module docstring); ``float('inf')`` still freezes at the first non-finite state,
     ``None`` turns the guard off (the raw dynamics, for diagnostics)."""
     state = policy.init_state(x0, ctx)
