@@ -450,7 +450,7 @@ class Prepared:
     problem: Problem
     n_show: int
     static: object = None
-    state: TrainState | None = None        # the initial state, not placed on a device mesh
+    state: TrainState | None = None        # the initial state, placed (:func:`place`)
     plan: "sharding.Plan | None" = None
     chunk_fn: Callable | None = None
     evaluate: Callable | None = None
@@ -480,10 +480,11 @@ def place(state: TrainState, plan: "sharding.Plan | None") -> TrainState:
     return plan.place(state) if plan is not None else jax.device_put(state, jax.devices()[0])
 
 
-def stored_chunk(problem: Problem, chunk_fn, state: TrainState, store: "aot.ProgramStore"):
-    """``(chunk, how)``: the training chunk through ``aot.load_or_export`` (traced once per config and code)."""
+def stored_chunk(problem: Problem, chunk_fn, state: TrainState, store: "aot.ProgramStore", description=None):
+    """``(chunk, how)``: the training chunk through ``aot.load_or_export`` (traced once per config and code).
+    ``description``: ``describe(problem)`` when the caller has it already."""
     return aot.load_or_export(chunk_fn, (state, jnp.int32(1)), store=store, name="train_chunk",
-                              description=describe(problem), out_tree=jax.tree.structure(state))
+                              description=description or describe(problem), out_tree=jax.tree.structure(state))
 
 
 def prepare(config: TrainConfig, cartpole: CartPole, *, n_show: int = 4, precompile: bool = True,
@@ -502,20 +503,20 @@ def prepare(config: TrainConfig, cartpole: CartPole, *, n_show: int = 4, precomp
     if cfg.policy == "lqr":
         return Prepared(cfg, problem, n_show, prepare_s=time.perf_counter() - t0)
     params, static = init_policies(problem)
-    state = init_state(problem, params)
     plan = sharding.plan(cfg.seeds, cfg.batch)  # None on one device
+    state = place(init_state(problem, params), plan)
     chunk_fn = make_train_chunk(problem, static, plan)
     evaluate, _ = make_evaluator(problem, static, n_show)
     programs = {}
     if store is not None and plan is None and jax.process_count() == 1:
-        chunk_fn, programs["train_chunk"] = stored_chunk(problem, chunk_fn, state, store)
+        desc = describe(problem)
+        chunk_fn, programs["train_chunk"] = stored_chunk(problem, chunk_fn, state, store, desc)
         evaluate, programs["evaluate"] = aot.load_or_export(evaluate, (state.params,), store=store, name="evaluate",
-                                                            description={**describe(problem), "n_show": n_show})
+                                                            description={**desc, "n_show": n_show})
     lqr = None
     if precompile:
-        placed = place(state, plan)
-        chunk_fn.lower(placed, jnp.int32(1)).compile()
-        evaluate.lower(placed.params).compile()
+        chunk_fn.lower(state, jnp.int32(1)).compile()
+        evaluate.lower(state.params).compile()
         lqr = lqr_losses(problem, cfg.epochs - 1)
     return Prepared(cfg, problem, n_show, static, state, plan, chunk_fn, evaluate, lqr, time.perf_counter() - t0,
                     programs)
@@ -554,7 +555,7 @@ def train(config: TrainConfig, cartpole: CartPole, *, progress_fn: Callable | No
         restored = restore_fn(state)
         if restored is not None:
             state, history = restored
-    state = place(state, plan)
+            state = place(state, plan)
     history = history or {"epochs": [], "cost": [], "collision_rate": [], "goal_rate": [], "certified": [],
                           "stability_margin": []}
     diagnostics = []
@@ -632,8 +633,7 @@ def train(config: TrainConfig, cartpole: CartPole, *, progress_fn: Callable | No
     t = np.arange(problem.n_eval_steps + 1) * problem.plant.dt
     rollouts = {"t": t, **{k: np.asarray(v) for k, v in show.items()}}
     return TrainResult(cfg.policy, count_params(policy0), seeds, history, rollouts,
-                       time.perf_counter() - t_start, state, diagnostics, prepared.prepare_s,
-                           prepared.programs)
+                       time.perf_counter() - t_start, state, diagnostics, prepared.prepare_s, prepared.programs)
 
 
 def _evaluate_lqr(problem: Problem, emit, t_start, n_show) -> TrainResult:
