@@ -21,6 +21,7 @@ import numpy as np
 
 from train import runio
 from youla_mjx import model as model_lib
+from youla_mjx import sharding
 from youla_mjx.policies import LEARNABLE
 from youla_mjx.trainer import TrainConfig, TrainResult, prepare, train
 
@@ -125,18 +126,20 @@ def run_classes(configs: list[TrainConfig], cartpole, out: Path, *, run_config: 
     ``store``: where traced programs are kept between runs (``runio.program_store``; None: trace every time)."""
     out = Path(out)
     preflight(configs, cartpole)
-    resumed = runio.claim_folder(out, run_config)
-    if resumed:
-        # Every checkpoint is read in full before anything (the recording included) is written.
-        done = {}
-        for cfg in configs:
-            path = ckpt_path(out, cfg)
-            if path.exists():
-                _, header = runio.load_checkpoint(path, template_for(cfg, cartpole), ckpt_expect(cfg))
-                done[cfg.policy] = header["epoch"]
-        remove_stale_temporaries(out)
-        where = ", ".join(f"{c.policy} from epoch {done[c.policy]}/{c.epochs}" for c in configs if c.policy in done)
-        print(f"youla: resuming the run in {out} ({where or 'no checkpoint yet'})", file=sys.stderr)
+    lead = sharding.is_lead()  # with several processes (--distributed) process 0 alone reads and writes `out`
+    claim_error = None
+    if lead:
+        try:
+            claim(out, configs, cartpole, run_config)
+        except (ValueError, OSError) as err:
+            claim_error = err
+    message = sharding.broadcast_json(None if claim_error is None else str(claim_error))
+    if claim_error is not None:
+        raise claim_error
+    if message is not None:
+        raise ValueError(f"process 0 refused --out {out}: {message}")
+    if not lead:
+        quiet, recording_opts = True, {**recording_opts, "disabled": True}
     recording = open_recording(out, run_config, cartpole, recording_opts)
     t0 = time.perf_counter()
     summary = {"config": run_config, "versions": versions(), "policies": {}}
@@ -150,6 +153,10 @@ def run_classes(configs: list[TrainConfig], cartpole, out: Path, *, run_config: 
                 if res is None:  # interrupted
                     if recording is not None:
                         recording.close()
+                    if not lead:
+                        print(f"youla: stopped during '{cfg.policy}' with the other processes; process 0 saved "
+                              "the checkpoint", file=sys.stderr)
+                        raise SystemExit(intr.exit_code)
                     print(f"youla: interrupted during '{cfg.policy}'; checkpoint saved in {out}/checkpoints"
                           f"{' and recording in ' + str(out / 'recording.rrd') if recording is not None else ''}. "
                           "Re-run the same command (same --out) to resume.", file=sys.stderr)
@@ -164,11 +171,29 @@ def run_classes(configs: list[TrainConfig], cartpole, out: Path, *, run_config: 
         if recording is not None and not getattr(recording, "closed", False):
             recording.close()
     summary["wall_s"] = time.perf_counter() - t0
+    if not lead:
+        return summary
     runio.write_json(out / "summary.json", summary)
     runio.atomic_write(out / "table.md", table(summary).encode())
     save_rollouts(out / "rollouts.npz", rollouts)
     make_figures(out, summary, rollouts, cartpole)
     return summary
+
+
+def claim(out: Path, configs: list[TrainConfig], cartpole, run_config: dict) -> None:
+    """Make ``out`` this run's folder (``runio.claim_folder``); when it holds this run already, read every
+    checkpoint in full before anything (the recording included) is written, and say where each class resumes."""
+    if not runio.claim_folder(out, run_config):
+        return
+    done = {}
+    for cfg in configs:
+        path = ckpt_path(out, cfg)
+        if path.exists():
+            _, header = runio.load_checkpoint(path, template_for(cfg, cartpole), ckpt_expect(cfg))
+            done[cfg.policy] = header["epoch"]
+    remove_stale_temporaries(out)
+    where = ", ".join(f"{c.policy} from epoch {done[c.policy]}/{c.epochs}" for c in configs if c.policy in done)
+    print(f"youla: resuming the run in {out} ({where or 'no checkpoint yet'})", file=sys.stderr)
 
 
 class Ahead:
@@ -297,7 +322,11 @@ def train_one(cfg: TrainConfig, cartpole, out: Path, recording, intr, quiet=Fals
     ckpt = ckpt_path(out, cfg)
     expect = ckpt_expect(cfg)
 
+    lead = sharding.is_lead()
+
     def save(state, history):
+        if not lead:  # several processes: process 0 writes the checkpoints
+            return
         if not _params_finite(state):  # never reached (apply_if_finite); never replace a good checkpoint
             print(f"youla: {cfg.policy}: non-finite parameters at epoch {int(state.epoch)}; keeping the last "
                   f"checkpoint {ckpt}", file=sys.stderr)
@@ -305,19 +334,33 @@ def train_one(cfg: TrainConfig, cartpole, out: Path, recording, intr, quiet=Fals
         runio.save_checkpoint(ckpt, state, {**expect, "epoch": int(state.epoch), "history": history})
 
     def restore(template):
-        if not ckpt.exists():
+        # several processes: process 0 reads the checkpoint and sends it to the others (no shared disk needed)
+        header, error = None, None
+        if lead and ckpt.exists():
+            try:
+                state, header = runio.load_checkpoint(ckpt, template, expect)
+            except ValueError as err:
+                error = err
+        header, message = sharding.broadcast_json([header, None if error is None else str(error)])
+        if error is not None:
+            raise error
+        if message is not None:
+            raise ValueError(f"process 0 could not resume {ckpt}: {message}")
+        if header is None:
             return None
-        state, header = runio.load_checkpoint(ckpt, template, expect)
+        if not lead:
+            state = jax.tree.map(lambda a: np.zeros(a.shape, a.dtype), template)
+        state = sharding.broadcast_from_lead(state)
         _replay(recording, cfg.policy, state, header["history"])
         return state, header["history"]
 
     prog = Progress(cfg.policy, cfg.epochs if cfg.policy != "lqr" else 0, recording, quiet)
     try:
         res = train(cfg, cartpole, progress_fn=prog, checkpoint_fn=save, restore_fn=restore,
-                    should_stop=lambda: intr.flag, prepared=prepared)
+                    should_stop=lambda: sharding.any_process(intr.flag), prepared=prepared)
     finally:
         prog.close()
-    if intr.flag and not res.seeds:
+    if not res.seeds:  # stopped early (a signal here or, with several processes, on another one)
         return None
     return res
 

@@ -30,8 +30,10 @@ def setup_jax(*, cache_dir: Optional[Path], no_cache: bool, matmul_precision: st
 
     if matmul_precision not in ("highest", "high", "default"):
         raise ValueError(f"matmul_precision: unknown '{matmul_precision}' (allowed: highest, high, default)")
-    if distributed:
-        jax.distributed.initialize()  # reads the coordinator/process settings from the environment
+    if distributed:  # before any other JAX work; the coordinator/process settings come from the environment
+        from youla_mjx.sharding import initialize_distributed
+
+        initialize_distributed()
     jax.config.update("jax_default_matmul_precision", matmul_precision)
     if x64:
         jax.config.update("jax_enable_x64", True)
@@ -171,7 +173,12 @@ def run_training(a: RunArgs, policies: list[str], kind: str) -> None:
         "disabled": a.no_recording, "connect": a.rerun_connect, "spawn": a.rerun_spawn, "kind": kind},
         store=runio.program_store(jax_info["compilation_cache"]))
     print(app.table(summary))
-    print(f"youla: results in {a.out}/ (summary.json, table.md, checkpoints/, figures/, recording.rrd)")
+    from youla_mjx.sharding import is_lead
+
+    if is_lead():
+        print(f"youla: results in {a.out}/ (summary.json, table.md, checkpoints/, figures/, recording.rrd)")
+    else:
+        print(f"youla: results written by process 0 in its {a.out}/")
 
 
 def cmd_train(a: TrainArgs) -> None:

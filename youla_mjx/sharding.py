@@ -17,12 +17,16 @@ can differ (float rounding).
 Several hosts: start every process with ``jax.distributed.initialize()`` (``youla bench --distributed``;
 docs/benchmarks.md gives the environment). ``jax.devices()`` then lists the devices of all processes, the
 mesh spans them, and the state returned by a compiled chunk is replicated on every process
-(``Plan.out_replicated``) so that host code (progress, checkpoints, evaluation) can read it.
+(``Plan.out_replicated``) so that host code (progress, checkpoints, evaluation) can read it. Host-side
+decisions that must agree on every process go through :func:`broadcast_from_lead` (process 0's values, e.g. a
+restored checkpoint), :func:`broadcast_json` (process 0's Python data) and :func:`any_process` (a flag raised
+on any process, e.g. a stop signal); on one process they return their argument.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
 from typing import Any, Sequence
 
@@ -83,8 +87,13 @@ class Plan:
     # placing and constraining -------------------------------------------------------------------
     def place(self, state):
         """Put a host-side or single-device state onto the mesh (works with several processes: every
-        process holds the same full values and supplies the shards it addresses)."""
-        return jax.tree.map(put_global, state, self.state_shardings(state))
+        process holds the same full values and supplies the shards it addresses). With several processes the
+        state is placed replicated, the layout a compiled chunk returns (``output_state``), so that the first
+        call and every later one share one program; the chunk splits it along the seeds inside."""
+        shardings = self.state_shardings(state)
+        if self.out_replicated:
+            shardings = jax.tree.map(lambda _: self.replicated(), shardings)
+        return jax.tree.map(put_global, state, shardings)
 
     def constrain_state(self, state):
         """Inside jit: keep the state in its sharded layout (the seed-parallel work follows it)."""
@@ -163,3 +172,38 @@ def initialize_distributed() -> dict:
     jax.distributed.initialize(**kwargs)
     return {"process_index": jax.process_index(), "process_count": jax.process_count(),
             "local_devices": jax.local_device_count(), "devices": jax.device_count()}
+
+
+# several processes: host-side agreement ------------------------------------------------------------------
+def is_lead() -> bool:
+    """Whether this is process 0, the one that writes a run's files (always True on one process)."""
+    return jax.process_index() == 0
+
+
+def broadcast_from_lead(tree):
+    """Process 0's values of ``tree`` (arrays) on every process; the others pass a tree of the same shapes
+    and dtypes (e.g. zeros). On one process, ``tree`` itself."""
+    if jax.process_count() == 1:
+        return tree
+    from jax.experimental import multihost_utils
+
+    return jax.tree.map(np.asarray, multihost_utils.broadcast_one_to_all(tree))
+
+
+def broadcast_json(obj):
+    """Process 0's JSON-able ``obj`` on every process (the others' argument is ignored)."""
+    if jax.process_count() == 1:
+        return obj
+    data = np.frombuffer(json.dumps(obj).encode(), np.uint8) if is_lead() else np.zeros(0, np.uint8)
+    n = int(broadcast_from_lead(np.int32(data.size)))
+    buf = broadcast_from_lead(data if is_lead() else np.zeros(n, np.uint8))
+    return json.loads(bytes(np.asarray(buf, np.uint8)).decode())
+
+
+def any_process(flag: bool) -> bool:
+    """True on every process when ``flag`` is True on at least one (all processes must call it together)."""
+    if jax.process_count() == 1:
+        return bool(flag)
+    from jax.experimental import multihost_utils
+
+    return bool(np.any(multihost_utils.process_allgather(np.asarray(bool(flag)))))
