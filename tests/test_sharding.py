@@ -13,7 +13,10 @@ import pytest
 SCRIPT = textwrap.dedent(r"""
     import json, sys
     import jax, jax.numpy as jnp, numpy as np
-    from youla_mjx import model, sharding, trainer
+    from youla_mjx import aot, model, sharding, trainer
+
+    class Store(dict):
+        put = dict.__setitem__
 
     assert len(jax.devices()) == 4, jax.devices()
     cp = model.load()
@@ -30,7 +33,13 @@ SCRIPT = textwrap.dedent(r"""
         placed = plan.place(state0)
         chunk = trainer.make_train_chunk(problem, static, plan)
         sharded = chunk(placed, jnp.int32(3))
+        again = chunk(sharded, jnp.int32(0))  # fed its own output: the same program (no silent recompile)
         hlo = chunk.lower(placed, jnp.int32(3)).compile().as_text()
+        store = Store()
+        stored = [aot.load_or_export(chunk, (placed, jnp.int32(1)), store=store, name="chunk",
+                                     description={"plan": plan.describe()}, out_tree=jax.tree.structure(placed))
+                  for _ in range(2)]   # exported, then read back
+        from_store = stored[1][0](placed, jnp.int32(3))
         leaf = jax.tree.leaves(sharded.params)[0]
         out[name] = {
             "loss_one": np.asarray(one.loss).tolist(), "loss_sharded": np.asarray(sharded.loss).tolist(),
@@ -38,6 +47,10 @@ SCRIPT = textwrap.dedent(r"""
             "shard_rows": sorted({s.data.shape[0] for s in leaf.addressable_shards}),
             "loss_devices": sharding.n_devices_of(sharded.loss),
             "all_reduce": "all-reduce" in hlo,
+            "programs": chunk._cache_size(),
+            "stored": [how for _, how in stored],
+            "store_loss": np.asarray(from_store.loss).tolist(),
+            "store_devices": sharding.n_devices_of(jax.tree.leaves(from_store.params)[0]),
             "max_param_diff": max(float(jnp.max(jnp.abs(a - b))) for a, b in
                                   zip(jax.tree.leaves(one.params), jax.tree.leaves(sharded.params))),
         }
@@ -105,6 +118,15 @@ def test_batch_sharding_matches_single_device(result):
 
     np.testing.assert_allclose(r["loss_sharded"], r["loss_one"], rtol=1e-5, atol=1e-6)
     assert r["max_param_diff"] < 1e-4
+
+
+@pytest.mark.parametrize("mode", ["seeds", "batch"])
+def test_sharded_chunk_compiles_once_and_keeps_in_the_program_store(mode, result):
+    r = result[mode]
+    assert r["programs"] == 1  # its own output has the layout it was compiled for
+    assert r["stored"] == ["exported", "loaded"]
+    assert r["store_devices"] == 4
+    assert r["store_loss"] == r["loss_sharded"]  # the same program, bit for bit
 
 
 def test_one_device_changes_nothing(result):

@@ -71,9 +71,9 @@ class Plan:
         """A leaf whose axis ``seed_axis`` is the seed axis: split along it in ``seeds`` mode."""
         if self.mode != "seeds" or ndim <= seed_axis:
             return self.replicated()
-        spec = [None] * ndim
-        spec[seed_axis] = self.axis
-        return NamedSharding(self.mesh, P(*spec))
+        # no trailing Nones: P('seeds', None) means the same layout as P('seeds'), which XLA returns, but jit's
+        # cache tells them apart (a chunk fed its own output would compile a second time)
+        return NamedSharding(self.mesh, P(*[None] * seed_axis, self.axis))
 
     def state_shardings(self, state) -> Any:
         """Shardings for a ``trainer.TrainState``: params/opt_state have the seed axis first, the (E, S)
