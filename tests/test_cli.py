@@ -91,15 +91,20 @@ def test_train_writes_the_run_folder(trained):
     assert f"{f['mean']:.3f} ({f['min']:.3f}-{f['max']:.3f})" in table
 
 
-def test_rerun_resumes_without_training(trained, capsys):
+def test_rerun_resumes_without_training(trained, capsys, monkeypatch):
+    from train import app
+
     argv, out, _ = trained
     before = json.loads((out / "summary.json").read_text())
     ckpt_before = (out / "checkpoints" / "mlp.ckpt").read_bytes()
+    precompiled, prepare = [], app.prepare
+    monkeypatch.setattr(app, "prepare", lambda *a, **k: precompiled.append(k["precompile"]) or prepare(*a, **k))
     with CompileLog() as compiles:
         code, _, err = run_main(capsys, argv)
     assert code == 0, err
     assert "resuming the run" in err and "mlp from epoch 4/4" in err
     assert "jit(chunk)" not in compiles.names  # nothing trained again
+    assert precompiled == [False]  # and no training chunk compiled ahead for the finished class
     after = json.loads((out / "summary.json").read_text())
     for a, b in zip(after["policies"]["mlp"]["seeds"], before["policies"]["mlp"]["seeds"]):
         assert a == b

@@ -127,10 +127,10 @@ def run_classes(configs: list[TrainConfig], cartpole, out: Path, *, run_config: 
     out = Path(out)
     preflight(configs, cartpole)
     lead = sharding.is_lead()  # with several processes (--distributed) process 0 alone reads and writes `out`
-    claim_error = None
+    claim_error, done = None, {}
     if lead:
         try:
-            claim(out, configs, cartpole, run_config)
+            done = claim(out, configs, cartpole, run_config)
         except (ValueError, OSError) as err:
             claim_error = err
     message = sharding.broadcast_json(None if claim_error is None else str(claim_error))
@@ -144,7 +144,8 @@ def run_classes(configs: list[TrainConfig], cartpole, out: Path, *, run_config: 
     t0 = time.perf_counter()
     summary = {"config": run_config, "versions": versions(), "policies": {}}
     rollouts = {}
-    ahead = Ahead(configs, cartpole, store=store)
+    finished = {c.policy for c in configs if done.get(c.policy) == c.epochs}  # nothing left to train
+    ahead = Ahead(configs, cartpole, store=store, finished=finished)
     try:
         with Interrupt() as intr:
             for i, cfg in enumerate(configs):
@@ -180,12 +181,13 @@ def run_classes(configs: list[TrainConfig], cartpole, out: Path, *, run_config: 
     return summary
 
 
-def claim(out: Path, configs: list[TrainConfig], cartpole, run_config: dict) -> None:
+def claim(out: Path, configs: list[TrainConfig], cartpole, run_config: dict) -> dict:
     """Make ``out`` this run's folder (``runio.claim_folder``); when it holds this run already, read every
-    checkpoint in full before anything (the recording included) is written, and say where each class resumes."""
-    if not runio.claim_folder(out, run_config):
-        return
+    checkpoint in full before anything (the recording included) is written, and say where each class resumes.
+    Returns ``{policy: epoch of its checkpoint}``."""
     done = {}
+    if not runio.claim_folder(out, run_config):
+        return done
     for cfg in configs:
         path = ckpt_path(out, cfg)
         if path.exists():
@@ -194,16 +196,20 @@ def claim(out: Path, configs: list[TrainConfig], cartpole, run_config: dict) -> 
     remove_stale_temporaries(out)
     where = ", ".join(f"{c.policy} from epoch {done[c.policy]}/{c.epochs}" for c in configs if c.policy in done)
     print(f"youla: resuming the run in {out} ({where or 'no checkpoint yet'})", file=sys.stderr)
+    return done
 
 
 class Ahead:
     """Prepares (``trainer.prepare``: builds and compiles) the next ``depth`` classes in background threads while
     the current one trains: XLA compiles outside the GIL, so with several classes most compile time is hidden.
     Default depth: 1 on a machine of up to 4 cores (compiling competes with training for them), else 3. The
-    threads are daemons: an interrupted run exits without waiting for compiles it no longer needs."""
+    threads are daemons: an interrupted run exits without waiting for compiles it no longer needs. Classes in
+    ``finished`` (their checkpoint holds every epoch) are built without compiling a training chunk they will
+    not run (their final evaluation compiles when it runs)."""
 
-    def __init__(self, configs: list[TrainConfig], cartpole, depth: int | None = None, store=None):
-        self.configs, self.cartpole, self.store = configs, cartpole, store
+    def __init__(self, configs: list[TrainConfig], cartpole, depth: int | None = None, store=None,
+                 finished=frozenset()):
+        self.configs, self.cartpole, self.store, self.finished = configs, cartpole, store, set(finished)
         self.depth = depth if depth is not None else (1 if (os.cpu_count() or 1) <= 4 else 3)
         self.pending: dict[int, tuple[threading.Thread, dict]] = {}
 
@@ -214,7 +220,9 @@ class Ahead:
 
         def work():
             try:
-                box["prepared"] = prepare(self.configs[i], self.cartpole, store=self.store)
+                cfg = self.configs[i]
+                box["prepared"] = prepare(cfg, self.cartpole, store=self.store,
+                                          precompile=cfg.policy not in self.finished)
             except BaseException as err:  # raised again in the main thread by take()
                 box["error"] = err
 
