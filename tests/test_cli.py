@@ -111,6 +111,23 @@ def test_rerun_resumes_without_training(trained, capsys, monkeypatch):
     assert (out / "checkpoints" / "mlp.ckpt").read_bytes() == ckpt_before
 
 
+def test_resume_says_when_the_checkpoint_was_written_by_other_code(tmp_path, capsys, monkeypatch):
+    from youla_mjx import aot
+
+    argv = ["train", "--policy", "mlp", *TINY, "--out", str(tmp_path / "run")]
+    code, _, err = run_main(capsys, argv)
+    assert code == 0, err
+    code, _, err = run_main(capsys, argv)  # same code: resumes without a word about it
+    assert code == 0 and "resuming the run" in err and "other code" not in err
+    now = aot.code_version()
+    monkeypatch.setattr(aot, "code_version", lambda: {**now, "youla_mjx": "0123456789abcdef", "jax": "0.0.1"})
+    code, _, err = run_main(capsys, argv)
+    assert code == 0, err
+    line = next(l for l in err.splitlines() if "other code" in l)
+    assert "mlp.ckpt" in line and f"youla_mjx {now['youla_mjx']} -> 0123456789abcdef" in line
+    assert f"jax {now['jax']} -> 0.0.1" in line and "resuming with this code" in line
+
+
 def test_compare_trains_every_class_and_writes_the_table(tmp_path, capsys):
     out = tmp_path / "cmp"
     code, stdout, err = run_main(capsys, ["compare", "--policies", "mlp,lqr", *TINY, "--out", str(out),

@@ -20,6 +20,7 @@ import jax
 import numpy as np
 
 from train import runio
+from youla_mjx import aot
 from youla_mjx import model as model_lib
 from youla_mjx import sharding
 from youla_mjx.policies import LEARNABLE
@@ -193,10 +194,24 @@ def claim(out: Path, configs: list[TrainConfig], cartpole, run_config: dict) -> 
         if path.exists():
             _, header = runio.load_checkpoint(path, template_for(cfg, cartpole), ckpt_expect(cfg))
             done[cfg.policy] = header["epoch"]
+            warn_other_code(path, header.get("code"))
     remove_stale_temporaries(out)
     where = ", ".join(f"{c.policy} from epoch {done[c.policy]}/{c.epochs}" for c in configs if c.policy in done)
     print(f"youla: resuming the run in {out} ({where or 'no checkpoint yet'})", file=sys.stderr)
     return done
+
+
+def warn_other_code(path: Path, written_by: dict | None) -> None:
+    """One line when a checkpoint was written by another version of this package or its libraries: the run
+    resumes with this code, so its epochs before and after the resume may not be comparable."""
+    if not written_by:  # written before checkpoints recorded it
+        return
+    now = aot.code_version()
+    diff = [f"{k} {written_by.get(k)} -> {now.get(k)}" for k in sorted(set(now) | set(written_by))
+            if written_by.get(k) != now.get(k)]
+    if diff:
+        print(f"youla: {path} was written by other code ({'; '.join(diff)}); resuming with this code",
+              file=sys.stderr)
 
 
 class Ahead:
@@ -339,7 +354,8 @@ def train_one(cfg: TrainConfig, cartpole, out: Path, recording, intr, quiet=Fals
             print(f"youla: {cfg.policy}: non-finite parameters at epoch {int(state.epoch)}; keeping the last "
                   f"checkpoint {ckpt}", file=sys.stderr)
             return
-        runio.save_checkpoint(ckpt, state, {**expect, "epoch": int(state.epoch), "history": history})
+        runio.save_checkpoint(ckpt, state, {**expect, "epoch": int(state.epoch), "history": history,
+                                            "code": aot.code_version()})
 
     def restore(template):
         # several processes: process 0 reads the checkpoint and sends it to the others (no shared disk needed)

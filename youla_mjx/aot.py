@@ -58,6 +58,12 @@ def _versions() -> dict:
     return out
 
 
+def code_version() -> dict:
+    """What a result depends on besides its config: this package's source (first 16 hex digits of
+    :func:`source_fingerprint`) and the library versions."""
+    return {"youla_mjx": source_fingerprint()[:16], **_versions()}
+
+
 def fingerprint(name: str, description: dict, args: tuple) -> str:
     """The store key of program ``name`` for ``args`` (see the module docstring for what it covers)."""
     leaves, tree = jax.tree.flatten(args)
