@@ -176,7 +176,8 @@ def run_training(a: RunArgs, policies: list[str], kind: str) -> None:
     from youla_mjx.sharding import is_lead
 
     if is_lead():
-        print(f"youla: results in {a.out}/ (summary.json, table.md, checkpoints/, figures/, recording.rrd)")
+        rec = "" if a.no_recording else ", recording.rrd"
+        print(f"youla: results in {a.out}/ (summary.json, table.md, checkpoints/, figures/{rec})")
     else:
         print(f"youla: results written by process 0 in its {a.out}/")
 
