@@ -128,17 +128,7 @@ def run_classes(configs: list[TrainConfig], cartpole, out: Path, *, run_config: 
     out = Path(out)
     preflight(configs, cartpole)
     lead = sharding.is_lead()  # with several processes (--distributed) process 0 alone reads and writes `out`
-    claim_error, done = None, {}
-    if lead:
-        try:
-            done = claim(out, configs, cartpole, run_config)
-        except (ValueError, OSError) as err:
-            claim_error = err
-    message = sharding.broadcast_json(None if claim_error is None else str(claim_error))
-    if claim_error is not None:
-        raise claim_error
-    if message is not None:
-        raise ValueError(f"process 0 refused --out {out}: {message}")
+    done = on_lead(lambda: claim(out, configs, cartpole, run_config), f"process 0 refused --out {out}")
     if not lead:
         quiet, recording_opts = True, {**recording_opts, "disabled": True}
     recording = open_recording(out, run_config, cartpole, recording_opts)
@@ -180,6 +170,24 @@ def run_classes(configs: list[TrainConfig], cartpole, out: Path, *, run_config: 
     save_rollouts(out / "rollouts.npz", rollouts)
     make_figures(out, summary, rollouts, cartpole)
     return summary
+
+
+def on_lead(fn, failure: str):
+    """``fn()`` run by process 0 alone, its JSON-able result returned on every process (on one process: just
+    ``fn()``). An error there stops every process: process 0 raises it as it is, the others a ``ValueError``
+    beginning with ``failure``, so no process is left waiting for the others."""
+    result, error = None, None
+    if sharding.is_lead():
+        try:
+            result = fn()
+        except (ValueError, OSError) as err:
+            error = err
+    result, message = sharding.broadcast_json([result, None if error is None else str(error)])
+    if error is not None:
+        raise error
+    if message is not None:
+        raise ValueError(f"{failure}: {message}")
+    return result
 
 
 def claim(out: Path, configs: list[TrainConfig], cartpole, run_config: dict) -> dict:
@@ -359,21 +367,18 @@ def train_one(cfg: TrainConfig, cartpole, out: Path, recording, intr, quiet=Fals
 
     def restore(template):
         # several processes: process 0 reads the checkpoint and sends it to the others (no shared disk needed)
-        header, error = None, None
-        if lead and ckpt.exists():
-            try:
-                state, header = runio.load_checkpoint(ckpt, template, expect)
-            except ValueError as err:
-                error = err
-        header, message = sharding.broadcast_json([header, None if error is None else str(error)])
-        if error is not None:
-            raise error
-        if message is not None:
-            raise ValueError(f"process 0 could not resume {ckpt}: {message}")
+        loaded = {}
+
+        def read():
+            if not ckpt.exists():
+                return None
+            loaded["state"], header = runio.load_checkpoint(ckpt, template, expect)
+            return header
+
+        header = on_lead(read, f"process 0 could not resume {ckpt}")
         if header is None:
             return None
-        if not lead:
-            state = jax.tree.map(lambda a: np.zeros(a.shape, a.dtype), template)
+        state = loaded["state"] if lead else jax.tree.map(lambda a: np.zeros(a.shape, a.dtype), template)
         state = sharding.broadcast_from_lead(state)
         _replay(recording, cfg.policy, state, header["history"])
         return state, header["history"]
