@@ -273,6 +273,27 @@ def test_output_path_that_is_a_file_is_refused(tmp_path):
     refused([*TINY, "--out", str(target)], tmp_path, "not a folder")
 
 
+def test_a_folder_a_live_run_holds_is_refused_untouched_and_free_once_that_run_is_killed(finished):
+    """Two runs on one --out would both write its checkpoints: the second is refused while the first lives
+    (``runio.FolderLock``), whichever command it is, and a killed holder leaves no stale lock behind."""
+    holder = subprocess.Popen(
+        [sys.executable, "-c", "import sys, time; from train import runio; runio.FolderLock(sys.argv[1]).acquire();"
+         " print('held', flush=True); time.sleep(600)", str(finished)],
+        cwd=REPO, env=ENV, stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        line = refused([*LONG, "--out", str(finished), "--no-cache"], finished, "in use by another youla run",
+                       f"process {holder.pid}", "another --out")
+        assert str(finished) in line
+        with pytest.raises(runio.RunFolderError, match="in use"):  # the same lock guards `youla mismatch`
+            runio.claim_folder(finished, runio.read_json(finished / "config.json"), runio.FolderLock(finished))
+    finally:
+        holder.kill()
+        holder.wait()
+    code, err = main_quiet([*LONG, "--out", str(finished), "--no-cache"])  # the kernel released the lock
+    assert code == 0 and "resuming" in err, err
+
+
 # ------------------------------------------------------------------------------- unwritable output / full disk
 
 
@@ -315,13 +336,14 @@ def test_full_disk_and_read_only_folder_keep_the_last_checkpoint(tmp_path, cartp
         assert "No space left on device" in lines[0] and "checkpoints" in lines[0], lines[0]
         assert runio.check_checkpoint(ckpt, {"policy": "mlp"})["epoch"] == 2  # the earlier one, whole
         assert sorted(p.name for p in ckpt.parent.iterdir()) == ["mlp.ckpt"]  # no temporary left
-        # Read-only folder: a clear message, non-zero exit, every file as it was.
+        # Read-only folder: a clear message before any training (taking the folder's lock is the first
+        # write), non-zero exit, every file as it was.
         remount(fs, "ro")
         before = snapshot(out)
         code, err = main_quiet(argv)
         lines = youla_lines(err)
-        assert code == 1 and len(lines) == 2 and "resuming" in lines[0], err
-        assert "Read-only file system" in lines[1] and str(out) in lines[1], lines[1]
+        assert code == 1 and len(lines) == 1, err
+        assert "Read-only file system" in lines[0] and str(out) in lines[0], lines[0]
         assert snapshot(out) == before
         # Space again: the same command resumes from the kept checkpoint and finishes.
         remount(fs, "rw,size=16m")

@@ -127,8 +127,14 @@ def run_classes(configs: list[TrainConfig], cartpole, out: Path, *, run_config: 
     ``store``: where traced programs are kept between runs (``runio.program_store``; None: trace every time)."""
     out = Path(out)
     preflight(configs, cartpole)
+    with runio.FolderLock(out) as lock:  # held by process 0 (the writer) until the run ends
+        return _run_classes(configs, cartpole, out, lock, run_config=run_config, recording_opts=recording_opts,
+                            quiet=quiet, store=store)
+
+
+def _run_classes(configs, cartpole, out: Path, lock, *, run_config, recording_opts, quiet, store) -> dict:
     lead = sharding.is_lead()  # with several processes (--distributed) process 0 alone reads and writes `out`
-    done = on_lead(lambda: claim(out, configs, cartpole, run_config), f"process 0 refused --out {out}")
+    done = on_lead(lambda: claim(out, configs, cartpole, run_config, lock), f"process 0 refused --out {out}")
     if not lead:
         quiet, recording_opts = True, {**recording_opts, "disabled": True}
     recording = open_recording(out, run_config, cartpole, recording_opts)
@@ -190,12 +196,12 @@ def on_lead(fn, failure: str):
     return result
 
 
-def claim(out: Path, configs: list[TrainConfig], cartpole, run_config: dict) -> dict:
+def claim(out: Path, configs: list[TrainConfig], cartpole, run_config: dict, lock=None) -> dict:
     """Make ``out`` this run's folder (``runio.claim_folder``); when it holds this run already, read every
     checkpoint in full before anything (the recording included) is written, and say where each class resumes.
     Returns ``{policy: epoch of its checkpoint}``."""
     done = {}
-    if not runio.claim_folder(out, run_config):
+    if not runio.claim_folder(out, run_config, lock):
         return done
     for cfg in configs:
         path = ckpt_path(out, cfg)

@@ -218,43 +218,44 @@ def run(args: Args) -> dict:
         problem = mismatch.mjx_problem(dataclasses.replace(cfg, eval_batch=p.eval_batch), cp)
         classes[name] = (problem, *load_class(problem, cfg, runs))
     out = Path(args.out)
-    resumed = runio.claim_folder(out, p.config)
-    if resumed:
-        print(f"youla mismatch: {out} holds this sweep already; recomputing it", file=sys.stderr)
+    with runio.FolderLock(out) as lock:  # no second sweep writes this folder meanwhile
+        resumed = runio.claim_folder(out, p.config, lock)
+        if resumed:
+            print(f"youla mismatch: {out} holds this sweep already; recomputing it", file=sys.stderr)
 
-    swept = [s[0] for s in p.specs]
-    design = mismatch.star if args.star else mismatch.grid
-    scales = design(p.specs) if p.specs else {}
-    G = len(next(iter(scales.values()))) if scales else 1
-    others = [rigid] if rigid is not None else []
-    rows_all = []
-    t0 = time.perf_counter()
-    for name, (problem, params, static) in classes.items():
-        t = time.perf_counter()
-        rows = mismatch.sweep(problem, name, static, params, scales, others=others, chunk=args.chunk)
-        rows_all += rows
-        n_seeds = len({r["seed"] for r in rows})
-        print(f"youla mismatch: {name}: {n_seeds} seed(s) x {G} grid point(s)"
-              f"{' + ' + ', '.join(o.path.name for o in others) if others else ''} x "
-              f"{int(problem.eval_x0.shape[0])} initial states in {time.perf_counter() - t:.1f} s",
-              file=sys.stderr, flush=True)
-    wall = time.perf_counter() - t0
-    grid_rows = [r for r in rows_all if r["in_grid"]]
-    nominal = list(mismatch.nominal_rows(rows_all, cp.path.name).values())
-    summary = mismatch.summarize(rows_all, swept, plant_model=cp.path.name)
-    check = reproduces_run(nominal, runs, p)
-    if check["ok"] is False:
-        print(f"youla mismatch: warning: the nominal point does not reproduce the run's held-out figures "
-              f"({check['note']})", file=sys.stderr)
-    result = {"config": p.config, "versions": versions(), "wall_s": wall, "swept": swept,
-              "grid_points": G, "rows": rows_all, "nominal": nominal, "reproduces_run": check,
-              "summary": summary}
-    runio.write_json(out / "mismatch.json", result)
-    runio.atomic_write(out / "mismatch.md", report(result).encode())
-    write_viz(out, result, grid_rows, swept, cp, args)
-    print(report(result))
-    print(f"youla mismatch: results in {out}/ (mismatch.json, mismatch.md, figures/, recording.rrd)")
-    return result
+        swept = [s[0] for s in p.specs]
+        design = mismatch.star if args.star else mismatch.grid
+        scales = design(p.specs) if p.specs else {}
+        G = len(next(iter(scales.values()))) if scales else 1
+        others = [rigid] if rigid is not None else []
+        rows_all = []
+        t0 = time.perf_counter()
+        for name, (problem, params, static) in classes.items():
+            t = time.perf_counter()
+            rows = mismatch.sweep(problem, name, static, params, scales, others=others, chunk=args.chunk)
+            rows_all += rows
+            n_seeds = len({r["seed"] for r in rows})
+            print(f"youla mismatch: {name}: {n_seeds} seed(s) x {G} grid point(s)"
+                  f"{' + ' + ', '.join(o.path.name for o in others) if others else ''} x "
+                  f"{int(problem.eval_x0.shape[0])} initial states in {time.perf_counter() - t:.1f} s",
+                  file=sys.stderr, flush=True)
+        wall = time.perf_counter() - t0
+        grid_rows = [r for r in rows_all if r["in_grid"]]
+        nominal = list(mismatch.nominal_rows(rows_all, cp.path.name).values())
+        summary = mismatch.summarize(rows_all, swept, plant_model=cp.path.name)
+        check = reproduces_run(nominal, runs, p)
+        if check["ok"] is False:
+            print(f"youla mismatch: warning: the nominal point does not reproduce the run's held-out figures "
+                  f"({check['note']})", file=sys.stderr)
+        result = {"config": p.config, "versions": versions(), "wall_s": wall, "swept": swept,
+                  "grid_points": G, "rows": rows_all, "nominal": nominal, "reproduces_run": check,
+                  "summary": summary}
+        runio.write_json(out / "mismatch.json", result)
+        runio.atomic_write(out / "mismatch.md", report(result).encode())
+        write_viz(out, result, grid_rows, swept, cp, args)
+        print(report(result))
+        print(f"youla mismatch: results in {out}/ (mismatch.json, mismatch.md, figures/, recording.rrd)")
+        return result
 
 
 REPRODUCE_RTOL = 1e-4  # float32 runs: the same program compiled in another process, fused differently

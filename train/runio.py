@@ -14,11 +14,14 @@ crash or a full disk leaves the last good file intact.
 
 from __future__ import annotations
 
+import errno
+import fcntl
 import hashlib
 import io
 import json
 import math
 import os
+import socket
 import sys
 import tempfile
 from pathlib import Path
@@ -135,17 +138,72 @@ def read_json(path: Path):
         raise RunFolderError(f"{path}: not valid JSON ({err.msg} at line {err.lineno})") from None
 
 
-def claim_folder(out: Path, config: dict) -> bool:
+class FolderLock:
+    """The one youla process writing a run folder holds ``<folder>/.youla.lock`` (``fcntl.flock``, released by
+    the kernel when the process ends, so a killed run leaves no stale lock). A second run on the same folder
+    is refused while the first is alive instead of both writing its checkpoints. Used as a context manager
+    around the run (``acquire`` is called by ``claim_folder``; leaving releases it)."""
+
+    NAME = ".youla.lock"
+
+    def __init__(self, folder: Path):
+        self.folder = Path(folder)
+        self.fd: int | None = None
+
+    def acquire(self) -> None:
+        if self.fd is not None:
+            return
+        path = self.folder / self.NAME
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, _FILE_MODE)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError as err:
+            holder = os.read(fd, 200).decode(errors="replace").strip()
+            os.close(fd)
+            if err.errno in (errno.EAGAIN, errno.EACCES):
+                raise RunFolderError(f"{self.folder} is in use by another youla run ({holder or 'process unknown'});"
+                                     " wait for it to end, or use another --out") from None
+            print(f"youla: cannot lock {path} ({err.strerror}); a second run on this folder would not be "
+                  "detected", file=sys.stderr)
+            return
+        os.ftruncate(fd, 0)
+        os.write(fd, f"process {os.getpid()} on {socket.gethostname()}\n".encode())
+        self.fd = fd
+
+    def release(self) -> None:
+        if self.fd is not None:
+            os.close(self.fd)  # closing the descriptor releases the flock
+            self.fd = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.release()
+
+
+def claim_folder(out: Path, config: dict, lock: FolderLock | None = None) -> bool:
     """Make ``out`` this run's folder. Returns True when it already held this run (resume).
 
     Refuses (``RunFolderError``) a folder holding another configuration's run, naming the first field that
-    differs, so nothing of it is overwritten.
+    differs, so nothing of it is overwritten. With ``lock``, takes it (refusing a folder another live run
+    holds) before reading or writing anything but the lock file.
     """
     out = Path(out)
     cfg_path = out / "config.json"
     want = _clean(config)
     if out.exists() and not out.is_dir():
         raise RunFolderError(f"{out} is not a folder; use another --out")
+
+    def foreign() -> bool:  # a run killed while claiming the folder leaves at most a temporary config file
+        return (out.exists() and not cfg_path.exists()
+                and any(not _is_stale_tmp(p, cfg_path.name) and p.name != FolderLock.NAME for p in out.iterdir()))
+
+    if foreign():
+        raise RunFolderError(f"{out} is not empty and holds no youla_mjx run (no config.json); use another --out")
+    out.mkdir(parents=True, exist_ok=True)
+    if lock is not None:
+        lock.acquire()
     if cfg_path.exists():
         have = read_json(cfg_path)
         if not isinstance(have, dict):
@@ -160,10 +218,6 @@ def claim_folder(out: Path, config: dict) -> bool:
                 f"{out} holds another run (config field '{diff}': {_short(have.get(diff))} there, "
                 f"{_short(want.get(diff))} now{more}); use another --out, or remove that folder to start over")
         return True
-    # A run killed while claiming the folder leaves at most a temporary config file behind.
-    if out.exists() and any(not _is_stale_tmp(p, cfg_path.name) for p in out.iterdir()):
-        raise RunFolderError(f"{out} is not empty and holds no youla_mjx run (no config.json); use another --out")
-    out.mkdir(parents=True, exist_ok=True)
     write_json(cfg_path, want)
     return False
 
