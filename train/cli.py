@@ -42,7 +42,10 @@ def setup_jax(*, cache_dir: Optional[Path], no_cache: bool, matmul_precision: st
         cache = Path(cache_dir or os.environ.get("YOULA_CACHE_DIR", Path.home() / ".cache" / "youla_mjx" / "jax"))
         cache.mkdir(parents=True, exist_ok=True)
         jax.config.update("jax_compilation_cache_dir", str(cache))
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+        # every program, the small ones of eager setup included: a warm start then reads the ~185 op
+        # programs that building a problem and its initial parameters compile (7.2 -> 2.8 s per process on
+        # the 2-core CPU, docs/benchmarks.md) instead of compiling them again
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
         jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
     return {"compilation_cache": str(cache) if cache else None, "matmul_precision": matmul_precision,
             "x64": x64}
