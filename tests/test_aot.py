@@ -4,6 +4,7 @@ on changes the key; a damaged entry is replaced; what ``jax.export`` refuses run
 
 from __future__ import annotations
 
+import copy
 import json
 
 import jax
@@ -135,3 +136,16 @@ def test_an_unwritable_store_warns_once_and_training_goes_on(tmp_path, capsys):
     assert capsys.readouterr().err.count("cannot keep traced programs") == 1
     assert blocker.read_bytes() == b"user data"
     np.testing.assert_array_equal(np.asarray(g(*ARGS)["z"]), 4.0)
+
+
+def test_tree_key_of_an_mjx_model_is_its_content_not_its_addresses(cartpole):
+    """``mjx.Model`` keeps static numpy arrays in its tree structure, wrapped in objects whose ``repr`` is a
+    memory address: ``str(treedef)`` differs between two puts of one model (and between processes), the
+    key does not; a changed static array changes it."""
+    from mujoco import mjx
+
+    a, b = (jax.tree.structure(mjx.put_model(cartpole.mj)) for _ in range(2))
+    assert str(a) != str(b) and aot.tree_key(a) == aot.tree_key(b)
+    other = copy.deepcopy(cartpole.mj)
+    other.body_parentid[:] = 0  # a static field (numpy in mjx.Model's structure)
+    assert aot.tree_key(jax.tree.structure(mjx.put_model(other))) != aot.tree_key(a)

@@ -22,7 +22,7 @@ import numpy as np
 import pytest
 from mujoco import mjx
 
-from train import cli, mismatch_app
+from train import cli, mismatch_app, runio
 from youla_mjx import certificate, dynamics, mismatch, model, plant
 from youla_mjx.policies import make_policy
 from youla_mjx.trainer import TrainConfig
@@ -56,14 +56,17 @@ def edited_mjcf(path, scales: dict) -> mujoco.MjModel:
 
 
 @pytest.fixture(scope="module")
-def setup(cartpole, rigid_cartpole):
+def setup(cartpole, rigid_cartpole, tmp_path_factory):
+    """The sweep as ``youla mismatch`` runs it: through a program store (the traced program is exported)."""
     problem = mismatch.mjx_problem(SMALL, cartpole)
     params, static = stacked_youla(**FAST_RATES)
-    runner = mismatch.ClassSweep(problem, static)
+    store = runio.ProgramFiles(tmp_path_factory.mktemp("programs"))
+    runner = mismatch.ClassSweep(problem, static, store=store)
     scales = mismatch.grid(SPECS)
     # 4 grid points + the rigid-pole MJCF in one compiled program, chunk=3: 3 + 2 (padded) per call
     rows = mismatch.sweep(problem, "youla", static, params, scales, others=[rigid_cartpole], runner=runner,
                           chunk=3)
+    assert set(runner.programs.values()) == {"exported"}
     return problem, params, static, runner, scales, rows
 
 
@@ -231,6 +234,18 @@ def _fake(policy, seed, scale, *, cert=True, coll=0.5, div=False, model_name="ca
     return {"policy": policy, "seed": seed, "params": {"gear": scale}, "plant_model": model_name,
             "certified": cert, "stability_margin": -1.0 if cert else 0.5, "eval_cost": 1.0,
             "collision_rate": coll, "goal_rate": 1.0, "diverged": div}
+
+
+def test_a_second_sweep_reads_its_traced_program_from_the_store(setup, rigid_cartpole):
+    """A new runner of the same class on the setup's program store reads the traced sweep back instead of
+    tracing it (most of a warm sweep), with the same rows; the key holds although ``mjx.Model`` puts memory
+    addresses into its tree structure (``aot.tree_key``), so it holds across processes too."""
+    problem, params, static, first, scales, rows = setup
+    runner = mismatch.ClassSweep(problem, static, store=first.store)
+    again = mismatch.sweep(problem, "youla", static, params, scales, others=[rigid_cartpole], runner=runner,
+                           chunk=3)
+    assert set(runner.programs.values()) == {"loaded"}
+    assert again == rows
 
 
 def test_summary_range_is_relative_to_nominal_collisions():

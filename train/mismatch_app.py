@@ -203,7 +203,8 @@ def run(args: Args) -> dict:
     from train.app import versions
     from train.cli import setup_jax
 
-    setup_jax(cache_dir=args.cache_dir, no_cache=args.no_cache, matmul_precision=args.matmul_precision)
+    jax_info = setup_jax(cache_dir=args.cache_dir, no_cache=args.no_cache, matmul_precision=args.matmul_precision)
+    store = runio.program_store(jax_info["compilation_cache"])  # traced sweeps kept between runs
     from youla_mjx import mismatch, model as model_lib
 
     try:
@@ -232,7 +233,8 @@ def run(args: Args) -> dict:
         t0 = time.perf_counter()
         for name, (problem, params, static) in classes.items():
             t = time.perf_counter()
-            rows = mismatch.sweep(problem, name, static, params, scales, others=others, chunk=args.chunk)
+            rows = mismatch.sweep(problem, name, static, params, scales, others=others, chunk=args.chunk,
+                                    store=store)
             rows_all += rows
             n_seeds = len({r["seed"] for r in rows})
             print(f"youla mismatch: {name}: {n_seeds} seed(s) x {G} grid point(s)"

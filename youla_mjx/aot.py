@@ -23,10 +23,12 @@ import functools
 import hashlib
 import importlib.metadata as md
 import json
+import re
 from pathlib import Path
 from typing import Callable, Protocol
 
 import jax
+import numpy as np
 
 LIBRARIES = ("jax", "jaxlib", "mujoco", "mujoco-mjx", "optax", "equinox", "numpy")
 # JAX options that change what a trace computes (the random draws inside the training chunk)
@@ -64,6 +66,37 @@ def code_version() -> dict:
     return {"youla_mjx": source_fingerprint()[:16], **_versions()}
 
 
+def _stable(obj):
+    """A JSON-able description of a pytree node's auxiliary data that is the same in every process: numpy
+    arrays by dtype, shape and content hash (``mjx.Model`` keeps its static arrays there, in wrappers whose
+    ``repr`` is a memory address), ``__slots__`` objects by their fields, anything else by its ``repr`` with
+    memory addresses removed."""
+    if isinstance(obj, np.ndarray):
+        return ["ndarray", str(obj.dtype), list(obj.shape), hashlib.sha256(np.ascontiguousarray(obj).tobytes()).hexdigest()]
+    if isinstance(obj, (list, tuple)):
+        return [type(obj).__name__, [_stable(o) for o in obj]]
+    if isinstance(obj, dict):
+        return {str(k): _stable(v) for k, v in obj.items()}
+    if isinstance(obj, (str, int, float, bool, type(None))):
+        return obj
+    slots = getattr(type(obj), "__slots__", None)
+    if slots and not callable(obj):
+        return [type(obj).__qualname__, {k: _stable(getattr(obj, k, None)) for k in slots}]
+    return _ADDRESS.sub("", repr(obj))
+
+
+_ADDRESS = re.compile(r" at 0x[0-9a-fA-F]+")
+
+
+def tree_key(tree) -> list | str:
+    """A process-independent description of a ``PyTreeDef`` (``str(tree)`` can hold memory addresses)."""
+    data = tree.node_data()
+    if data is None:
+        return "*"
+    typ, aux = data
+    return [f"{typ.__module__}.{typ.__qualname__}", _stable(aux), [tree_key(c) for c in tree.children()]]
+
+
 def fingerprint(name: str, description: dict, args: tuple) -> str:
     """The store key of program ``name`` for ``args`` (see the module docstring for what it covers)."""
     leaves, tree = jax.tree.flatten(args)
@@ -71,7 +104,7 @@ def fingerprint(name: str, description: dict, args: tuple) -> str:
         "name": name, "description": description, "source": source_fingerprint(), "versions": _versions(),
         "x64": bool(jax.config.jax_enable_x64), "matmul_precision": str(jax.config.jax_default_matmul_precision),
         **{k: str(getattr(jax.config, k, None)) for k in TRACE_OPTIONS},
-        "backend": jax.default_backend(), "device_kind": jax.devices()[0].device_kind, "tree": str(tree),
+        "backend": jax.default_backend(), "device_kind": jax.devices()[0].device_kind, "tree": tree_key(tree),
         "avals": [str(jax.typeof(a)) for a in leaves] if hasattr(jax, "typeof")
         else [str(jax.api_util.shaped_abstractify(a)) for a in leaves],
     }

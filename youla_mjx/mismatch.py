@@ -53,7 +53,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 from mujoco import mjx
 
-from youla_mjx import certificate, plant as plant_lib
+from youla_mjx import aot, certificate, plant as plant_lib
 from youla_mjx.model import CartPole
 from youla_mjx.plant import PARAM_NAMES, MjxPlant
 from youla_mjx.trainer import Problem, TrainConfig
@@ -184,9 +184,13 @@ class ClassSweep:
     them (``jax.sharding.NamedSharding`` on a 1-D mesh, chunk rounded up to a multiple of the device count;
     params and the unbatched model fields replicated) -- independent points, so no communication and the
     same numbers as on one device. ``last_devices``: how many devices held the last chunk's output.
+
+    ``store`` (``youla_mjx.aot``): keep the traced programs between processes (one process only), so that a
+    later sweep of the same run, class, plant and chunk shape skips tracing (most of a warm sweep: the MJX
+    rollout and the certificate's Jacobian under two vmaps). ``programs``: ``{key: how}`` of each program.
     """
 
-    def __init__(self, problem: Problem, static, plant=None, devices=None):
+    def __init__(self, problem: Problem, static, plant=None, devices=None, store=None):
         plant = problem.plant if plant is None else plant
         if not isinstance(plant, MjxPlant):
             raise ValueError(f"mismatch sweeps need an MJX true plant, got '{getattr(plant, 'name', plant)}' "
@@ -199,6 +203,8 @@ class ClassSweep:
         devices = list(jax.local_devices() if devices is None else devices)
         self.mesh = Mesh(np.asarray(devices), ("points",)) if len(devices) > 1 else None
         self.last_devices = 1
+        self.store = store if jax.process_count() == 1 else None
+        self.programs: dict = {}
 
     def _place(self, tree, in_axes=None):
         """On several devices: split the ``in_axes == 0`` leaves of ``tree`` over the mesh and replicate the
@@ -218,7 +224,8 @@ class ClassSweep:
                 "collision_rate": m["collision_rate"], "goal_rate": m["goal_rate"],
                 "diverged_rate": m["diverged_rate"]}
 
-    def _fn(self, in_axes, seeded: bool):
+    def _fn(self, in_axes, seeded: bool, args: tuple):
+        """The compiled program for ``in_axes``; ``args``: an example of its arguments (for the store's key)."""
         flat = jax.tree.flatten(in_axes, is_leaf=lambda x: x is None)
         key = (tuple(flat[0]), flat[1], seeded)
         if key not in self._fns:
@@ -227,8 +234,24 @@ class ClassSweep:
             batched = any(a == 0 for a in flat[0])
             points = (jax.vmap(seeds, in_axes=(None, in_axes)) if batched
                       else lambda p, pp: _add_axis(seeds(p, pp)))
-            self._fns[key] = jax.jit(points)
+            fn = jax.jit(points)
+            if self.store is not None:
+                fn, self.programs[str(key)] = aot.load_or_export(
+                    fn, args, store=self.store, name="mismatch_sweep", description=self._describe(key))
+            self._fns[key] = fn
         return self._fns[key]
+
+    def _describe(self, key) -> dict:
+        """What a sweep program is a function of besides its argument types and the code (``aot``): the run
+        (config -- the class and its sizes too --, MJCF, task: held-out states, K and observer model), the true
+        plant's compiled model, the in_axes and the device layout."""
+        from youla_mjx import trainer
+
+        return {**trainer.describe(self.problem), "plant": repr(self.plant.__class__.__name__),
+                "plant_mjb_sha256": trainer.mjb_sha256(self.plant.cartpole.mj),
+                "plant_continuous": self.plant.continuous,
+                "in_axes": [list(key[0]), aot.tree_key(key[1]), key[2]],
+                "mesh": None if self.mesh is None else [str(d) for d in self.mesh.devices.flat]}
 
     def __call__(self, params, models, in_axes, *, chunk: int | None = None) -> dict[str, np.ndarray]:
         leaves = jax.tree.leaves(params)
@@ -237,7 +260,7 @@ class ClassSweep:
         batched = [(lf, ax) for lf, ax in zip(jax.tree.leaves(models), jax.tree.leaves(
             in_axes, is_leaf=lambda x: x is None)) if ax == 0]
         if not batched:  # a single model: evaluate once
-            out = self._fn(in_axes, seeded)(params, models)
+            out = self._fn(in_axes, seeded, (params, models))(params, models)
             return {k: np.asarray(v, np.float64) for k, v in out.items()}
         G = int(batched[0][0].shape[0])
         B = int(self.problem.eval_x0.shape[0])
@@ -245,13 +268,12 @@ class ClassSweep:
         chunk = max(1, min(chunk, G))
         if self.mesh is not None:
             chunk = -(-chunk // self.mesh.size) * self.mesh.size
-        fn = self._fn(in_axes, seeded)
         params = self._place(params)
         parts = []
         for start in range(0, G, chunk):
             idx = np.minimum(np.arange(start, start + chunk), G - 1)  # pad the last chunk: no recompile
-            sub = plant_lib.index_variants(models, in_axes, jnp.asarray(idx))
-            out = fn(params, self._place(sub, in_axes))
+            sub = self._place(plant_lib.index_variants(models, in_axes, jnp.asarray(idx)), in_axes)
+            out = self._fn(in_axes, seeded, (params, sub))(params, sub)
             self.last_devices = len(jax.tree.leaves(out)[0].sharding.device_set)
             n = min(chunk, G - start)
             parts.append({k: np.asarray(v, np.float64)[:n] for k, v in out.items()})
@@ -350,7 +372,7 @@ def to_rows(policy: str, scales: Mapping[str, np.ndarray], metrics: Mapping[str,
 
 def sweep(problem: Problem, policy: str, static, params, scales: Mapping[str, np.ndarray], *,
           others: Sequence[CartPole] = (), include_nominal: bool = True, chunk: int | None = None,
-          runner: ClassSweep | None = None) -> list[dict]:
+          runner: ClassSweep | None = None, store=None) -> list[dict]:
     """Rows (:func:`to_rows`) of class ``policy`` on true MJX plants: the grid ``scales`` ``{name: (G,)}``
     of the run's MJCF, then (``include_nominal``) the nominal point if the grid lacks it, then each MJCF in
     ``others`` as it is (e.g. the rigid-pole model; ``params`` of its rows: every name at 1).
@@ -358,10 +380,11 @@ def sweep(problem: Problem, policy: str, static, params, scales: Mapping[str, np
     Rows carry ``in_grid`` (False for the appended nominal point and for ``others``). Every variant goes
     through one compiled program; an MJCF of ``others`` that cannot be stacked with the run's
     (:func:`as_variant_of`) gets a program of its own (``MjxPlant`` of that MJCF). ``runner``: a
-    :class:`ClassSweep` of this class on the run's MJCF to reuse (saves a compile).
+    :class:`ClassSweep` of this class on the run's MJCF to reuse (saves a compile). ``store``: the
+    :class:`ClassSweep` program store (``youla_mjx.aot``) of the runners made here.
     """
     cp = problem.cartpole
-    runner = runner or ClassSweep(problem, static)
+    runner = runner or ClassSweep(problem, static, store=store)
     scales = {n: np.asarray(v, np.float64) for n, v in plant_lib.check_scales(scales).items()}
     G = len(next(iter(scales.values()))) if scales else 1
     all_scales = with_nominal(scales)[0] if include_nominal else scales
@@ -384,7 +407,7 @@ def sweep(problem: Problem, policy: str, static, params, scales: Mapping[str, np
         rows += to_rows(policy, ones, {m: v[k:k + 1] for m, v in metrics.items()}, other.path.name,
                         in_grid=False)
     for other, _ in separate:
-        own = ClassSweep(problem, static, MjxPlant(other))
+        own = ClassSweep(problem, static, MjxPlant(other), store=store)
         mo, ao, _ = stack_models(other, {})
         rows += to_rows(policy, ones, own(params, mo, ao), other.path.name, in_grid=False)
     return rows

@@ -459,17 +459,21 @@ class Prepared:
     programs: dict = dataclasses.field(default_factory=dict)  # {program: how aot.load_or_export made it}
 
 
-def describe(problem: Problem) -> dict:
-    """What a run's programs are a function of, besides the code (``aot.fingerprint``): the whole config, the
-    compiled model (its MJB bytes), the task and the dtype."""
+def mjb_sha256(mj) -> str:
+    """sha256 of a compiled MuJoCo model's MJB bytes (every constant a program may bake in)."""
     import hashlib
 
     import mujoco
 
-    mj = problem.cartpole.mj
     mjb = np.zeros(mujoco.mj_sizeModel(mj), np.uint8)
     mujoco.mj_saveModel(mj, None, mjb)
-    return {"config": dataclasses.asdict(problem.config), "model_mjb_sha256": hashlib.sha256(mjb.tobytes()).hexdigest(),
+    return hashlib.sha256(mjb.tobytes()).hexdigest()
+
+
+def describe(problem: Problem) -> dict:
+    """What a run's programs are a function of, besides the code (``aot.fingerprint``): the whole config, the
+    compiled model (its MJB bytes), the task and the dtype."""
+    return {"config": dataclasses.asdict(problem.config), "model_mjb_sha256": mjb_sha256(problem.cartpole.mj),
             "phys": repr(problem.cartpole.phys), "task": repr(problem.task), "dtype": str(problem.dtype)}
 
 
