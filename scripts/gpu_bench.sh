@@ -16,7 +16,7 @@
 # command). A lent machine's command is limited to 10 minutes, so the whole benchmark takes two or three
 # calls: ONLY=part,part runs a subset, by name prefix (ONLY=horizon runs every horizon_ part); BIG, SWEEP,
 # MSWEEP and HORIZONS override the sizes, UNROLLS/MUNROLLS the latency parts' unroll factors, CMP_ARGS adds
-# flags to both compares; an exported XLA_FLAGS applies to every part but the latency_ ones that set their own. Results go to $WORK as they come and are packed after every part
+# flags to both compares (AUNROLL: the analytic compare's --unroll, default 4); an exported XLA_FLAGS applies to every part but the latency_ ones that set their own. Results go to $WORK as they come and are packed after every part
 # into $OUT/gpu_bench.tgz; $OUT/summary.txt holds the parts' status and the headline numbers.
 #
 # Usage on the device machine (repository root; wheels carried in .whl/, see docs/benchmarks.md):
@@ -115,7 +115,10 @@ mjx cache_mjx && part cache_mjx 200 youla bench --plant mjx --policy youla --bat
   --cache-test --no-cache --out "$WORK/cache_mjx.json"
 mjx bench_mjx && part bench_mjx 300 youla bench --plant mjx --policy youla --batch "$MSWEEP" --epochs "$EPOCHS" \
   "${H[@]}" --out "$WORK/bench_mjx.json"
-part compare_analytic 150 youla compare --plant analytic --no-recording "${CMP[@]}" --out "$WORK/compare_analytic"
+# the analytic compare unrolls 4 steps per loop iteration (AUNROLL; -40 % epoch time on an H100, session 5);
+# the MJX one does not (no faster there, and its compile grows several-fold)
+part compare_analytic 300 youla compare --plant analytic --no-recording --unroll "${AUNROLL:-4}" "${CMP[@]}" \
+  --out "$WORK/compare_analytic"
 part bench_analytic 150 youla bench --plant analytic --policy youla --batch "$SWEEP" --epochs "$EPOCHS" "${H[@]}" \
   --grad-check --grad-batch "$GB" --out "$WORK/bench_analytic.json"
 mjx compare_mjx && part compare_mjx 400 youla compare --plant mjx --no-recording "${CMP[@]}" --out "$WORK/compare_mjx"
