@@ -146,7 +146,11 @@ def _run_classes(configs, cartpole, out: Path, lock, *, run_config, recording_op
     try:
         with Interrupt() as intr:
             for i, cfg in enumerate(configs):
-                prepared = ahead.take(i)  # class i's programs; class i+1's now compile while class i trains
+                # class i's programs; class i+1's now compile while class i trains
+                prepared = ahead.take(i, on_wait=None if quiet else lambda: print(
+                    f"youla: compiling '{cfg.policy}'"
+                    f"{' (a first run of this configuration; later runs read the cache)' if store else ''}",
+                    file=sys.stderr, flush=True))
                 res = train_one(cfg, cartpole, out, recording, intr, quiet=quiet, prepared=prepared)
                 if res is None:  # interrupted
                     if recording is not None:
@@ -259,10 +263,13 @@ class Ahead:
         t.start()
         self.pending[i] = (t, box)
 
-    def take(self, i: int):
-        """Class i's ``Prepared`` (waits for it); starts preparing the classes up to i + depth."""
+    def take(self, i: int, on_wait=None):
+        """Class i's ``Prepared`` (waits for it); starts preparing the classes up to i + depth. ``on_wait()``
+        is called first when it is not ready yet (the run is about to wait for a compile)."""
         self._start(i)
         t, box = self.pending.pop(i)
+        if on_wait is not None and t.is_alive():
+            on_wait()
         t.join()
         for j in range(i + 1, i + 1 + self.depth):
             self._start(j)
