@@ -243,7 +243,7 @@ def test_compare_prepares_ahead_in_order_and_reraises_errors_in_the_main_thread(
     good = [TrainConfig(policy=p, seeds=1, epochs=2, batch=2, eval_batch=4, eval_every=2, horizon_s=0.25)
             for p in ("mlp", "lqr", "mlp")]
     ahead = app.Ahead(good, cartpole, depth=2)
-    waited = []  # the CLI says "compiling ..." there: a cold first class is otherwise silent for up to minutes
+    waited = []  # the CLI says "preparing ..." there: a cold first class is otherwise silent for up to minutes
     first = ahead.take(0, on_wait=lambda: waited.append(0))
     assert waited == [0]
     assert first.config == good[0] and first.chunk_fn is not None and first.lqr is not None

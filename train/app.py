@@ -148,8 +148,8 @@ def _run_classes(configs, cartpole, out: Path, lock, *, run_config, recording_op
             for i, cfg in enumerate(configs):
                 # class i's programs; class i+1's now compile while class i trains
                 prepared = ahead.take(i, on_wait=None if quiet else lambda: print(
-                    f"youla: compiling '{cfg.policy}'"
-                    f"{' (a first run of this configuration; later runs read the cache)' if store else ''}",
+                    f"youla: preparing '{cfg.policy}' (tracing and compiling its programs"
+                    f"{': up to minutes the first time, seconds once they are cached)' if store else ')'}",
                     file=sys.stderr, flush=True))
                 res = train_one(cfg, cartpole, out, recording, intr, quiet=quiet, prepared=prepared)
                 if res is None:  # interrupted
