@@ -108,3 +108,35 @@ def test_stop_signal_on_one_process_stops_all_and_process_0_checkpoints(tmp_path
     header = runio.check_checkpoint(ckpt, {"policy": "residual_mlp"})
     assert 0 <= header["epoch"] < 20000
     assert not b.exists()
+
+
+def test_a_second_run_reads_its_programs_from_each_process_store(tmp_path):
+    """The program store with several processes: a second run reads its traced programs back, with the same
+    losses; each process may have its own cache (another host's disk), and a process whose store lost them
+    traces again while process 0 reads them, with no deadlock and the same results."""
+    import shutil
+
+    args = [a for a in ARGS if a != "--no-cache"] + ["--epochs", "4", "--eval-every", "2"]
+
+    def run(name):
+        port, procs = _free_port(), []
+        logs = tmp_path / name
+        logs.mkdir()
+        for i in range(2):
+            env = _env(JAX_COORDINATOR_ADDRESS=f"localhost:{port}", YOULA_NUM_PROCESSES="2",
+                       YOULA_PROCESS_ID=str(i), YOULA_CACHE_DIR=str(tmp_path / f"cache{i}"))
+            log = open(logs / f"p{i}.log", "w")
+            procs.append(subprocess.Popen([sys.executable, "-m", "train.cli", *args, "--distributed", "--out",
+                                           str(tmp_path / f"{name}_{i}")],
+                                          cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT))
+        codes, logs = _wait(procs, logs)
+        assert codes == [0, 0], logs
+        return json.loads((tmp_path / f"{name}_0" / "summary.json").read_text())["policies"]["residual_mlp"]
+
+    first = run("first")
+    shutil.rmtree(tmp_path / "cache1" / "youla_programs")  # process 1 traces again, process 0 reads
+    second = run("second")
+    assert first["programs"] == {"train_chunk": "exported", "evaluate": "exported"}
+    assert second["programs"] == {"train_chunk": "loaded", "evaluate": "loaded"}
+    assert len(list((tmp_path / "cache1" / "youla_programs").glob("*.jaxexport"))) == 2
+    assert [s["final_loss"] for s in second["seeds"]] == [s["final_loss"] for s in first["seeds"]]

@@ -499,7 +499,8 @@ def prepare(config: TrainConfig, cartpole: CartPole, *, n_show: int = 4, precomp
     the initial state's types (JAX keeps the executables, so :func:`train`'s first calls only look them up),
     and the LQR reference losses are computed; otherwise they compile at their first call, inside ``train``.
     ``store`` (``youla_mjx.aot``): keep the traced programs between processes, so that a later run of the
-    same config, code and device layout skips tracing them (one process only; with several it is not used).
+    same config, code and device layout skips tracing them (with several processes too: each reads its own
+    store, and one that traces again builds the same program).
     """
     t0 = time.perf_counter()
     cfg = config.validate()
@@ -512,7 +513,7 @@ def prepare(config: TrainConfig, cartpole: CartPole, *, n_show: int = 4, precomp
     chunk_fn = make_train_chunk(problem, static, plan)
     evaluate, _ = make_evaluator(problem, static, n_show)
     programs = {}
-    if store is not None and jax.process_count() == 1:
+    if store is not None:
         desc = describe(problem) if plan is None else {**describe(problem), "plan": plan.describe()}
         chunk_fn, programs["train_chunk"] = stored_chunk(problem, chunk_fn, state, store, desc)
         evaluate, programs["evaluate"] = aot.load_or_export(evaluate, (state.params,), store=store, name="evaluate",
