@@ -33,12 +33,13 @@ def _env(**extra):
     return env
 
 
-def _start(outs, args, logs):
+def _start(outs, args, logs, extra_env=lambda i: {}):
+    """One process per folder of ``outs``; ``extra_env(i)``: more environment for process i."""
     port = _free_port()
     procs = []
     for i, out in enumerate(outs):
         env = _env(JAX_COORDINATOR_ADDRESS=f"localhost:{port}", YOULA_NUM_PROCESSES=str(len(outs)),
-                   YOULA_PROCESS_ID=str(i))
+                   YOULA_PROCESS_ID=str(i), **extra_env(i))
         log = open(logs / f"p{i}.log", "w")
         procs.append(subprocess.Popen([sys.executable, "-m", "train.cli", *args, "--distributed", "--out", str(out)],
                                       cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT))
@@ -119,19 +120,13 @@ def test_a_second_run_reads_its_programs_from_each_process_store(tmp_path):
     args = [a for a in ARGS if a != "--no-cache"] + ["--epochs", "4", "--eval-every", "2"]
 
     def run(name):
-        port, procs = _free_port(), []
         logs = tmp_path / name
         logs.mkdir()
-        for i in range(2):
-            env = _env(JAX_COORDINATOR_ADDRESS=f"localhost:{port}", YOULA_NUM_PROCESSES="2",
-                       YOULA_PROCESS_ID=str(i), YOULA_CACHE_DIR=str(tmp_path / f"cache{i}"))
-            log = open(logs / f"p{i}.log", "w")
-            procs.append(subprocess.Popen([sys.executable, "-m", "train.cli", *args, "--distributed", "--out",
-                                           str(tmp_path / f"{name}_{i}")],
-                                          cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT))
-        codes, logs = _wait(procs, logs)
+        outs = [tmp_path / f"{name}_{i}" for i in range(2)]
+        codes, logs = _wait(_start(outs, args, logs, lambda i: {"YOULA_CACHE_DIR": str(tmp_path / f"cache{i}")}),
+                            logs)
         assert codes == [0, 0], logs
-        return json.loads((tmp_path / f"{name}_0" / "summary.json").read_text())["policies"]["residual_mlp"]
+        return json.loads((outs[0] / "summary.json").read_text())["policies"]["residual_mlp"]
 
     first = run("first")
     shutil.rmtree(tmp_path / "cache1" / "youla_programs")  # process 1 traces again, process 0 reads
