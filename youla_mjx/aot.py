@@ -89,7 +89,10 @@ _ADDRESS = re.compile(r" at 0x[0-9a-fA-F]+")
 
 
 def tree_key(tree) -> list | str:
-    """A process-independent description of a ``PyTreeDef`` (``str(tree)`` can hold memory addresses)."""
+    """A process-independent description of a ``PyTreeDef`` (``str(tree)`` can hold memory addresses).
+    Opaque auxiliary objects (a function, say) are described by their ``repr`` without its address, so two
+    such objects of one name look the same: the caller's ``description`` and the package source, which the
+    key also covers, must determine them (as they do for the policies' static parts and ``mjx.Model``)."""
     data = tree.node_data()
     if data is None:
         return "*"
