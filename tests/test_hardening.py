@@ -433,14 +433,17 @@ def test_a_diverging_seed_is_reported_and_the_others_carry_on(tmp_path, cartpole
 @pytest.mark.slow
 def test_an_absurd_learning_rate_never_reaches_the_parameters(tmp_path, cartpole):
     out = tmp_path / "run"
-    argv = tiny(6, 3, "--lr", "1000", "--out", str(out), "--no-recording")
+    # lr = 1000 no longer does it: its first update saturates the MLP, and the divergence guard keeps the
+    # rollouts (and so the loss) finite; in float64 (the tests') 1e200 throws the weights so far that the
+    # loss overflows (1e100 only makes the gradient non-finite)
+    argv = tiny(6, 3, "--lr", "1e200", "--out", str(out), "--no-recording")
     code, err = main_quiet(argv)
     assert code == 0, err
     summary = json.loads((out / "summary.json").read_text())
     seeds = summary["policies"]["mlp"]["seeds"]
     lines = youla_lines(err)
     for s in seeds:
-        # lr = 1000 throws the MLP far out after two updates: its rollouts overflow from then on.
+        # the first update throws the MLP far out: its rollouts overflow from then on
         assert s["failed"] and s["final_loss"] is None and s["failure"] == "final loss is not finite"
         first = s["skipped_epochs"][0]
         assert s["skipped_epochs"] == list(range(first, 7)) and s["skipped_updates"] == 7 - first
@@ -448,7 +451,7 @@ def test_an_absurd_learning_rate_never_reaches_the_parameters(tmp_path, cartpole
         assert any(f"mlp seed {s['seed']} failed" in line and f"the first at epoch {first}" in line
                    for line in lines)
     cfg = config_from_header(runio.check_checkpoint(out / "checkpoints" / "mlp.ckpt", {}))
-    assert cfg.lr == 1000.0
+    assert cfg.lr == 1e200
     state, header = runio.load_checkpoint(out / "checkpoints" / "mlp.ckpt", app.template_for(cfg, cartpole),
                                           app.ckpt_expect(cfg))
     assert header["epoch"] == 6
