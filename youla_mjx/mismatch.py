@@ -247,8 +247,7 @@ class ClassSweep:
         plant's compiled model, the in_axes and the device layout."""
         from youla_mjx import trainer
 
-        return {**trainer.describe(self.problem), "plant": repr(self.plant.__class__.__name__),
-                "plant_mjb_sha256": trainer.mjb_sha256(self.plant.cartpole.mj),
+        return {**trainer.describe(self.problem), "plant_mjb_sha256": trainer.mjb_sha256(self.plant.cartpole.mj),
                 "plant_continuous": self.plant.continuous,
                 "in_axes": [list(key[0]), aot.tree_key(key[1]), key[2]],
                 "mesh": None if self.mesh is None else [str(d) for d in self.mesh.devices.flat]}
