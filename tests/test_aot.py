@@ -149,3 +149,26 @@ def test_tree_key_of_an_mjx_model_is_its_content_not_its_addresses(cartpole):
     other = copy.deepcopy(cartpole.mj)
     other.body_parentid[:] = 0  # a static field (numpy in mjx.Model's structure)
     assert aot.tree_key(jax.tree.structure(mjx.put_model(other))) != aot.tree_key(a)
+
+
+def test_a_size_limited_store_drops_the_least_recently_used_programs(tmp_path):
+    """``--cache-max-mb``: after a write the store holds at most ``max_bytes``, the oldest-used programs
+    removed first (a read counts as a use); the program just written is kept even when it alone is larger."""
+    import os
+
+    folder = tmp_path / "programs"
+    store = runio.ProgramFiles(folder, max_bytes=250)
+    for i, key in enumerate(("a", "b")):
+        store.put(key, bytes(100))
+        os.utime(store.path(key), ns=(10**18 + i, 10**18 + i))  # distinct, ordered times on any file system
+    assert store.get("a") == bytes(100)     # a is now the most recently used
+    store.put("c", bytes(100))              # 300 > 250: b, the least recently used, goes
+    assert sorted(p.stem for p in folder.glob("*.jaxexport")) == ["a", "c"]
+    store.put("big", bytes(400))            # larger than the limit: everything else goes, it stays
+    assert [p.stem for p in folder.glob("*.jaxexport")] == ["big"] and store.get("big") == bytes(400)
+    unlimited = runio.ProgramFiles(tmp_path / "all")
+    for key in "xyz":
+        unlimited.put(key, bytes(1000))
+    assert len(list((tmp_path / "all").glob("*.jaxexport"))) == 3
+    assert runio.program_store(tmp_path, 3).max_bytes == 3 * 2**20 and runio.program_store(tmp_path).max_bytes is None
+    assert runio.program_store(None, 3) is None

@@ -189,6 +189,7 @@ BAD_INPUT = {
                         "randomize", "twice"),
     "randomize on the analytic plant": (["train", "--randomize", "pole_mass=0.5:1.5"], "randomize", "mjx"),
     "matmul precision": (["train", "--matmul-precision", "fast"], "matmul_precision", "allowed"),
+    "negative cache size": (["train", "--cache-max-mb", "-1"], "cache_max_mb", ">= 0"),
     "not an integer": (["train", "--epochs", "abc"], "--epochs", "abc"),
     "unknown flag": (["train", "--epoch", "5"], "--epoch", "perhaps you meant --epochs"),
     "unknown subcommand": (["trian"], "trian", "train"),
@@ -268,3 +269,38 @@ def test_a_second_run_reads_its_traced_programs_from_the_cache(capsys, tmp_path)
     assert runs[1]["programs"] == {"train_chunk": "loaded", "evaluate": "loaded"}
     assert len(list((tmp_path / "cache" / "youla_programs").glob("*.jaxexport"))) == 2
     assert [s["loss_curve"] for s in runs[0]["seeds"]] == [s["loss_curve"] for s in runs[1]["seeds"]]
+
+
+def test_the_cache_size_limit_evicts_old_entries_of_an_unlimited_cache(tmp_path):
+    """``--cache-max-mb`` on a cache that an unlimited run filled (entries without JAX's access-time files):
+    the oldest entries are evicted to make room and the new program is written, without JAX's 'Error writing
+    persistent compilation cache entry' warning (a fresh process, since JAX sets its cache up once)."""
+    import os
+    import subprocess
+    import sys
+
+    cache = tmp_path / "cache"
+    cache.mkdir()
+    old = [cache / f"jit_old{i}-{i:064x}-cache" for i in range(3)]
+    for i, entry in enumerate(old):
+        entry.write_bytes(bytes(512 * 1024))
+        os.utime(entry, ns=(10**18 + i, 10**18 + i))     # old0 is the oldest
+    user_file = cache / "notes.txt"
+    user_file.write_text("not a cache entry")
+    code = (
+        "import sys, jax, jax.numpy as jnp\n"
+        "from train.cli import setup_jax\n"
+        "info = setup_jax(cache_dir=sys.argv[1], no_cache=False, matmul_precision='highest', cache_max_mb=1)\n"
+        "assert info['cache_max_mb'] == 1, info\n"
+        "print(float(jax.jit(lambda x: jnp.sin(x) * 3.0)(1.0)))\n")
+    root = Path(__file__).resolve().parents[1]
+    env = {**os.environ, "PYTHONPATH": str(root), "JAX_PLATFORMS": "cpu"}
+    res = subprocess.run([sys.executable, "-c", code, str(cache)], cwd=root, env=env, capture_output=True,
+                         text=True, timeout=300)
+    assert res.returncode == 0, res.stderr
+    assert "Error writing persistent compilation cache" not in res.stderr, res.stderr
+    left = sorted(p.name for p in cache.glob("*-cache"))
+    assert not old[0].exists() and not old[1].exists(), left   # 1.5 MiB + new > 1 MiB: the two oldest went
+    assert any(name.startswith("jit_") and "old" not in name for name in left), left  # the new program is kept
+    assert sum(p.stat().st_size for p in cache.glob("*-cache")) <= 2**20
+    assert user_file.read_text() == "not a cache entry"

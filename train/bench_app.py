@@ -45,6 +45,7 @@ from pathlib import Path
 from typing import Optional
 
 from train import runio
+from train.cli import CACHE_MAX_MB
 
 REPO = Path(__file__).resolve().parents[1]
 SHARDING_MODES = ("auto", "none", "seeds", "batch", "replicated")
@@ -85,6 +86,8 @@ class Args:
     YOULA_NUM_PROCESSES, YOULA_PROCESS_ID); only process 0 writes --out."""
     cache_dir: Optional[Path] = None
     no_cache: bool = False
+    cache_max_mb: int = CACHE_MAX_MB
+    """Size limit (MiB) of the compilation cache and, separately, of its traced programs; 0: no limit."""
     model: Optional[Path] = None
 
 
@@ -410,8 +413,8 @@ def run(a: Args) -> None:
         from youla_mjx.sharding import initialize_distributed
 
         dist = initialize_distributed()
-    jax_info = setup_jax(cache_dir=a.cache_dir, no_cache=a.no_cache, matmul_precision=a.matmul_precision,
-                         x64=a.x64)
+    jax_info = setup_jax(cache_dir=a.cache_dir, no_cache=a.no_cache, cache_max_mb=a.cache_max_mb,
+                         matmul_precision=a.matmul_precision, x64=a.x64)
     jax_info["distributed"] = dist
     from train.app import versions
     from youla_mjx import model as model_lib

@@ -21,15 +21,24 @@ from typing import Annotated, Optional, Union
 import tyro
 
 QUICK = dict(seeds=2, epochs=30, eval_every=15, eval_batch=64)
+CACHE_MAX_MB = 2048  # default size limit of the compilation cache and, separately, of its program store
 
 
 def setup_jax(*, cache_dir: Optional[Path], no_cache: bool, matmul_precision: str, x64: bool = False,
-              distributed: bool = False) -> dict:
-    """Process-wide JAX settings of the CLI: persistent compilation cache, matmul precision, float64."""
+              distributed: bool = False, cache_max_mb: int = CACHE_MAX_MB) -> dict:
+    """Process-wide JAX settings of the CLI: persistent compilation cache, matmul precision, float64.
+
+    ``cache_max_mb``: size limit of the compilation cache (JAX evicts the least recently used programs;
+    it needs the ``filelock`` package, without which the cache is left unlimited with one warning) and,
+    separately, of the traced-program store in it (``runio.program_store``); ``0``: no limit."""
     import jax
+
+    from train import runio
 
     if matmul_precision not in ("highest", "high", "default"):
         raise ValueError(f"matmul_precision: unknown '{matmul_precision}' (allowed: highest, high, default)")
+    if cache_max_mb < 0:
+        raise ValueError(f"cache_max_mb: must be >= 0 MiB (0: no limit), got {cache_max_mb}")
     if distributed:  # before any other JAX work; the coordinator/process settings come from the environment
         from youla_mjx.sharding import initialize_distributed
 
@@ -47,8 +56,17 @@ def setup_jax(*, cache_dir: Optional[Path], no_cache: bool, matmul_precision: st
         # the 2-core CPU, docs/benchmarks.md) instead of compiling them again
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
         jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+        if cache_max_mb > 0:
+            try:
+                import filelock  # noqa: F401  (JAX's size-limited cache locks its folder with it)
+            except ImportError:
+                print("youla: the 'filelock' package is missing, so the compilation cache has no size limit "
+                      "(pip install filelock)", file=sys.stderr)
+            else:
+                runio.add_cache_access_times(cache)
+                jax.config.update("jax_compilation_cache_max_size", cache_max_mb * 2**20)
     return {"compilation_cache": str(cache) if cache else None, "matmul_precision": matmul_precision,
-            "x64": x64}
+            "x64": x64, "cache_max_mb": cache_max_mb if cache and cache_max_mb > 0 else None}
 
 
 @dataclasses.dataclass
@@ -96,6 +114,9 @@ class RunArgs:
     """Short run: 2 seeds x 30 epochs, eval every 15 on 64 states (overrides those four flags)."""
     cache_dir: Optional[Path] = None
     no_cache: bool = False
+    cache_max_mb: int = CACHE_MAX_MB
+    """Size limit (MiB) of the compilation cache and, separately, of its traced programs (least recently used
+    go first); 0: no limit."""
     matmul_precision: str = "highest"
     distributed: bool = False
     """Multi-host: jax.distributed.initialize() first (docs/benchmarks.md, 'Several hosts')."""
@@ -165,7 +186,8 @@ def run_training(a: RunArgs, policies: list[str], kind: str) -> None:
 
     base = _base_config(a, policies[0])
     configs = app.class_configs(base, policies)
-    jax_info = setup_jax(cache_dir=a.cache_dir, no_cache=a.no_cache, matmul_precision=a.matmul_precision,
+    jax_info = setup_jax(cache_dir=a.cache_dir, no_cache=a.no_cache, cache_max_mb=a.cache_max_mb,
+                         matmul_precision=a.matmul_precision,
                          distributed=a.distributed)
     cartpole = app.load_model(a.model)
     run_config = app.run_config_dict(base, policies, cartpole, {
@@ -174,7 +196,7 @@ def run_training(a: RunArgs, policies: list[str], kind: str) -> None:
 
     summary = app.run_classes(configs, cartpole, a.out, run_config=run_config, quiet=a.quiet, recording_opts={
         "disabled": a.no_recording, "connect": a.rerun_connect, "spawn": a.rerun_spawn, "kind": kind},
-        store=runio.program_store(jax_info["compilation_cache"]))
+        store=runio.program_store(jax_info["compilation_cache"], jax_info["cache_max_mb"]))
     print(app.table(summary))
     from youla_mjx.sharding import is_lead
 

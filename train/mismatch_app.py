@@ -34,6 +34,7 @@ from typing import Annotated, Optional
 import tyro
 
 from train import runio
+from train.cli import CACHE_MAX_MB
 
 SWEEP_KIND = "mismatch"
 RUN_KINDS = ("train", "compare")
@@ -69,6 +70,8 @@ class Args:
     cache_dir: Optional[Path] = None
     """Persistent JAX compilation cache (default $YOULA_CACHE_DIR or ~/.cache/youla_mjx/jax)."""
     no_cache: bool = False
+    cache_max_mb: int = CACHE_MAX_MB
+    """Size limit (MiB) of the compilation cache and, separately, of its traced programs; 0: no limit."""
     matmul_precision: str = "highest"
     """highest, high or default (as the run used: see its config.json)."""
 
@@ -203,8 +206,9 @@ def run(args: Args) -> dict:
     from train.app import versions
     from train.cli import setup_jax
 
-    jax_info = setup_jax(cache_dir=args.cache_dir, no_cache=args.no_cache, matmul_precision=args.matmul_precision)
-    store = runio.program_store(jax_info["compilation_cache"])  # traced sweeps kept between runs
+    jax_info = setup_jax(cache_dir=args.cache_dir, no_cache=args.no_cache, cache_max_mb=args.cache_max_mb,
+                         matmul_precision=args.matmul_precision)
+    store = runio.program_store(jax_info["compilation_cache"], jax_info["cache_max_mb"])  # traced sweeps kept between runs
     from youla_mjx import mismatch, model as model_lib
 
     try:

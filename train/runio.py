@@ -72,25 +72,53 @@ def atomic_write(path: Path, data: bytes) -> None:
         raise
 
 
+def add_cache_access_times(folder: Path) -> int:
+    """Give every entry of JAX's persistent compilation cache in ``folder`` that lacks one the access-time
+    file that JAX's size-limited cache keeps beside it (``<key>-atime``: ``time.time_ns()``, 8 bytes little
+    endian; here the entry's modification time). An unlimited cache writes none, and JAX's eviction cannot
+    read a cache with entries missing them (every later write would fail with a warning). Returns how many
+    were added; an entry that cannot be read or written is left as it is."""
+    added = 0
+    for entry in Path(folder).glob("*-cache"):
+        atime = entry.with_name(entry.name[: -len("-cache")] + "-atime")
+        if atime.exists():
+            continue
+        try:
+            atime.write_bytes(entry.stat().st_mtime_ns.to_bytes(8, "little"))
+            added += 1
+        except OSError:
+            pass
+    return added
+
+
 class ProgramFiles:
     """A ``youla_mjx.aot`` program store: one file per traced program, ``<folder>/<key>.jaxexport``, beside the
     persistent compilation cache. A cache, safe to delete: an unreadable file reads as missing, and a file
-    that cannot be written (read-only folder, full disk) is skipped with one warning."""
+    that cannot be written (read-only folder, full disk) is skipped with one warning. ``max_bytes``: after a
+    write, the least recently used programs (by modification time, which a read renews) are removed until
+    the folder holds at most that much; the program just written is always kept."""
 
     SUFFIX = ".jaxexport"
 
-    def __init__(self, folder: Path):
+    def __init__(self, folder: Path, max_bytes: int | None = None):
         self.folder = Path(folder)
+        self.max_bytes = max_bytes
         self.warned = False
 
     def path(self, key: str) -> Path:
         return self.folder / f"{key}{self.SUFFIX}"
 
     def get(self, key: str) -> bytes | None:
+        path = self.path(key)
         try:
-            return self.path(key).read_bytes()
+            data = path.read_bytes()
         except OSError:
             return None
+        try:
+            os.utime(path)  # recently used: the last to be evicted
+        except OSError:
+            pass
+        return data
 
     def put(self, key: str, data: bytes) -> None:
         try:
@@ -100,11 +128,41 @@ class ProgramFiles:
                 self.warned = True
                 print(f"youla: cannot keep traced programs in {self.folder} ({err.strerror or err}); "
                       "later runs will trace again", file=sys.stderr)
+            return
+        if self.max_bytes is not None:
+            self.evict(keep=self.path(key))
+
+    def evict(self, keep: Path | None = None) -> list[Path]:
+        """Remove the least recently used programs until at most ``max_bytes`` are left; returns them."""
+        entries = []
+        for p in self.folder.glob(f"*{self.SUFFIX}"):
+            try:
+                st = p.stat()
+            except OSError:  # removed meanwhile (another process evicting)
+                continue
+            entries.append((st.st_mtime_ns, p, st.st_size))
+        total = sum(size for _, _, size in entries)
+        removed = []
+        for _, p, size in sorted(entries, key=lambda e: e[0]):
+            if self.max_bytes is None or total <= self.max_bytes:
+                break
+            if p == keep:
+                continue
+            try:
+                p.unlink()
+            except OSError:
+                continue
+            total -= size
+            removed.append(p)
+        return removed
 
 
-def program_store(compilation_cache: str | Path | None) -> ProgramFiles | None:
-    """The CLI's program store: ``<compilation cache>/youla_programs`` (none when the cache is off)."""
-    return ProgramFiles(Path(compilation_cache) / "youla_programs") if compilation_cache else None
+def program_store(compilation_cache: str | Path | None, max_mb: int | None = None) -> ProgramFiles | None:
+    """The CLI's program store: ``<compilation cache>/youla_programs`` (none when the cache is off), at most
+    ``max_mb`` MiB (``None``: no limit)."""
+    if not compilation_cache:
+        return None
+    return ProgramFiles(Path(compilation_cache) / "youla_programs", max_mb * 2**20 if max_mb else None)
 
 
 def _clean(obj):
