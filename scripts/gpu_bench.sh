@@ -8,6 +8,8 @@
 #   cache_mjx         cold vs warm compile of the MJX training step, fresh caches (targets 30 s / 3 s)
 #   bench_mjx         youla bench, MJX plant, youla, batch 16 ... 65536 (target >= 1e7 steps/s at >= 16k, one H100)
 #   compare_analytic  youla compare --plant analytic (6 classes + lqr x 5 seeds x 300 epochs; target <= 20 s)
+#   compare_parallel  the same with --parallel PARALLEL (default 6: the classes train side by side)
+#   concurrency       scripts/concurrency_probe.py: PROBE_POLICIES one after the other vs at once, same losses
 #   bench_analytic    youla bench, analytic plant, batch 16 ... 65536, and float32 vs float64 gradients
 #   compare_mjx       youla compare --plant mjx (target <= 60 s, compile included)
 #   remat_mjx, remat_analytic, horizon_analytic   memory with and without --remat, against batch and horizon
@@ -41,9 +43,10 @@ SUMMARY=$OUT/summary.txt
 if [[ ${SMOKE:-0} == 1 ]]; then   # tiny sizes: the script's plumbing on a CPU
   D_BIG=4,8; D_SWEEP=2,4; D_MSWEEP=2,4; SMALL=2; EPOCHS=2; CMP=(--seeds 2 --epochs 4 --eval-every 2 --eval-batch 8
     --batch 4 --horizon-s 0.25 --policies youla,residual_mlp,lqr); GB=4; H=(--horizon-s 0.25); D_HORIZONS="0.25 0.5"
+  PROBE_ARGS=(--seeds 2 --batch 4 --horizon-s 0.25); PROBE_EPOCHS=${PROBE_EPOCHS:-4}
 else
   D_BIG=16384,65536; D_SWEEP=16,256,4096,16384,65536; D_MSWEEP=16,4096,16384,65536; SMALL=16; EPOCHS=5; CMP=()
-  GB=256; H=(); D_HORIZONS="5 20"
+  GB=256; H=(); D_HORIZONS="5 20"; PROBE_ARGS=()
 fi
 read -ra CMP_EXTRA <<< "${CMP_ARGS:-}"   # extra flags for both compares, e.g. CMP_ARGS="--unroll 4"
 CMP+=("${CMP_EXTRA[@]}")
@@ -119,6 +122,12 @@ mjx bench_mjx && part bench_mjx 300 youla bench --plant mjx --policy youla --bat
 # the MJX one does not (no faster there, and its compile grows several-fold)
 part compare_analytic 300 youla compare --plant analytic --no-recording --unroll "${AUNROLL:-4}" "${CMP[@]}" \
   --out "$WORK/compare_analytic"
+# classes side by side (--parallel P: one thread each on the GPU), then the same classes one after the other
+# and at once in a probe that checks the losses are identical (scripts/concurrency_probe.py)
+part compare_parallel 300 youla compare --plant analytic --no-recording --unroll "${AUNROLL:-4}" \
+  --parallel "${PARALLEL:-6}" "${CMP[@]}" --out "$WORK/compare_parallel"
+part concurrency 240 "$PY" scripts/concurrency_probe.py --policies "${PROBE_POLICIES:-youla,residual_mlp,residual_lstm}" \
+  --epochs "${PROBE_EPOCHS:-100}" --unroll "${AUNROLL:-4}" "${PROBE_ARGS[@]}" --out "$WORK/concurrency.json"
 part bench_analytic 150 youla bench --plant analytic --policy youla --batch "$SWEEP" --epochs "$EPOCHS" "${H[@]}" \
   --grad-check --grad-batch "$GB" --out "$WORK/bench_analytic.json"
 mjx compare_mjx && part compare_mjx 400 youla compare --plant mjx --no-recording "${CMP[@]}" --out "$WORK/compare_mjx"
@@ -153,6 +162,11 @@ for f in sorted(w.glob("*.json")):
         g = d["grad_check"]
         if "error" in g: print(f"{f.stem}: grad check error {g['error'][:300]}")
         else: print(f"{f.stem}: grad f32/f64 rel err highest {g['float32_highest']['rel_err']:.3e}, default {g['float32_default']['rel_err']:.3e}, cos {g['float32_default']['cosine']:.6f}")
+if (w / "concurrency.json").exists():
+    c = json.loads((w / "concurrency.json").read_text())
+    print(f"concurrency: {','.join(c['policies'])} x {c['epochs']} epochs (unroll {c['unroll']}): sequential "
+          f"{c['sequential_s']:.2f} s, at once {c['concurrent_s']:.2f} s ({c['speedup']:.2f}x), identical losses "
+          f"{c['identical_losses']}, per class at once {c['per_class_concurrent_s']}")
 for s in sorted(w.glob("compare_*/summary.json")):
     d = json.loads(s.read_text())
     print(f"{s.parent.name}: app wall {d.get('wall_s', 0):.1f} s; " + ", ".join(

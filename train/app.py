@@ -78,11 +78,11 @@ class Interrupt:
 class Progress:
     """tqdm bar per class (epoch, loss, grad norm, ETA) and forwarding to an optional recording."""
 
-    def __init__(self, policy: str, epochs: int, recording=None, quiet=False):
+    def __init__(self, policy: str, epochs: int, recording=None, quiet=False, position: int | None = None):
         from tqdm import tqdm
 
         self.bar = tqdm(total=epochs, desc=f"{policy:>13}", unit="ep", disable=quiet, file=sys.stderr,
-                        dynamic_ncols=True, leave=True)
+                        dynamic_ncols=True, leave=True, position=position)
         self.policy = policy
         self.recording = recording
         self.started = False
@@ -122,44 +122,56 @@ class Progress:
 
 
 def run_classes(configs: list[TrainConfig], cartpole, out: Path, *, run_config: dict, recording_opts: dict,
-                quiet=False, store=None) -> dict:
+                quiet=False, store=None, parallel: int = 1) -> dict:
     """Train each config (one class each) into ``out``, resuming from checkpoints; returns the summary.
-    ``store``: where traced programs are kept between runs (``runio.program_store``; None: trace every time)."""
+    ``store``: where traced programs are kept between runs (``runio.program_store``; None: trace every time).
+    ``parallel``: how many classes train at once, each in its own thread on the same devices (the classes
+    share nothing, so the results are those of one after the other; :func:`train_classes`)."""
     out = Path(out)
+    if parallel < 1:
+        raise ValueError(f"parallel: must be >= 1 (classes trained at once), got {parallel}")
+    if parallel > 1 and jax.process_count() > 1:
+        raise ValueError(f"parallel: several processes (--distributed) train one class at a time, got {parallel}")
     preflight(configs, cartpole)
     with runio.FolderLock(out) as lock:  # held by process 0 (the writer) until the run ends
         return _run_classes(configs, cartpole, out, lock, run_config=run_config, recording_opts=recording_opts,
-                            quiet=quiet, store=store)
+                            quiet=quiet, store=store, parallel=parallel)
 
 
-def _run_classes(configs, cartpole, out: Path, lock, *, run_config, recording_opts, quiet, store) -> dict:
+def _run_classes(configs, cartpole, out: Path, lock, *, run_config, recording_opts, quiet, store, parallel) -> dict:
     lead = sharding.is_lead()  # with several processes (--distributed) process 0 alone reads and writes `out`
     done = on_lead(lambda: claim(out, configs, cartpole, run_config, lock), f"process 0 refused --out {out}")
     if not lead:
         quiet, recording_opts = True, {**recording_opts, "disabled": True}
     recording = open_recording(out, run_config, cartpole, recording_opts)
+    if recording is not None and parallel > 1:
+        recording = Serialized(recording)
     t0 = time.perf_counter()
     summary = {"config": run_config, "versions": versions(), "policies": {}}
     rollouts = {}
     finished = {c.policy for c in configs if done.get(c.policy) == c.epochs}  # nothing left to train
-    ahead = Ahead(configs, cartpole, store=store, finished=finished)
+    ahead = Ahead(configs, cartpole, store=store, finished=finished, parallel=parallel)
     try:
         with Interrupt() as intr:
-            for i, cfg in enumerate(configs):
-                # class i's programs; class i+1's now compile while class i trains
+            def one(i, position, stop):
+                cfg = configs[i]
+                # class i's programs; the next classes' now compile while it trains
                 prepared = ahead.take(i, on_wait=None if quiet else lambda: print(
                     f"youla: preparing '{cfg.policy}' (tracing and compiling its programs"
                     f"{': up to minutes the first time, seconds once they are cached)' if store else ')'}",
                     file=sys.stderr, flush=True))
-                res = train_one(cfg, cartpole, out, recording, intr, quiet=quiet, prepared=prepared)
-                if res is None:  # interrupted
+                return train_one(cfg, cartpole, out, recording, intr, quiet=quiet, prepared=prepared,
+                                 position=position, stop=stop)
+
+            for cfg, res in zip(configs, train_classes(len(configs), parallel, one)):
+                if res is None:  # interrupted (with several classes at once: every unfinished one stopped)
                     if recording is not None:
                         recording.close()
                     if not lead:
                         print(f"youla: stopped during '{cfg.policy}' with the other processes; process 0 saved "
                               "the checkpoint", file=sys.stderr)
                         raise SystemExit(intr.exit_code)
-                    print(f"youla: interrupted during '{cfg.policy}'; checkpoint saved in {out}/checkpoints"
+                    print(f"youla: interrupted during '{cfg.policy}'; checkpoints saved in {out}/checkpoints"
                           f"{' and recording in ' + str(out / 'recording.rrd') if recording is not None else ''}. "
                           "Re-run the same command (same --out) to resume.", file=sys.stderr)
                     raise SystemExit(intr.exit_code)
@@ -180,6 +192,74 @@ def _run_classes(configs, cartpole, out: Path, lock, *, run_config, recording_op
     save_rollouts(out / "rollouts.npz", rollouts)
     make_figures(out, summary, rollouts, cartpole)
     return summary
+
+
+def train_classes(n: int, parallel: int, one):
+    """``one(i, position, stop)`` for i = 0 .. n-1, yielding the results in order of i.
+
+    ``parallel == 1``: one after the other in this thread. Otherwise up to ``parallel`` at once in worker
+    threads (``position``: the worker's slot, for its progress bar; XLA runs outside the GIL, so on a
+    latency-bound device or a CPU whose programs use a core each, classes side by side finish sooner). A class
+    that returns None (interrupted) or raises stops the others: ``stop()`` turns True, so each running one
+    checkpoints and returns None at its next chunk boundary and the ones not yet started return None
+    without starting. Results are yielded as soon as they and all before them are in; an error is raised
+    again in order, once every worker has stopped."""
+    if parallel <= 1:
+        for i in range(n):
+            yield one(i, None, lambda: False)
+        return
+    import concurrent.futures
+    import queue
+
+    halt = threading.Event()
+    slots: queue.Queue = queue.Queue()
+    for k in range(parallel):
+        slots.put(k)
+
+    def work(i):
+        if halt.is_set():
+            return None
+        k = slots.get()
+        try:
+            res = one(i, k, halt.is_set)
+        except BaseException:
+            halt.set()
+            raise
+        finally:
+            slots.put(k)
+        if res is None:
+            halt.set()
+        return res
+
+    with concurrent.futures.ThreadPoolExecutor(max_workers=parallel, thread_name_prefix="youla-train") as pool:
+        futures = [pool.submit(work, i) for i in range(n)]
+        try:
+            for f in futures:
+                res = f.result()
+                if res is None:  # the others stop too; wait for them (their checkpoints) before saying so
+                    halt.set()
+                    concurrent.futures.wait(futures)
+                yield res
+        finally:
+            halt.set()  # an error here, or the caller stopped early: the others stop at their next chunk
+
+
+class Serialized:
+    """A recording shared by classes training in several threads: one ``log_*`` call at a time."""
+
+    def __init__(self, recording):
+        self._recording, self._lock = recording, threading.Lock()
+
+    def __getattr__(self, name):
+        attr = getattr(self._recording, name)
+        if not callable(attr):
+            return attr
+
+        def locked(*args, **kwargs):
+            with self._lock:
+                return attr(*args, **kwargs)
+
+        return locked
 
 
 def on_lead(fn, failure: str):
@@ -241,14 +321,18 @@ class Ahead:
     not run (their final evaluation compiles when it runs)."""
 
     def __init__(self, configs: list[TrainConfig], cartpole, depth: int | None = None, store=None,
-                 finished=frozenset()):
+                 finished=frozenset(), parallel: int = 1):
         self.configs, self.cartpole, self.store, self.finished = configs, cartpole, store, set(finished)
         self.depth = depth if depth is not None else (1 if (os.cpu_count() or 1) <= 4 else 3)
+        self.depth = max(self.depth, parallel)  # classes training at once each want their successor ready
         self.pending: dict[int, tuple[threading.Thread, dict]] = {}
+        self.started: set[int] = set()
+        self.lock = threading.Lock()  # take() from several training threads (run_classes' parallel)
 
     def _start(self, i: int) -> None:
-        if i >= len(self.configs) or i in self.pending:
+        if i >= len(self.configs) or i in self.started:
             return
+        self.started.add(i)
         box: dict = {}
 
         def work():
@@ -266,13 +350,15 @@ class Ahead:
     def take(self, i: int, on_wait=None):
         """Class i's ``Prepared`` (waits for it); starts preparing the classes up to i + depth. ``on_wait()``
         is called first when it is not ready yet (the run is about to wait for a compile)."""
-        self._start(i)
-        t, box = self.pending.pop(i)
+        with self.lock:
+            self._start(i)
+            t, box = self.pending.pop(i)
         if on_wait is not None and t.is_alive():
             on_wait()
         t.join()
-        for j in range(i + 1, i + 1 + self.depth):
-            self._start(j)
+        with self.lock:
+            for j in range(i + 1, i + 1 + self.depth):
+                self._start(j)
         if "error" in box:
             raise box["error"]
         return box["prepared"]
@@ -362,7 +448,8 @@ def _replay(recording, policy: str, state, history: dict) -> None:
             if history.get(k)})
 
 
-def train_one(cfg: TrainConfig, cartpole, out: Path, recording, intr, quiet=False, prepared=None) -> TrainResult | None:
+def train_one(cfg: TrainConfig, cartpole, out: Path, recording, intr, quiet=False, prepared=None,
+              position: int | None = None, stop=lambda: False) -> TrainResult | None:
     ckpt = ckpt_path(out, cfg)
     expect = ckpt_expect(cfg)
 
@@ -396,10 +483,10 @@ def train_one(cfg: TrainConfig, cartpole, out: Path, recording, intr, quiet=Fals
         _replay(recording, cfg.policy, state, header["history"])
         return state, header["history"]
 
-    prog = Progress(cfg.policy, cfg.epochs if cfg.policy != "lqr" else 0, recording, quiet)
+    prog = Progress(cfg.policy, cfg.epochs if cfg.policy != "lqr" else 0, recording, quiet, position)
     try:
         res = train(cfg, cartpole, progress_fn=prog, checkpoint_fn=save, restore_fn=restore,
-                    should_stop=lambda: sharding.any_process(intr.flag), prepared=prepared)
+                    should_stop=lambda: sharding.any_process(intr.flag or stop()), prepared=prepared)
     finally:
         prog.close()
     if not res.seeds:  # stopped early (a signal here or, with several processes, on another one)
