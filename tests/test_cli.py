@@ -190,6 +190,7 @@ BAD_INPUT = {
     "randomize on the analytic plant": (["train", "--randomize", "pole_mass=0.5:1.5"], "randomize", "mjx"),
     "matmul precision": (["train", "--matmul-precision", "fast"], "matmul_precision", "allowed"),
     "negative cache size": (["train", "--cache-max-mb", "-1"], "cache_max_mb", ">= 0"),
+    "zero parallel": (["compare", "--policies", "mlp,lqr", "--parallel", "0"], "parallel", ">= 1"),
     "not an integer": (["train", "--epochs", "abc"], "--epochs", "abc"),
     "unknown flag": (["train", "--epoch", "5"], "--epoch", "perhaps you meant --epochs"),
     "unknown subcommand": (["trian"], "trian", "train"),
@@ -233,6 +234,79 @@ def test_non_empty_folder_without_a_run_is_refused(tmp_path, capsys):
     code, _, err = run_main(capsys, ["train", "--policy", "mlp", *TINY, "--out", str(out)])
     assert code == 2 and "not empty" in err and len(err.strip().splitlines()) == 1
     assert snapshot(out) == {"notes.txt": hashlib.sha256(b"my thesis").hexdigest()}
+
+
+def test_compare_parallel_gives_the_results_of_one_class_after_the_other(tmp_path, capsys):
+    """``--parallel 3``: three classes train at once in threads; summary, table order and every loss curve
+    are those of the sequential run (the classes share nothing)."""
+    runs = {}
+    for p in (1, 3):
+        out = tmp_path / f"p{p}"
+        code, _, err = run_main(capsys, ["compare", "--policies", "mlp,residual_mlp,lqr", *TINY, "--out", str(out),
+                                         "--no-recording", "--parallel", str(p)])
+        assert code == 0, err
+        runs[p] = json.loads((out / "summary.json").read_text())
+        assert sorted(c.name for c in (out / "checkpoints").iterdir()) == ["mlp.ckpt", "residual_mlp.ckpt"]
+    check_summary_schema(runs[3], ["mlp", "residual_mlp", "lqr"], seeds=2, epochs=4)
+    for name in ("mlp", "residual_mlp", "lqr"):
+        a, b = runs[1]["policies"][name], runs[3]["policies"][name]
+        assert [s["loss_curve"] for s in a["seeds"]] == [s["loss_curve"] for s in b["seeds"]], name
+        assert [s["eval_cost"] for s in a["seeds"]] == [s["eval_cost"] for s in b["seeds"]], name
+
+
+def test_train_classes_yields_in_order_and_one_failure_stops_the_others():
+    """``app.train_classes``: results come back in class order whatever order they finish in; an error (or
+    an interrupted class, None) makes ``stop()`` true for the running ones and keeps the rest from starting;
+    the error reaches the caller once every worker has stopped."""
+    import threading
+    import time
+
+    from train import app
+
+    def one(i, position, stop):
+        time.sleep(0.05 * (3 - i))  # class 0 finishes last
+        return (i, position)
+
+    got = list(app.train_classes(3, 3, one))
+    assert [r[0] for r in got] == [0, 1, 2] and sorted(r[1] for r in got) == [0, 1, 2]
+    assert [r[1] for r in app.train_classes(2, 1, one)] == [None, None]  # sequential: no threads, no slots
+
+    started, stopped = [], []
+    release = threading.Event()
+
+    def failing(i, position, stop):
+        started.append(i)
+        if i == 1:
+            release.wait(5)
+            raise RuntimeError("class 1 broke")
+        if i == 0:  # runs until told to stop, as a training loop polling between chunks
+            release.set()
+            deadline = time.monotonic() + 10
+            while not stop() and time.monotonic() < deadline:
+                time.sleep(0.01)
+            stopped.append(stop())
+            return None
+        return i
+
+    results = []
+    with pytest.raises(RuntimeError, match="class 1 broke"):  # not class 0's None: it stopped for class 1
+        for res in app.train_classes(4, 2, failing):
+            results.append(res)
+    assert results == [] and stopped == [True] and sorted(started) == [0, 1]  # classes 2 and 3 never started
+
+    finished, running = [], threading.Event()
+
+    def interrupted(i, position, stop):  # class 0 sees the signal; class 1 stops at its next chunk boundary
+        if i == 0:
+            running.wait(5)
+            return None
+        running.set()
+        while not stop():
+            time.sleep(0.01)
+        finished.append(i)
+        return None
+
+    assert next(app.train_classes(3, 2, interrupted)) is None and finished == [1]  # after the others stopped
 
 
 def test_compare_prepares_ahead_in_order_and_reraises_errors_in_the_main_thread(cartpole):

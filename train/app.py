@@ -239,6 +239,9 @@ def train_classes(n: int, parallel: int, one):
                 if res is None:  # the others stop too; wait for them (their checkpoints) before saying so
                     halt.set()
                     concurrent.futures.wait(futures)
+                    errors = [g.exception() for g in futures if g.exception() is not None]
+                    if errors:  # stopped because another class failed: that error, not "interrupted"
+                        raise errors[0]
                 yield res
         finally:
             halt.set()  # an error here, or the caller stopped early: the others stop at their next chunk
