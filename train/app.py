@@ -152,7 +152,7 @@ def _run_classes(configs, cartpole, out: Path, lock, *, run_config, recording_op
     rollouts = {}
     finished = {c.policy for c in configs if done.get(c.policy) == c.epochs}  # nothing left to train
     ahead = Ahead(configs, cartpole, store=store, finished=finished, parallel=parallel)
-    evaluations = threading.Lock()  # with several classes at once: one evaluation at a time (OneAtATime)
+    evaluations = threading.Lock()  # with several classes at once: one evaluation at a time (one_at_a_time)
     try:
         with Interrupt() as intr:
             def one(i, position, stop):
@@ -257,9 +257,9 @@ def one_at_a_time(fn, lock: threading.Lock):
 
     Several evaluations (rollouts and the stability certificate) executing at once hang jaxlib 0.10.2's CPU
     client: every thread waits for a result and no XLA thread runs (3 concurrent evaluations of the MJX
-    evaluator, or 5 of the analytic one, hung in every try; training chunks at once, up to 6, or one
-    evaluation beside them never did; docs/benchmarks.md). Classes trained side by side therefore evaluate
-    one at a time; evaluations are a small part of a run."""
+    evaluator, or 5 analytic ones beside 2 LQR-loss programs, hung in every try; training chunks at once,
+    up to 6, or one evaluation beside them never did; docs/benchmarks.md). Classes trained side by side
+    therefore evaluate one at a time; evaluations are a small part of a run."""
     def call(*args, **kwargs):
         with lock:
             return jax.block_until_ready(fn(*args, **kwargs))
