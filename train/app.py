@@ -176,7 +176,7 @@ def _run_classes(configs, cartpole, out: Path, lock, *, run_config, recording_op
                         print(f"youla: stopped during '{cfg.policy}' with the other processes; process 0 saved "
                               "the checkpoint", file=sys.stderr)
                         raise SystemExit(intr.exit_code)
-                    print(f"youla: interrupted during '{cfg.policy}'; checkpoints saved in {out}/checkpoints"
+                    print(f"youla: interrupted during '{cfg.policy}'; checkpoint saved in {out}/checkpoints"
                           f"{' and recording in ' + str(out / 'recording.rrd') if recording is not None else ''}. "
                           "Re-run the same command (same --out) to resume.", file=sys.stderr)
                     raise SystemExit(intr.exit_code)
