@@ -9,7 +9,8 @@
 #   bench_mjx         youla bench, MJX plant, youla, batch 16 ... 65536 (target >= 1e7 steps/s at >= 16k, one H100)
 #   compare_analytic  youla compare --plant analytic (6 classes + lqr x 5 seeds x 300 epochs; target <= 20 s)
 #   compare_parallel  the same with --parallel PARALLEL (default 6: the classes train side by side)
-#   compare_parallel_warm, compare_parallel_seq_warm   the same again, warm caches, --parallel PARALLEL and 1
+#   compare_parallel_seq_cold  the same with --parallel 1, cold (its own cache): the baseline on the same card
+#   compare_parallel_warm, compare_parallel_seq_warm   both again with warm caches
 #   hang_cpu, hang_gpu  scripts/hang_probe.py: evaluations at once in threads, on the CPU backend and the GPU
 #   concurrency       scripts/concurrency_probe.py: PROBE_POLICIES one after the other vs at once, same losses
 #   bench_analytic    youla bench, analytic plant, batch 16 ... 65536, and float32 vs float64 gradients
@@ -128,16 +129,19 @@ part compare_analytic 300 youla compare --plant analytic --no-recording --unroll
 # and at once in a probe that checks the losses are identical (scripts/concurrency_probe.py)
 part compare_parallel 300 youla compare --plant analytic --no-recording --unroll "${AUNROLL:-4}" \
   --parallel "${PARALLEL:-6}" "${CMP[@]}" --out "$WORK/compare_parallel"
-# warm: the same compare again with the caches the cold run filled, side by side and one class at a time
+# its baseline on the same card: one class at a time, also cold (its own empty cache, outside $WORK)
+part compare_parallel_seq_cold 300 "YOULA_CACHE_DIR=$WORK.seq_cache" youla compare --plant analytic \
+  --no-recording --unroll "${AUNROLL:-4}" --parallel 1 "${CMP[@]}" --out "$WORK/compare_parallel_seq_cold"
+# warm: the same compare again with the caches the cold run filled, side by side (and, below, one at a time)
 part compare_parallel_warm 200 youla compare --plant analytic --no-recording --unroll "${AUNROLL:-4}" \
   --parallel "${PARALLEL:-6}" "${CMP[@]}" --out "$WORK/compare_parallel_warm"
-part compare_parallel_seq_warm 200 youla compare --plant analytic --no-recording --unroll "${AUNROLL:-4}" \
-  --parallel 1 "${CMP[@]}" --out "$WORK/compare_parallel_seq_warm"
 # the CPU client's hang with evaluations at once (jaxlib 0.10.2 on the 2-core CPU; app.one_at_a_time): does
 # this host's jax hang too, on its CPU backend and on the GPU? (scripts/hang_probe.py; exit 3 = hung)
 HANG=(--plant analytic --trials "${HANG_TRIALS:-3}" --timeout-s 60 "${PROBE_ARGS[@]}")
 part hang_cpu 200 JAX_PLATFORMS=cpu "$PY" scripts/hang_probe.py "${HANG[@]}" --out "$WORK/hang_cpu.json"
 part hang_gpu 150 "$PY" scripts/hang_probe.py "${HANG[@]}" --out "$WORK/hang_gpu.json"
+part compare_parallel_seq_warm 200 youla compare --plant analytic --no-recording --unroll "${AUNROLL:-4}" \
+  --parallel 1 "${CMP[@]}" --out "$WORK/compare_parallel_seq_warm"
 part concurrency 240 "$PY" scripts/concurrency_probe.py --policies "${PROBE_POLICIES:-youla,residual_mlp,residual_lstm}" \
   --epochs "${PROBE_EPOCHS:-100}" --unroll "${AUNROLL:-4}" "${PROBE_ARGS[@]}" --out "$WORK/concurrency.json"
 part bench_analytic 150 youla bench --plant analytic --policy youla --batch "$SWEEP" --epochs "$EPOCHS" "${H[@]}" \
@@ -179,6 +183,10 @@ if (w / "concurrency.json").exists():
     print(f"concurrency: {','.join(c['policies'])} x {c['epochs']} epochs (unroll {c['unroll']}): sequential "
           f"{c['sequential_s']:.2f} s, at once {c['concurrent_s']:.2f} s ({c['speedup']:.2f}x), identical losses "
           f"{c['identical_losses']}, per class at once {c['per_class_concurrent_s']}")
+for f in sorted(w.glob("hang_*.json")):
+    h = json.loads(f.read_text())
+    print(f"{f.stem}: {h['platform']} ({h['device']}), jax {h['jax_version']}: {len(h['policies'])} evaluations + "
+          f"{h['lqr_threads']} lqr at once: " + ", ".join("HUNG" if t["hung"] else f"{t['wall_s']:.2f} s" for t in h["trials"]))
 for s in sorted(w.glob("compare_*/summary.json")):
     d = json.loads(s.read_text())
     print(f"{s.parent.name}: app wall {d.get('wall_s', 0):.1f} s; " + ", ".join(

@@ -73,7 +73,7 @@ def main(argv=None) -> dict:
     doc = {"device": str(jax.devices()[0].device_kind), "platform": jax.devices()[0].platform,
            "plant": a.plant, "policies": names, "lqr_threads": a.lqr, "lock": a.lock, "seeds": a.seeds,
            "batch": a.batch, "eval_batch": a.eval_batch, "prepare_s": prepare_s, "timeout_s": a.timeout_s,
-           "trials": [], "jax": jax_info}
+           "trials": [], "jax": jax_info, "jax_version": jax.__version__}
 
     def finish(status: int):
         doc["hung"] = any(t["hung"] for t in doc["trials"])
