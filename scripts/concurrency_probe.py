@@ -13,7 +13,6 @@ identical (it must be: the classes share nothing). Used by scripts/gpu_bench.sh 
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import sys
 import threading
@@ -52,9 +51,7 @@ def main(argv=None) -> dict:
     t0 = time.perf_counter()
     prepared = [trainer.prepare(c, cartpole) for c in configs]
     prepare_s = time.perf_counter() - t0
-    # as `youla compare --parallel` does: evaluations one at a time (several at once hang jaxlib's CPU client)
-    evaluations = threading.Lock()
-    prepared = [dataclasses.replace(p, evaluate=app.one_at_a_time(p.evaluate, evaluations)) for p in prepared]
+    # trainer.train evaluates under trainer.EVALUATION_LOCK, as in `youla compare --parallel`
 
     def run(i, out):
         t = time.perf_counter()

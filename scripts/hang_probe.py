@@ -1,12 +1,12 @@
-"""Reproducer for the hang behind `app.one_at_a_time`: several evaluations executing at once in threads.
+"""Reproducer for the hang behind `trainer.EVALUATION_LOCK`: several evaluations executing at once in threads.
 
 On jaxlib 0.10.2's CPU client, prepared evaluators (held-out rollouts + the stability certificate) called
 from several threads at once can stop forever: every thread waits for its result and no XLA thread has
 work (docs/benchmarks.md, "Classes side by side"). This prepares the named classes, then runs their
 evaluations at once, ``--trials`` times, and reports for every trial whether all of them returned within
 ``--timeout-s``. A hung trial cannot be cancelled (its threads are inside XLA): the JSON is written and the
-process exits with status 3. ``--lock`` runs the same calls through `app.one_at_a_time` (the control: must
-never hang). ``--lqr N`` adds N threads computing the LQR reference losses beside them, as the compare's
+process exits with status 3. ``--lock`` makes each call hold `trainer.EVALUATION_LOCK` until its outputs are ready, as
+`trainer.train` does (the control: must never hang). ``--lqr N`` adds N threads computing the LQR reference losses beside them, as the compare's
 background preparation does.
 
     python scripts/hang_probe.py --plant analytic --policies youla,youla_mad,residual_mlp,mlp,lstm --lqr 2 \
@@ -38,7 +38,7 @@ def main(argv=None) -> dict:
     ap.add_argument("--batch", type=int, default=16)
     ap.add_argument("--eval-batch", type=int, default=64)
     ap.add_argument("--horizon-s", type=float, default=5.0)
-    ap.add_argument("--lock", action="store_true", help="evaluations one at a time (app.one_at_a_time)")
+    ap.add_argument("--lock", action="store_true", help="evaluations one at a time (trainer.EVALUATION_LOCK)")
     ap.add_argument("--out", type=Path, required=True)
     a = ap.parse_args(argv)
     for name in ("trials", "seeds", "batch", "eval_batch"):
@@ -66,9 +66,13 @@ def main(argv=None) -> dict:
                                             eval_batch=a.eval_batch, horizon_s=a.horizon_s), cartpole)
                 for p in names]
     prepare_s = time.perf_counter() - t0
-    lock = threading.Lock()
-    calls = [(lambda p=p: (app.one_at_a_time(p.evaluate, lock) if a.lock else p.evaluate)(p.state.params))
-             for p in prepared]
+    def locked(fn):
+        def call(*args):
+            with trainer.EVALUATION_LOCK:
+                return jax.block_until_ready(fn(*args))
+        return call
+
+    calls = [(lambda p=p: (locked(p.evaluate) if a.lock else p.evaluate)(p.state.params)) for p in prepared]
     calls += [lambda p=prepared[0]: trainer.lqr_losses(p.problem, 1) for _ in range(a.lqr)]
     doc = {"device": str(jax.devices()[0].device_kind), "platform": jax.devices()[0].platform,
            "plant": a.plant, "policies": names, "lqr_threads": a.lqr, "lock": a.lock, "seeds": a.seeds,

@@ -380,34 +380,6 @@ def test_the_cache_size_limit_evicts_old_entries_of_an_unlimited_cache(tmp_path)
     assert user_file.read_text() == "not a cache entry"
 
 
-def test_one_at_a_time_never_overlaps_and_waits_for_the_outputs():
-    """``app.one_at_a_time``: the evaluator of classes trained side by side runs alone (several at once hang
-    jaxlib's CPU client), and a call returns only once its outputs are ready."""
-    import threading
-    import time
-
-    import jax.numpy as jnp
-
-    from train import app
-
-    lock, active, most = threading.Lock(), [0], [0]
-
-    def evaluate(x):
-        active[0] += 1
-        most[0] = max(most[0], active[0])
-        time.sleep(0.02)
-        active[0] -= 1
-        return {"y": jnp.asarray(x) * 2}
-
-    f = app.one_at_a_time(evaluate, lock)
-    threads = [threading.Thread(target=f, args=(float(i),)) for i in range(4)]
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join()
-    assert most[0] == 1 and float(f(3.0)["y"]) == 6.0 and not lock.locked()
-
-
 @pytest.mark.slow
 def test_mjx_classes_side_by_side_finish(tmp_path):
     """The case that hung before evaluations were serialized: `youla compare --plant mjx --quick --parallel 3`

@@ -265,6 +265,41 @@ def test_prepare_in_a_thread_compiles_ahead_and_train_reuses_it(base_run, cartpo
         train(dataclasses.replace(BASE, epochs=5), cartpole, prepared=out["p"])
 
 
+def test_runs_in_threads_evaluate_one_at_a_time(base_run, cartpole):
+    """``train`` holds ``trainer.EVALUATION_LOCK`` around each evaluation until its outputs are ready
+    (several evaluations at once hang jaxlib's CPU client; scripts/hang_probe.py), while the runs' training
+    goes on side by side; each run still computes what it computes alone."""
+    import threading
+    import time
+
+    prepared = trainer.prepare(BASE, cartpole)
+    active, most, calls = [0], [0], [0]
+
+    def evaluate(params):
+        active[0] += 1
+        most[0] = max(most[0], active[0])
+        calls[0] += 1
+        time.sleep(0.05)  # a slow evaluation: the other threads reach theirs meanwhile
+        active[0] -= 1
+        return prepared.evaluate(params)
+
+    p = dataclasses.replace(prepared, evaluate=evaluate)
+    results = [None] * 3
+
+    def run(i):
+        results[i] = train(BASE, cartpole, prepared=p)
+
+    threads = [threading.Thread(target=run, args=(i,)) for i in range(3)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert calls[0] == 3 * 2 and most[0] == 1, (calls, most)  # 2 evaluations per run (epochs 3 and 6)
+    assert not trainer.EVALUATION_LOCK.locked()
+    for res in results:
+        assert_trees_equal(res.state, base_run["result"].state)
+
+
 def test_resume_through_checkpoint_files_is_bit_identical(base_run, cartpole, tmp_path):
     path = tmp_path / "mlp.ckpt"
     expect = {"policy": BASE.policy, "config": BASE.to_dict()}

@@ -7,7 +7,6 @@ checkpoints, the progress bar and the optional Rerun recording to the trainer's 
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import os
 import platform
@@ -152,7 +151,6 @@ def _run_classes(configs, cartpole, out: Path, lock, *, run_config, recording_op
     rollouts = {}
     finished = {c.policy for c in configs if done.get(c.policy) == c.epochs}  # nothing left to train
     ahead = Ahead(configs, cartpole, store=store, finished=finished, parallel=parallel)
-    evaluations = threading.Lock()  # with several classes at once: one evaluation at a time (one_at_a_time)
     try:
         with Interrupt() as intr:
             def one(i, position, stop):
@@ -162,11 +160,9 @@ def _run_classes(configs, cartpole, out: Path, lock, *, run_config, recording_op
                     f"youla: preparing '{cfg.policy}' (tracing and compiling its programs"
                     f"{': up to minutes the first time, seconds once they are cached)' if store else ')'}",
                     file=sys.stderr, flush=True))
-                if parallel > 1 and prepared.evaluate is not None:
-                    prepared = dataclasses.replace(prepared, evaluate=one_at_a_time(prepared.evaluate, evaluations))
-                with evaluations if parallel > 1 and cfg.policy == "lqr" else contextlib.nullcontext():
-                    return train_one(cfg, cartpole, out, recording, intr, quiet=quiet, prepared=prepared,
-                                     position=position, stop=stop)  # lqr: an evaluation only
+                # with several classes at once, evaluations run one at a time (trainer.EVALUATION_LOCK)
+                return train_one(cfg, cartpole, out, recording, intr, quiet=quiet, prepared=prepared,
+                                 position=position, stop=stop)
 
             for cfg, res in zip(configs, train_classes(len(configs), parallel, one)):
                 if res is None:  # interrupted (with several classes at once: every unfinished one stopped)
@@ -250,21 +246,6 @@ def train_classes(n: int, parallel: int, one):
                 yield res
         finally:
             halt.set()  # an error here, or the caller stopped early: the others stop at their next chunk
-
-
-def one_at_a_time(fn, lock: threading.Lock):
-    """``fn`` whose calls hold ``lock`` until their outputs are ready.
-
-    Several evaluations (rollouts and the stability certificate) executing at once hang jaxlib 0.10.2's CPU
-    client: every thread waits for a result and no XLA thread runs (3 concurrent evaluations of the MJX
-    evaluator, or 5 analytic ones beside 2 LQR-loss programs, hung in every try; training chunks at once,
-    up to 6, or one evaluation beside them never did; docs/benchmarks.md). Classes trained side by side
-    therefore evaluate one at a time; evaluations are a small part of a run."""
-    def call(*args, **kwargs):
-        with lock:
-            return jax.block_until_ready(fn(*args, **kwargs))
-
-    return call
 
 
 class Serialized:

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import threading
 import time
 from typing import Callable, NamedTuple, Sequence
 
@@ -459,6 +460,16 @@ class Prepared:
     programs: dict = dataclasses.field(default_factory=dict)  # {program: how aot.load_or_export made it}
 
 
+EVALUATION_LOCK = threading.Lock()
+"""Held by :func:`train` around every evaluation (held-out rollouts and the stability certificate, and the
+``lqr`` row) until its outputs are ready, so that runs in several threads of one process evaluate one at a
+time. Several such evaluations executing at once hang jaxlib 0.10.2's CPU client: every thread waits for its
+result and no XLA thread has work (``scripts/hang_probe.py`` reproduces it with two threads evaluating the
+same youla evaluator; the rollout alone or the certificate alone does not hang; docs/benchmarks.md).
+Training chunks, which never hung side by side, are not serialized. Code that calls a :class:`Prepared`'s
+``evaluate`` itself, beside runs in other threads, should hold it too."""
+
+
 def mjb_sha256(mj) -> str:
     """sha256 of a compiled MuJoCo model's MJB bytes (every constant a program may bake in)."""
     import hashlib
@@ -567,7 +578,8 @@ def train(config: TrainConfig, cartpole: CartPole, *, progress_fn: Callable | No
     chunk_len = 1 if cfg.debug_nans else cfg.chunk
 
     def run_eval(st):
-        m, show, mg, res = evaluate(st.params)
+        with EVALUATION_LOCK:
+            m, show, mg, res = jax.block_until_ready(evaluate(st.params))
         e = int(st.epoch)
         certified = (np.asarray(mg) < 0) & (np.asarray(res) <= certificate.EQUILIBRIUM_TOL)
         rec = {"cost": np.asarray(m["cost"]), "collision_rate": np.asarray(m["collision_rate"]),
@@ -645,9 +657,10 @@ def _evaluate_lqr(problem: Problem, emit, t_start, n_show) -> TrainResult:
     """The ``lqr`` row: nothing to train; its loss on every seed's batches, held-out metrics, certificate."""
     cfg = problem.config
     lqr = make_policy("lqr", key=None)
-    m, show = jax.jit(lambda: problem.evaluate(lqr, n_show=n_show))()
-    cert = certificate.certify(lqr, problem.ctx, problem.plant, problem.nominal_params)
-    losses = lqr_losses(problem, cfg.epochs - 1)
+    with EVALUATION_LOCK:  # an evaluation only
+        m, show = jax.block_until_ready(jax.jit(lambda: problem.evaluate(lqr, n_show=n_show))())
+        cert = certificate.certify(lqr, problem.ctx, problem.plant, problem.nominal_params)
+        losses = lqr_losses(problem, cfg.epochs - 1)
     seeds = [SeedResult(seed=s, final_loss=float(losses[s]), loss_curve=[], grad_norm_curve=[],
                         eval_cost=float(m["cost"]), collision_rate=float(m["collision_rate"]),
                         goal_rate=float(m["goal_rate"]), failed=False, failure=None, certified=cert.certified,
