@@ -135,7 +135,7 @@ part compare_parallel_seq_cold 300 "YOULA_CACHE_DIR=$WORK.seq_cache" youla compa
 # warm: the same compare again with the caches the cold run filled, side by side (and, below, one at a time)
 part compare_parallel_warm 200 youla compare --plant analytic --no-recording --unroll "${AUNROLL:-4}" \
   --parallel "${PARALLEL:-6}" "${CMP[@]}" --out "$WORK/compare_parallel_warm"
-# the CPU client's hang with evaluations at once (jaxlib 0.10.2 on the 2-core CPU; app.one_at_a_time): does
+# the CPU client's hang with evaluations at once (jaxlib 0.10.2 on the 2-core CPU; trainer.EVALUATION_LOCK): does
 # this host's jax hang too, on its CPU backend and on the GPU? (scripts/hang_probe.py; exit 3 = hung)
 HANG=(--plant analytic --trials "${HANG_TRIALS:-3}" --timeout-s 60 "${PROBE_ARGS[@]}")
 part hang_cpu 200 JAX_PLATFORMS=cpu "$PY" scripts/hang_probe.py "${HANG[@]}" --out "$WORK/hang_cpu.json"
