@@ -20,7 +20,7 @@ import pytest
 
 from _util import CompileLog, session_compilation_cache, restore_jax_config, snapshot  # noqa: F401  (restore_jax_config is an autouse fixture)
 
-from train import cli, runio
+from train import app, cli, runio
 
 
 session_compilation_cache()
@@ -252,6 +252,35 @@ def test_compare_parallel_gives_the_results_of_one_class_after_the_other(tmp_pat
         a, b = runs[1]["policies"][name], runs[3]["policies"][name]
         assert [s["loss_curve"] for s in a["seeds"]] == [s["loss_curve"] for s in b["seeds"]], name
         assert [s["eval_cost"] for s in a["seeds"]] == [s["eval_cost"] for s in b["seeds"]], name
+
+
+def _train_event(first, n, loss):
+    return {"kind": "train", "policy": "youla", "epochs": np.arange(first, first + n),
+            "loss": np.full((n, 2), loss), "grad_norm": np.ones((n, 2)), "skipped": np.zeros((n, 2), bool)}
+
+
+def test_progress_in_a_log_is_whole_lines(capsys):
+    """stderr not a terminal (a headless run's log): one plain line per tenth of the epochs, with that chunk's
+    loss, never tqdm's carriage returns or cursor moves; a run stopped early says where; quiet: nothing."""
+    prog = app.Progress("youla", 100, lines=True)
+    for first in range(1, 61, 5):  # 12 chunks of 5 epochs, then stopped at 60 / 100
+        prog(_train_event(first, 5, loss=100.0 / first))
+    prog.close()
+    err = capsys.readouterr().err
+    assert "\r" not in err and "\x1b" not in err
+    lines = err.splitlines()
+    assert len(lines) == 7, lines  # epochs 10, 20, ..., 60, then "stopped"
+    assert lines[0].startswith("youla: epoch 10/100, loss 16.667, gnorm 1, skipped 0, ")  # the chunk of epochs 6-10
+    assert lines[5].startswith("youla: epoch 60/100") and lines[6] == "youla: stopped at epoch 60/100"
+    resumed = app.Progress("youla", 100, lines=True)  # resumed at epoch 90: counts from there
+    resumed.bar.n = 89
+    resumed(_train_event(90, 11, loss=1.0))
+    resumed.close()
+    assert capsys.readouterr().err.splitlines()[0].startswith("youla: epoch 100/100, loss 1.000")
+    quiet = app.Progress("youla", 100, quiet=True, lines=True)
+    quiet(_train_event(1, 50, loss=1.0))
+    quiet.close()
+    assert capsys.readouterr().err == ""
 
 
 def test_train_classes_yields_in_order_and_one_failure_stops_the_others():

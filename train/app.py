@@ -75,14 +75,60 @@ class Interrupt:
             signal.signal(sig, old)
 
 
+class LineProgress:
+    """Progress as plain lines, for logs (stderr not a terminal: headless runs, batch jobs): one line per
+    class at every tenth of its epochs and at least once a minute, whole lines only, so that classes
+    trained side by side (``--parallel``) never mix within a line. The subset of tqdm's API that
+    :class:`Progress` uses."""
+
+    def __init__(self, total: int, desc: str, disable: bool = False, file=None, every_s: float = 60.0):
+        self.total, self.desc, self.disable, self.file, self.every_s = total, desc.strip(), disable, file, every_s
+        self.n, self.postfix = 0, ""
+        self.t0 = self.t_last = time.perf_counter()  # made just before the run's first chunk
+        self.n0 = None  # the epoch this process started from (a resumed run's rate counts only its own epochs)
+
+    def set_postfix(self, refresh=False, **kw):
+        self.postfix = ", ".join(f"{k} {v}" for k, v in kw.items())
+
+    def update(self, k: int):
+        if self.n0 is None:
+            self.n0 = self.n
+        before, self.n = self.n, self.n + k
+        tenth = max(1, -(-self.total // 10))
+        now = time.perf_counter()
+        if self.n // tenth > before // tenth or self.n >= self.total or now - self.t_last >= self.every_s:
+            self.t_last = now
+            rate = (self.n - self.n0) / max(now - self.t0, 1e-9)
+            eta = (self.total - self.n) / rate if rate > 0 else float("nan")
+            self.write(f"{self.desc}: epoch {self.n}/{self.total}{', ' + self.postfix if self.postfix else ''}, "
+                       f"{rate:.2f} ep/s, {now - self.t0:.0f} s, {eta:.0f} s left")
+
+    def write(self, msg: str, file=None):
+        if not self.disable:
+            f = file or self.file or sys.stderr
+            f.write(msg + "\n")  # one write per line: lines of threads side by side stay whole
+            f.flush()
+
+    def close(self):
+        if self.n0 is not None and self.n < self.total:
+            self.write(f"{self.desc}: stopped at epoch {self.n}/{self.total}")
+
+
 class Progress:
-    """tqdm bar per class (epoch, loss, grad norm, ETA) and forwarding to an optional recording."""
+    """Progress per class (epoch, loss, grad norm, ETA): a tqdm bar on a terminal, plain lines in a log
+    (:class:`LineProgress`; ``lines`` forces one or the other); forwards to an optional recording."""
 
-    def __init__(self, policy: str, epochs: int, recording=None, quiet=False, position: int | None = None):
-        from tqdm import tqdm
+    def __init__(self, policy: str, epochs: int, recording=None, quiet=False, position: int | None = None,
+                 lines: bool | None = None):
+        if lines is None:
+            lines = not sys.stderr.isatty()
+        if lines:
+            self.bar = LineProgress(epochs, desc=policy, disable=quiet, file=sys.stderr)
+        else:
+            from tqdm import tqdm
 
-        self.bar = tqdm(total=epochs, desc=f"{policy:>13}", unit="ep", disable=quiet, file=sys.stderr,
-                        dynamic_ncols=True, leave=True, position=position)
+            self.bar = tqdm(total=epochs, desc=f"{policy:>13}", unit="ep", disable=quiet, file=sys.stderr,
+                            dynamic_ncols=True, leave=True, position=position)
         self.policy = policy
         self.recording = recording
         self.started = False
@@ -93,7 +139,6 @@ class Progress:
             if not self.started:
                 self.bar.n = int(ev["epochs"][0]) - 1
                 self.started = True
-            self.bar.update(len(ev["epochs"]))
             skipped = np.asarray(ev["skipped"], bool)
             for i, s in zip(*np.nonzero(skipped)):
                 if int(s) not in self.nonfinite_seeds:  # once per seed; the summary lists every epoch
@@ -104,6 +149,7 @@ class Progress:
             loss, gn = np.asarray(ev["loss"][-1]), np.asarray(ev["grad_norm"][-1])
             self.bar.set_postfix(loss=f"{_nanmean(loss):.3f}", gnorm=f"{_nanmean(gn):.2g}",
                                  skipped=int(np.asarray(ev["skipped"]).sum()), refresh=False)
+            self.bar.update(len(ev["epochs"]))  # after the postfix: a line shows this chunk's loss
             if self.recording is not None:
                 self.recording.log_training(self.policy, np.asarray(ev["epochs"]),
                                             {"train/loss": ev["loss"], "train/grad_norm": ev["grad_norm"]})
