@@ -394,7 +394,7 @@ def test_the_cache_size_limit_evicts_old_entries_of_an_unlimited_cache(tmp_path)
         "import sys, jax, jax.numpy as jnp\n"
         "from train.cli import setup_jax\n"
         "info = setup_jax(cache_dir=sys.argv[1], no_cache=False, matmul_precision='highest', cache_max_mb=1)\n"
-        "assert info['cache_max_mb'] == 1, info\n"
+        "assert info['cache_max_mb'] == 1 and info['xla_cache_limited'] is True, info\n"
         "print(float(jax.jit(lambda x: jnp.sin(x) * 3.0)(1.0)))\n")
     root = Path(__file__).resolve().parents[1]
     env = {**os.environ, "PYTHONPATH": str(root), "JAX_PLATFORMS": "cpu"}
@@ -407,6 +407,25 @@ def test_the_cache_size_limit_evicts_old_entries_of_an_unlimited_cache(tmp_path)
     assert any(name.startswith("jit_") and "old" not in name for name in left), left  # the new program is kept
     assert sum(p.stat().st_size for p in cache.glob("*-cache")) <= 2**20
     assert user_file.read_text() == "not a cache entry"
+
+
+def test_cache_limit_without_filelock_is_reported_as_it_applies(tmp_path):
+    """Without ``filelock`` XLA's cache cannot be size-limited: one warning, and the run's record says
+    ``xla_cache_limited: False`` (the program store keeps ``cache_max_mb``)."""
+    import os
+    import subprocess
+    import sys
+
+    code = ("import sys\nsys.modules['filelock'] = None  # as if not installed\n"
+            "from train.cli import setup_jax\n"
+            "info = setup_jax(cache_dir=sys.argv[1], no_cache=False, matmul_precision='highest', cache_max_mb=5)\n"
+            "assert info['cache_max_mb'] == 5 and info['xla_cache_limited'] is False, info\n")
+    root = Path(__file__).resolve().parents[1]
+    env = {**os.environ, "PYTHONPATH": str(root), "JAX_PLATFORMS": "cpu"}
+    res = subprocess.run([sys.executable, "-c", code, str(tmp_path / "cache")], cwd=root, env=env,
+                         capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr
+    assert res.stderr.count("'filelock' package is missing") == 1, res.stderr
 
 
 @pytest.mark.slow

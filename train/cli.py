@@ -56,17 +56,21 @@ def setup_jax(*, cache_dir: Optional[Path], no_cache: bool, matmul_precision: st
         # the 2-core CPU, docs/benchmarks.md) instead of compiling them again
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
         jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
-        if cache_max_mb > 0:
-            try:
-                import filelock  # noqa: F401  (JAX's size-limited cache locks its folder with it)
-            except ImportError:
-                print("youla: the 'filelock' package is missing, so the compilation cache has no size limit "
-                      "(pip install filelock)", file=sys.stderr)
-            else:
-                runio.add_cache_access_times(cache)
-                jax.config.update("jax_compilation_cache_max_size", cache_max_mb * 2**20)
+    xla_limited = False
+    if cache is not None and cache_max_mb > 0:
+        try:
+            import filelock  # noqa: F401  (JAX's size-limited cache locks its folder with it)
+        except ImportError:
+            print("youla: the 'filelock' package is missing, so the compilation cache has no size limit "
+                  "(pip install filelock); the traced-program store keeps its limit", file=sys.stderr)
+        else:
+            runio.add_cache_access_times(cache)
+            jax.config.update("jax_compilation_cache_max_size", cache_max_mb * 2**20)
+            xla_limited = True
+    # the limit as it applies: the program store always keeps it, XLA's cache only with filelock
     return {"compilation_cache": str(cache) if cache else None, "matmul_precision": matmul_precision,
-            "x64": x64, "cache_max_mb": cache_max_mb if cache and cache_max_mb > 0 else None}
+            "x64": x64, "cache_max_mb": cache_max_mb if cache and cache_max_mb > 0 else None,
+            "xla_cache_limited": xla_limited}
 
 
 @dataclasses.dataclass
