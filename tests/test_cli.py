@@ -261,7 +261,7 @@ def _train_event(first, n, loss):
 
 def test_progress_in_a_log_is_whole_lines(capsys):
     """stderr not a terminal (a headless run's log): one plain line per tenth of the epochs, with that chunk's
-    loss, never tqdm's carriage returns or cursor moves; a run stopped early says where; quiet: nothing."""
+    loss, never tqdm's carriage returns or cursor moves; a run stopped early says where; quiet: warnings only."""
     prog = app.Progress("youla", 100, lines=True)
     for first in range(1, 61, 5):  # 12 chunks of 5 epochs, then stopped at 60 / 100
         prog(_train_event(first, 5, loss=100.0 / first))
@@ -277,10 +277,14 @@ def test_progress_in_a_log_is_whole_lines(capsys):
     resumed(_train_event(90, 11, loss=1.0))
     resumed.close()
     assert capsys.readouterr().err.splitlines()[0].startswith("youla: epoch 100/100, loss 1.000")
-    quiet = app.Progress("youla", 100, quiet=True, lines=True)
-    quiet(_train_event(1, 50, loss=1.0))
+    quiet = app.Progress("youla", 100, quiet=True, lines=True)  # quiet: no progress, but warnings still
+    ev = _train_event(1, 50, loss=1.0)
+    ev["skipped"][3, 1] = True
+    quiet(ev)
     quiet.close()
-    assert capsys.readouterr().err == ""
+    assert capsys.readouterr().err.splitlines() == [
+        "youla: youla seed 1: non-finite loss or gradient at epoch 4; update skipped, parameters kept "
+        "(--debug-nans locates the step)"]
 
 
 def test_train_classes_yields_in_order_and_one_failure_stops_the_others():

@@ -100,18 +100,22 @@ class LineProgress:
             self.t_last = now
             rate = (self.n - self.n0) / max(now - self.t0, 1e-9)
             eta = (self.total - self.n) / rate if rate > 0 else float("nan")
-            self.write(f"{self.desc}: epoch {self.n}/{self.total}{', ' + self.postfix if self.postfix else ''}, "
+            self._line(f"{self.desc}: epoch {self.n}/{self.total}{', ' + self.postfix if self.postfix else ''}, "
                        f"{rate:.2f} ep/s, {now - self.t0:.0f} s, {eta:.0f} s left")
 
     def write(self, msg: str, file=None):
+        """A message (warnings): printed even when disabled, as ``tqdm.write`` does."""
+        f = file or self.file or sys.stderr
+        f.write(msg + "\n")  # one write per line: lines of threads side by side stay whole
+        f.flush()
+
+    def _line(self, msg: str):
         if not self.disable:
-            f = file or self.file or sys.stderr
-            f.write(msg + "\n")  # one write per line: lines of threads side by side stay whole
-            f.flush()
+            self.write(msg)
 
     def close(self):
         if self.n0 is not None and self.n < self.total:
-            self.write(f"{self.desc}: stopped at epoch {self.n}/{self.total}")
+            self._line(f"{self.desc}: stopped at epoch {self.n}/{self.total}")
 
 
 class Progress:
