@@ -5,9 +5,9 @@ from several threads at once can stop forever: every thread waits for its result
 work (docs/benchmarks.md, "Classes side by side"). This prepares the named classes, then runs their
 evaluations at once, ``--trials`` times, and reports for every trial whether all of them returned within
 ``--timeout-s``. A hung trial cannot be cancelled (its threads are inside XLA): the JSON is written and the
-process exits with status 3. ``--lock`` makes each call hold `trainer.EVALUATION_LOCK` until its outputs are ready, as
-`trainer.train` does (the control: must never hang). ``--lqr N`` adds N threads computing the LQR reference losses beside them, as the compare's
-background preparation does.
+process exits with status 3. ``--lock`` makes each call go through `trainer.evaluate_alone`
+(`trainer.EVALUATION_LOCK`), as `trainer.train` does (the control: must never hang). ``--lqr N`` adds N
+threads computing the LQR reference losses beside them, as the compare's background preparation does.
 
     python scripts/hang_probe.py --plant analytic --policies youla,youla_mad,residual_mlp,mlp,lstm --lqr 2 \
         --trials 3 --out hang.json                    # JAX_PLATFORMS=cpu to probe the CPU client elsewhere
@@ -66,13 +66,8 @@ def main(argv=None) -> dict:
                                             eval_batch=a.eval_batch, horizon_s=a.horizon_s), cartpole)
                 for p in names]
     prepare_s = time.perf_counter() - t0
-    def locked(fn):
-        def call(*args):
-            with trainer.EVALUATION_LOCK:
-                return jax.block_until_ready(fn(*args))
-        return call
-
-    calls = [(lambda p=p: (locked(p.evaluate) if a.lock else p.evaluate)(p.state.params)) for p in prepared]
+    evaluate = trainer.evaluate_alone if a.lock else (lambda fn, *args: fn(*args))
+    calls = [(lambda p=p: evaluate(p.evaluate, p.state.params)) for p in prepared]
     calls += [lambda p=prepared[0]: trainer.lqr_losses(p.problem, 1) for _ in range(a.lqr)]
     doc = {"device": str(jax.devices()[0].device_kind), "platform": jax.devices()[0].platform,
            "plant": a.plant, "policies": names, "lqr_threads": a.lqr, "lock": a.lock, "seeds": a.seeds,

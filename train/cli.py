@@ -56,8 +56,9 @@ def setup_jax(*, cache_dir: Optional[Path], no_cache: bool, matmul_precision: st
         # the 2-core CPU, docs/benchmarks.md) instead of compiling them again
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
         jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    limited = cache is not None and cache_max_mb > 0
     xla_limited = False
-    if cache is not None and cache_max_mb > 0:
+    if limited:
         try:
             import filelock  # noqa: F401  (JAX's size-limited cache locks its folder with it)
         except ImportError:
@@ -69,7 +70,7 @@ def setup_jax(*, cache_dir: Optional[Path], no_cache: bool, matmul_precision: st
             xla_limited = True
     # the limit as it applies: the program store always keeps it, XLA's cache only with filelock
     return {"compilation_cache": str(cache) if cache else None, "matmul_precision": matmul_precision,
-            "x64": x64, "cache_max_mb": cache_max_mb if cache and cache_max_mb > 0 else None,
+            "x64": x64, "cache_max_mb": cache_max_mb if limited else None,
             "xla_cache_limited": xla_limited}
 
 

@@ -467,7 +467,13 @@ time. Several such evaluations executing at once hang jaxlib 0.10.2's CPU client
 result and no XLA thread has work (``scripts/hang_probe.py`` reproduces it with two threads evaluating the
 same youla evaluator; the rollout alone or the certificate alone does not hang; docs/benchmarks.md).
 Training chunks, which never hung side by side, are not serialized. Code that calls a :class:`Prepared`'s
-``evaluate`` itself, beside runs in other threads, should hold it too."""
+``evaluate`` itself, beside runs in other threads, should go through :func:`evaluate_alone`."""
+
+
+def evaluate_alone(evaluate: Callable, *args):
+    """``evaluate(*args)`` holding :data:`EVALUATION_LOCK` until its outputs are ready."""
+    with EVALUATION_LOCK:
+        return jax.block_until_ready(evaluate(*args))
 
 
 def mjb_sha256(mj) -> str:
@@ -578,8 +584,7 @@ def train(config: TrainConfig, cartpole: CartPole, *, progress_fn: Callable | No
     chunk_len = 1 if cfg.debug_nans else cfg.chunk
 
     def run_eval(st):
-        with EVALUATION_LOCK:
-            m, show, mg, res = jax.block_until_ready(evaluate(st.params))
+        m, show, mg, res = evaluate_alone(evaluate, st.params)
         e = int(st.epoch)
         certified = (np.asarray(mg) < 0) & (np.asarray(res) <= certificate.EQUILIBRIUM_TOL)
         rec = {"cost": np.asarray(m["cost"]), "collision_rate": np.asarray(m["collision_rate"]),
