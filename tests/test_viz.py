@@ -186,7 +186,7 @@ def test_recording_round_trip(tmp_path, cartpole):
         if ch.entity_path.startswith("/run/"):
             texts[ch.entity_path] = ch.to_record_batch().column("TextDocument:text").to_pylist()[0][0]
     assert '"lr": 0.005' in texts["/run/config"]
-    for pkg in ("jax", "mujoco", "mujoco-mjx", "optax", "rerun-sdk", "python"):
+    for pkg in ("jax", "mujoco-core", "mujoco-mjx", "optax", "rerun-sdk", "python"):
         assert f"| {pkg} |" in texts["/run/versions"]
     assert "<mujoco" in texts["/run/mjcf"]
 

@@ -30,16 +30,8 @@ DEFAULT_COMPARE = ("youla_mad", "youla", "residual_mlp", "residual_lstm", "mlp",
 
 
 def versions() -> dict:
-    import importlib.metadata as md
-
-    out = {"python": platform.python_version()}
-    for pkg in ("jax", "jaxlib", "mujoco", "mujoco-mjx", "optax", "equinox", "numpy"):
-        try:
-            out[pkg] = md.version(pkg)
-        except md.PackageNotFoundError:
-            out[pkg] = None
-    out["devices"] = [str(d) for d in jax.devices()]
-    return out
+    return {"python": platform.python_version(), **aot.library_versions(),
+            "devices": [str(d) for d in jax.devices()]}
 
 
 class Interrupt:

@@ -41,7 +41,6 @@ not flatten the y axis of every other curve.
 
 from __future__ import annotations
 
-import importlib.metadata
 import ipaddress
 import json
 import re
@@ -59,11 +58,12 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from viz._style import STATE_NAMES, STATE_UNITS, ordered, policy_label, policy_rgba8
+from youla_mjx import aot
 
 DEFAULT_METRICS = ("train/loss", "train/grad_norm", "eval/cost", "eval/collision_rate", "eval/goal_rate")
 MISMATCH_QUANTITIES = ("stability_margin", "eval_cost", "collision_rate", "goal_rate", "certified", "diverged")
 SIGNALS = ("u",) + STATE_NAMES
-VERSIONED_PACKAGES = ("jax", "jaxlib", "mujoco", "mujoco-mjx", "optax", "equinox", "numpy", "rerun-sdk")
+VERSIONED_PACKAGES = aot.LIBRARIES + ("rerun-sdk",)
 
 _ROLLOUT_ROOT = "world/rollouts"
 _SCENE_ROOT = "world/scene"
@@ -132,13 +132,8 @@ def _spawn_viewer(port: int) -> str:
 
 def software_versions() -> dict[str, str]:
     """Versions of the packages a run depends on (``"absent"`` where not installed) and of Python."""
-    out = {"python": sys.version.split()[0]}
-    for name in VERSIONED_PACKAGES:
-        try:
-            out[name] = importlib.metadata.version(name)
-        except importlib.metadata.PackageNotFoundError:
-            out[name] = "absent"
-    return out
+    found = aot.library_versions(VERSIONED_PACKAGES)
+    return {"python": sys.version.split()[0], **{k: v or "absent" for k, v in found.items()}}
 
 
 def _policies_from_config(config: dict) -> list[str]:

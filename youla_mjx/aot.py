@@ -30,7 +30,8 @@ from typing import Callable, Protocol
 import jax
 import numpy as np
 
-LIBRARIES = ("jax", "jaxlib", "mujoco", "mujoco-mjx", "optax", "equinox", "numpy")
+# the distributions a traced program or a result depends on (``mujoco-core`` holds the ``mujoco`` module)
+LIBRARIES = ("jax", "jaxlib", "mujoco-core", "mujoco-mjx", "optax", "equinox", "numpy")
 # JAX options that change what a trace computes (the random draws inside the training chunk)
 TRACE_OPTIONS = ("jax_default_prng_impl", "jax_threefry_partitionable")
 
@@ -50,9 +51,10 @@ def source_fingerprint() -> str:
     return h.hexdigest()
 
 
-def _versions() -> dict:
+def library_versions(names=LIBRARIES) -> dict[str, str | None]:
+    """``{distribution: installed version, or None where it is not installed}``."""
     out = {}
-    for name in LIBRARIES:
+    for name in names:
         try:
             out[name] = md.version(name)
         except md.PackageNotFoundError:
@@ -63,7 +65,7 @@ def _versions() -> dict:
 def code_version() -> dict:
     """What a result depends on besides its config: this package's source (first 16 hex digits of
     :func:`source_fingerprint`) and the library versions."""
-    return {"youla_mjx": source_fingerprint()[:16], **_versions()}
+    return {"youla_mjx": source_fingerprint()[:16], **library_versions()}
 
 
 def _stable(obj):
@@ -104,7 +106,7 @@ def fingerprint(name: str, description: dict, args: tuple) -> str:
     """The store key of program ``name`` for ``args`` (see the module docstring for what it covers)."""
     leaves, tree = jax.tree.flatten(args)
     parts = {
-        "name": name, "description": description, "source": source_fingerprint(), "versions": _versions(),
+        "name": name, "description": description, "source": source_fingerprint(), "versions": library_versions(),
         "x64": bool(jax.config.jax_enable_x64), "matmul_precision": str(jax.config.jax_default_matmul_precision),
         **{k: str(getattr(jax.config, k, None)) for k in TRACE_OPTIONS},
         "backend": jax.default_backend(), "device_kind": jax.devices()[0].device_kind, "tree": tree_key(tree),
