@@ -51,9 +51,9 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
-from mujoco import mjx
 
 from youla_mjx import aot, certificate, plant as plant_lib
+from youla_mjx._mjx import mjx
 from youla_mjx.model import CartPole
 from youla_mjx.plant import PARAM_NAMES, MjxPlant
 from youla_mjx.trainer import Problem, TrainConfig

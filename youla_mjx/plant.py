@@ -28,9 +28,9 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
-from mujoco import mjx
 
 from youla_mjx import dynamics
+from youla_mjx._mjx import mjx
 from youla_mjx.model import CartPole, ModelError, PhysParams
 
 PARAM_NAMES = ("pole_mass", "pole_length", "cart_mass", "damping", "gear")
