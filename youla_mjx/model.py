@@ -8,6 +8,7 @@ constant: :func:`load` reads every one of them from the compiled ``mujoco.MjMode
 from __future__ import annotations
 
 import dataclasses
+import importlib.resources
 import re
 from pathlib import Path
 from typing import NamedTuple
@@ -15,7 +16,15 @@ from typing import NamedTuple
 import mujoco
 import numpy as np
 
-MODELS_DIR = Path(__file__).resolve().parent.parent / "models"
+
+def _models_dir() -> Path:
+    """The folder of the shipped MJCF files: ``youla_mjx/models`` in an installed wheel (pyproject.toml maps
+    the top-level ``models/`` there), else the top-level ``models/`` of a source checkout or editable install."""
+    installed = Path(str(importlib.resources.files("youla_mjx") / "models"))
+    return installed if installed.is_dir() else Path(__file__).resolve().parent.parent / "models"
+
+
+MODELS_DIR = _models_dir()
 DEFAULT_MODEL = MODELS_DIR / "cartpole.xml"
 RIGID_POLE_MODEL = MODELS_DIR / "cartpole_rigid_pole.xml"
 
