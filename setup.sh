@@ -1,12 +1,14 @@
 #!/usr/bin/env bash
-# Idempotent bootstrap: a virtual environment in .venv with youla_mjx installed editable (extras viz, test).
-# Needs only Python >= 3.11 (set PYTHON=/path/to/python3.x to pick one). The install is redone only when
-# pyproject.toml changed since the last one (its hash is kept in .venv), so a second run takes about a second.
+# Idempotent bootstrap: a virtual environment in .venv with youla_mjx installed editable (extras viz, test),
+# every package at the exact version of requirements.lock (the set the test suite passed with; pyproject.toml
+# keeps the ranges). Needs only Python >= 3.11 (set PYTHON=/path/to/python3.x to pick one). The install is
+# redone only when pyproject.toml or requirements.lock changed since the last one (their hash is kept in
+# .venv), so a second run takes about a second.
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")"
 
 VENV=.venv
-STAMP=$VENV/.youla_mjx-pyproject.sha256
+STAMP=$VENV/.youla_mjx-install.sha256
 PIP_STAMP=$VENV/.youla_mjx-pip-upgraded
 PY=${PYTHON:-python3}
 VERSION_CHECK='import sys; sys.exit(0 if sys.version_info >= (3, 11) else 1)'
@@ -41,9 +43,9 @@ if [[ ! -f $PIP_STAMP ]]; then
   touch "$PIP_STAMP"
 fi
 
-HASH=$("$VENV/bin/python" -c 'import hashlib, sys; print(hashlib.sha256(open(sys.argv[1], "rb").read()).hexdigest())' pyproject.toml)
+HASH=$("$VENV/bin/python" -c 'import hashlib, sys; print(hashlib.sha256(b"".join(open(f, "rb").read() for f in sys.argv[1:])).hexdigest())' pyproject.toml requirements.lock)
 if [[ ! -f $STAMP || $(<"$STAMP") != "$HASH" ]]; then
-  echo "setup.sh: installing youla_mjx[viz,test] into $VENV (pyproject.toml new or changed)" >&2
-  pip_install -e '.[viz,test]'
+  echo "setup.sh: installing youla_mjx[viz,test] into $VENV at the versions of requirements.lock (new or changed)" >&2
+  pip_install -c requirements.lock -e '.[viz,test]'
   echo "$HASH" >"$STAMP"
 fi
