@@ -45,6 +45,12 @@ def snapshot(folder: Path) -> dict:
             for p in sorted(folder.rglob("*")) if p.is_file()}
 
 
+def compiled(messages, name: str) -> list[str]:
+    """The 'Compiling ...' records of function ``name`` (JAX writes ``jit(name)``; releases before 0.7 the bare
+    name)."""
+    return [m for m in messages if m.startswith((f"Compiling jit({name})", f"Compiling {name} "))]
+
+
 class CompileLog(logging.Handler):
     """The 'Compiling ...' records that ``jax.log_compiles`` emits while active (``with CompileLog() as log``)."""
 
@@ -63,7 +69,7 @@ class CompileLog(logging.Handler):
         return [m.split()[1] for m in self.messages]
 
     def count(self, name) -> int:
-        return sum(1 for m in self.messages if m.startswith(f"Compiling {name}") or f"jit({name})" in m)
+        return len(compiled(self.messages, name))
 
     def __enter__(self):
         logging.getLogger("jax").addHandler(self)

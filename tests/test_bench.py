@@ -19,8 +19,8 @@ def test_epochs_after_the_first_reuse_the_compiled_chunk(cartpole, plant):
                               horizon_s=0.25, eval_batch=4, policy_kwargs=(("width", 8),))
     problem = trainer.Problem(cfg, cartpole)
     params, static = trainer.init_policies(problem)
-    state = trainer.init_state(problem, params)
-    chunk = trainer.make_train_chunk(problem, static)
+    state = {"residual_mlp": trainer.init_state(problem, params)}
+    chunk = trainer.make_train_chunk(problem, {"residual_mlp": static})
     with CompileLog() as log:
         state = chunk(state, jnp.int32(2))      # epoch 1-2: compiles once
         jax.block_until_ready(state)
@@ -35,8 +35,8 @@ def test_epochs_after_the_first_reuse_the_compiled_chunk(cartpole, plant):
     assert first == 1, log.messages
     assert log.count("chunk") == 1, log.messages  # epoch 2 onward: no recompiles
     assert entries == 1
-    assert int(state.epoch) == 5
-    assert np.isfinite(np.asarray(state.loss)[:5]).all()
+    assert int(state["residual_mlp"].epoch) == 5
+    assert np.isfinite(np.asarray(state["residual_mlp"].loss)[:5]).all()
 
 
 @pytest.mark.parametrize("plant, policy", [("analytic", "residual_mlp"),

@@ -5,7 +5,8 @@ All checks run in float64 (``conftest.py``). Random parameter sets are drawn as 
 initialization, one key per draw), then made wild in two ways: every leaf of every draw multiplied by its own
 factor in [1, 10] ("scaled"), or every leaf re-drawn from N(0, s^2) with s in [1, 10] per draw ("redrawn").
 A third set, "extreme", is the redrawn one times 10 (weights up to ~1000, ||J|| up to ~1e7): it needs the
-certificate's (x, x - x_hat, q) coordinates (``certificate._error_coordinates``). The 200-draw checks run as one ``jit(vmap(certificate.margin_fn))`` program per (class, form); MJX compiles
+certificate's (x, x - x_hat, q) coordinates (``certificate._error_coordinates``). The 200-draw checks run as one ``jit(vmap(certificate.jacobian_fn))`` program per (class, form), eigenvalues on
+the host (``certificate.verdict``); MJX compiles
 are few (~20 s each on CPU) and their compiled functions are shared through module fixtures.
 """
 
@@ -112,11 +113,23 @@ def youla_draws():
     return out
 
 
+def margins(static, ctx, plant, form, batched=True):
+    """``(arrays, params) -> (margin, residual)``: ``jit([vmap](certificate.jacobian_fn))`` on the device, then
+    ``certificate.verdict`` on the host (numpy arrays; 0-d for one draw)."""
+    f = certificate.jacobian_fn(static, ctx, plant, form=form)
+    f = jax.jit(jax.vmap(f, in_axes=(0, None)) if batched else f)
+
+    def g(arrays, params):
+        _, margin, residual = certificate.verdict(static, *f(arrays, params), form, plant.dt)
+        return margin, residual
+
+    return g
+
+
 @pytest.fixture(scope="module")
 def analytic_margin_fns(ctx, analytic_plants, youla_draws):
-    """``{(name, form): jit(vmap(margin_fn))}`` on the analytic plants, batched over parameter sets."""
-    return {(name, form): jax.jit(jax.vmap(certificate.margin_fn(youla_draws[name, WILD[0]][1], ctx, pl, form=form),
-                                           in_axes=(0, None)))
+    """``{(name, form): margins(...)}`` on the analytic plants, batched over parameter sets."""
+    return {(name, form): margins(youla_draws[name, WILD[0]][1], ctx, pl, form)
             for name in YOULA for form, pl in analytic_plants.items()}
 
 
@@ -133,13 +146,13 @@ def analytic_margins(cartpole, analytic_margin_fns, youla_draws):
 
 @pytest.fixture(scope="module")
 def mjx_margin_fns(ctx, mjx_plant, youla_draws):
-    """Lazily jitted MJX ``margin_fn`` per Youla class (one compile each, reused for every draw and model)."""
+    """Lazily jitted MJX ``margins`` per Youla class (one compile each, reused for every draw and model)."""
     cache = {}
 
     def get(name):
         if name not in cache:
             static = youla_draws[name, WILD[0]][1]
-            cache[name] = jax.jit(certificate.margin_fn(static, ctx, mjx_plant[0], form="sampled"))
+            cache[name] = margins(static, ctx, mjx_plant[0], "sampled", batched=False)
         return cache[name]
 
     return get
@@ -171,8 +184,8 @@ def test_youla_certified_for_every_draw(name, form, analytic_margins, youla_draw
     assert np.max(analytic_margins[name, form, "redrawn"][0]) > -eps - 1e-3
 
 
-def test_margin_fn_agrees_with_certify(cartpole, ctx, analytic_plants, youla_draws, analytic_margins):
-    """The batched ``margin_fn`` and the numpy ``certify`` give one verdict and margin for the same draw."""
+def test_batched_margins_agree_with_certify(cartpole, ctx, analytic_plants, youla_draws, analytic_margins):
+    """The batched Jacobians with ``verdict`` and ``certify`` give one verdict and margin for the same draw."""
     arrays, static = youla_draws["youla_mad", "scaled"]
     for i in range(2):
         cert = certificate.certify(one(arrays, static, i), ctx, analytic_plants["continuous"], cartpole.phys)
@@ -181,7 +194,7 @@ def test_margin_fn_agrees_with_certify(cartpole, ctx, analytic_plants, youla_dra
                                    rtol=1e-12, atol=1e-12)
         assert cert.decay_rate == -cert.margin and cert.equilibrium_residual == 0.0
         assert np.isfinite(cert.exo_margin)
-    # Extreme weights: certify (numpy) agrees with margin_fn (jax) and the verdict stays right.
+    # Extreme weights: certify agrees with the batched path and the verdict stays right.
     arrays, static = youla_draws["youla_mad", "extreme"]
     want = analytic_margins["youla_mad", "continuous", "extreme"][0]
     for i in range(2):
@@ -235,8 +248,8 @@ def test_residual_mlp_not_certified_for_wild_weights(cartpole, ctx, analytic_pla
     the linearization is unstable for many draws: stability is not built in."""
     pl = analytic_plants["continuous"]
     arrays, static = draw("residual_mlp", N_DRAWS, 5, "redrawn")
-    f = jax.jit(jax.vmap(certificate.margin_fn(static, ctx, pl, form="continuous"), in_axes=(0, None)))
-    margin, residual = (np.asarray(v) for v in f(arrays, cartpole.phys))
+    f = margins(static, ctx, pl, "continuous")
+    margin, residual = f(arrays, cartpole.phys)
     certified = (margin < 0) & (residual <= certificate.EQUILIBRIUM_TOL)
     assert certified.mean() < 1.0
     assert np.all(residual > certificate.EQUILIBRIUM_TOL)
@@ -244,7 +257,7 @@ def test_residual_mlp_not_certified_for_wild_weights(cartpole, ctx, analytic_pla
 
     no_bias = eqx.tree_at(lambda a: [layer.bias for layer in a.net.layers], arrays,
                           [jnp.zeros_like(layer.bias) for layer in arrays.net.layers])
-    margin, residual = (np.asarray(v) for v in f(no_bias, cartpole.phys))
+    margin, residual = f(no_bias, cartpole.phys)
     np.testing.assert_array_equal(residual, 0.0)
     assert 0.1 < np.mean(margin > 0) < 1.0
 
@@ -368,7 +381,7 @@ def test_resolve_form(cartpole, ctx, analytic_plants, mjx_plant):
         certificate.resolve_form(pol, mjx_plant[0], "continuous")
     with pytest.raises(ValueError, match="LSTM state in the loop"):
         _, static = eqx.partition(make_policy("lstm", key=jax.random.PRNGKey(0)), eqx.is_inexact_array)
-        certificate.margin_fn(static, ctx, analytic_plants["continuous"], form="continuous")
+        certificate.jacobian_fn(static, ctx, analytic_plants["continuous"], form="continuous")
 
 
 def test_lqr_certificate_is_the_linear_design(cartpole, ctx, analytic_plants, lqr_margin):

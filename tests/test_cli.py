@@ -91,20 +91,16 @@ def test_train_writes_the_run_folder(trained):
     assert f"{f['mean']:.3f} ({f['min']:.3f}-{f['max']:.3f})" in table
 
 
-def test_rerun_resumes_without_training(trained, capsys, monkeypatch):
-    from train import app
-
+def test_rerun_resumes_without_training(trained, capsys):
     argv, out, _ = trained
     before = json.loads((out / "summary.json").read_text())
     ckpt_before = (out / "checkpoints" / "mlp.ckpt").read_bytes()
-    precompiled, prepare = [], app.prepare
-    monkeypatch.setattr(app, "prepare", lambda *a, **k: precompiled.append(k["precompile"]) or prepare(*a, **k))
     with CompileLog() as compiles:
         code, _, err = run_main(capsys, argv)
     assert code == 0, err
     assert "resuming the run" in err and "mlp from epoch 4/4" in err
-    assert "jit(chunk)" not in compiles.names  # nothing trained again
-    assert precompiled == [False]  # and no training chunk compiled ahead for the finished class
+    assert compiles.count("chunk") == 0  # nothing trained again, and no training chunk compiled for it
+    assert "preparing" not in err
     after = json.loads((out / "summary.json").read_text())
     for a, b in zip(after["policies"]["mlp"]["seeds"], before["policies"]["mlp"]["seeds"]):
         assert a == b
@@ -190,7 +186,6 @@ BAD_INPUT = {
     "randomize on the analytic plant": (["train", "--randomize", "pole_mass=0.5:1.5"], "randomize", "mjx"),
     "matmul precision": (["train", "--matmul-precision", "fast"], "matmul_precision", "allowed"),
     "negative cache size": (["train", "--cache-max-mb", "-1"], "cache_max_mb", ">= 0"),
-    "zero parallel": (["compare", "--policies", "mlp,lqr", "--parallel", "0"], "parallel", ">= 1"),
     "not an integer": (["train", "--epochs", "abc"], "--epochs", "abc"),
     "unknown flag": (["train", "--epoch", "5"], "--epoch", "perhaps you meant --epochs"),
     "unknown subcommand": (["trian"], "trian", "train"),
@@ -236,22 +231,28 @@ def test_non_empty_folder_without_a_run_is_refused(tmp_path, capsys):
     assert snapshot(out) == {"notes.txt": hashlib.sha256(b"my thesis").hexdigest()}
 
 
-def test_compare_parallel_gives_the_results_of_one_class_after_the_other(tmp_path, capsys):
-    """``--parallel 3``: three classes train at once in threads; summary, table order and every loss curve
-    are those of the sequential run (the classes share nothing)."""
-    runs = {}
-    for p in (1, 3):
-        out = tmp_path / f"p{p}"
-        code, _, err = run_main(capsys, ["compare", "--policies", "mlp,residual_mlp,lqr", *TINY, "--out", str(out),
-                                         "--no-recording", "--parallel", str(p)])
-        assert code == 0, err
-        runs[p] = json.loads((out / "summary.json").read_text())
-        assert sorted(c.name for c in (out / "checkpoints").iterdir()) == ["mlp.ckpt", "residual_mlp.ckpt"]
-    check_summary_schema(runs[3], ["mlp", "residual_mlp", "lqr"], seeds=2, epochs=4)
+def test_compare_in_one_program_gives_the_results_of_each_class_trained_alone(tmp_path, capsys):
+    """`youla compare` trains its classes together (one program, the plant stepped once for all of them);
+    every class's loss curves, evaluation and certificate are those of `youla train` of that class alone."""
+    out = tmp_path / "together"
+    code, _, err = run_main(capsys, ["compare", "--policies", "mlp,residual_mlp,lqr", *TINY, "--out", str(out),
+                                     "--no-recording"])
+    assert code == 0, err
+    together = json.loads((out / "summary.json").read_text())
+    check_summary_schema(together, ["mlp", "residual_mlp", "lqr"], seeds=2, epochs=4)
+    assert sorted(c.name for c in (out / "checkpoints").iterdir()) == ["mlp.ckpt", "residual_mlp.ckpt"]
     for name in ("mlp", "residual_mlp", "lqr"):
-        a, b = runs[1]["policies"][name], runs[3]["policies"][name]
-        assert [s["loss_curve"] for s in a["seeds"]] == [s["loss_curve"] for s in b["seeds"]], name
-        assert [s["eval_cost"] for s in a["seeds"]] == [s["eval_cost"] for s in b["seeds"]], name
+        code, _, err = run_main(capsys, ["train", "--policy", name, *TINY, "--out", str(tmp_path / name),
+                                         "--no-recording"])
+        assert code == 0, err
+        alone = json.loads((tmp_path / name / "summary.json").read_text())["policies"][name]
+        for a, b in zip(together["policies"][name]["seeds"], alone["seeds"]):
+            np.testing.assert_allclose(a["loss_curve"], b["loss_curve"], rtol=1e-9, atol=0)
+            np.testing.assert_allclose(a["grad_norm_curve"], b["grad_norm_curve"], rtol=1e-9, atol=0)
+            for k in ("final_loss", "eval_cost", "collision_rate", "goal_rate", "stability_margin", "lqr_loss"):
+                np.testing.assert_allclose(a[k], b[k], rtol=1e-9, atol=1e-12, err_msg=f"{name} {k}")
+            assert (a["certified"], a["failed"], a["skipped_updates"]) == (b["certified"], b["failed"],
+                                                                            b["skipped_updates"])
 
 
 def _train_event(first, n, loss):
@@ -285,81 +286,6 @@ def test_progress_in_a_log_is_whole_lines(capsys):
     assert capsys.readouterr().err.splitlines() == [
         "youla: youla seed 1: non-finite loss or gradient at epoch 4; update skipped, parameters kept "
         "(--debug-nans locates the step)"]
-
-
-def test_train_classes_yields_in_order_and_one_failure_stops_the_others():
-    """``app.train_classes``: results come back in class order whatever order they finish in; an error (or
-    an interrupted class, None) makes ``stop()`` true for the running ones and keeps the rest from starting;
-    the error reaches the caller once every worker has stopped."""
-    import threading
-    import time
-
-    from train import app
-
-    def one(i, position, stop):
-        time.sleep(0.05 * (3 - i))  # class 0 finishes last
-        return (i, position)
-
-    got = list(app.train_classes(3, 3, one))
-    assert [r[0] for r in got] == [0, 1, 2] and sorted(r[1] for r in got) == [0, 1, 2]
-    assert [r[1] for r in app.train_classes(2, 1, one)] == [None, None]  # sequential: no threads, no slots
-
-    started, stopped = [], []
-    release = threading.Event()
-
-    def failing(i, position, stop):
-        started.append(i)
-        if i == 1:
-            release.wait(5)
-            raise RuntimeError("class 1 broke")
-        if i == 0:  # runs until told to stop, as a training loop polling between chunks
-            release.set()
-            deadline = time.monotonic() + 10
-            while not stop() and time.monotonic() < deadline:
-                time.sleep(0.01)
-            stopped.append(stop())
-            return None
-        return i
-
-    results = []
-    with pytest.raises(RuntimeError, match="class 1 broke"):  # not class 0's None: it stopped for class 1
-        for res in app.train_classes(4, 2, failing):
-            results.append(res)
-    assert results == [] and stopped == [True] and sorted(started) == [0, 1]  # classes 2 and 3 never started
-
-    finished, running = [], threading.Event()
-
-    def interrupted(i, position, stop):  # class 0 sees the signal; class 1 stops at its next chunk boundary
-        if i == 0:
-            running.wait(5)
-            return None
-        running.set()
-        while not stop():
-            time.sleep(0.01)
-        finished.append(i)
-        return None
-
-    assert next(app.train_classes(3, 2, interrupted)) is None and finished == [1]  # after the others stopped
-
-
-def test_compare_prepares_ahead_in_order_and_reraises_errors_in_the_main_thread(cartpole):
-    """``app.Ahead``: class i's programs are built while class i-1 trains (up to ``depth`` ahead, in order); a
-    failure while preparing reaches the caller of ``take`` as the original exception."""
-    from train import app
-    from youla_mjx.trainer import TrainConfig
-
-    good = [TrainConfig(policy=p, seeds=1, epochs=2, batch=2, eval_batch=4, eval_every=2, horizon_s=0.25)
-            for p in ("mlp", "lqr", "mlp")]
-    ahead = app.Ahead(good, cartpole, depth=2)
-    waited = []  # the CLI says "preparing ..." there: a cold first class is otherwise silent for up to minutes
-    first = ahead.take(0, on_wait=lambda: waited.append(0))
-    assert waited == [0]
-    assert first.config == good[0] and first.chunk_fn is not None and first.lqr is not None
-    assert sorted(ahead.pending) == [1, 2]
-    assert ahead.take(1).config.policy == "lqr" and ahead.take(2).config == good[2] and not ahead.pending
-    bad = [TrainConfig(policy="mlp", horizon_s=1e-4)]  # shorter than one step: prepare raises
-    with pytest.raises(ValueError, match="horizon_s"):
-        app.Ahead(bad, cartpole).take(0)
 
 
 def test_a_second_run_reads_its_traced_programs_from_the_cache(capsys, tmp_path):
@@ -433,9 +359,9 @@ def test_cache_limit_without_filelock_is_reported_as_it_applies(tmp_path):
 
 
 @pytest.mark.slow
-def test_mjx_classes_side_by_side_finish(tmp_path):
-    """The case that hung before evaluations were serialized: `youla compare --plant mjx --quick --parallel 3`
-    (3 classes training at once, their evaluations, the LQR row); in a subprocess, so a hang fails the test."""
+def test_the_readme_main_job_finishes(tmp_path):
+    """The README's main job, `youla compare --plant mjx --quick`: every class of the default compare, in one
+    program, in a subprocess as a user runs it."""
     import os
     import subprocess
     import sys
@@ -443,8 +369,8 @@ def test_mjx_classes_side_by_side_finish(tmp_path):
     root = Path(__file__).resolve().parents[1]
     env = {**os.environ, "PYTHONPATH": str(root), "JAX_PLATFORMS": "cpu"}
     res = subprocess.run([sys.executable, "-m", "train.cli", "compare", "--plant", "mjx", "--quick", "--no-recording",
-                          "--parallel", "3", "--quiet", "--out", str(tmp_path / "run")], cwd=root, env=env,
-                         capture_output=True, text=True, timeout=1200)
+                          "--quiet", "--no-cache", "--out", str(tmp_path / "run")], cwd=root, env=env,
+                         capture_output=True, text=True, timeout=3000)
     assert res.returncode == 0, res.stderr[-2000:]
     summary = json.loads((tmp_path / "run" / "summary.json").read_text())
     assert list(summary["policies"]) == list(cli.CompareArgs().policies.split(","))

@@ -104,7 +104,7 @@ def test_stop_signal_on_one_process_stops_all_and_process_0_checkpoints(tmp_path
     procs[1].send_signal(signal.SIGTERM)
     codes, logs = _wait(procs, tmp_path, timeout=200)
     assert codes == [130, 128 + signal.SIGTERM], logs  # process 0 had no signal itself: SIGINT's code
-    assert "stopped during 'residual_mlp' with the other processes" in logs[1]
+    assert "stopped with the other processes" in logs[1]
     assert "checkpoint saved" in logs[0]
     header = runio.check_checkpoint(ckpt, {"policy": "residual_mlp"})
     assert 0 <= header["epoch"] < 20000

@@ -61,11 +61,11 @@ def setup(cartpole, rigid_cartpole, tmp_path_factory):
     problem = mismatch.mjx_problem(SMALL, cartpole)
     params, static = stacked_youla(**FAST_RATES)
     store = runio.ProgramFiles(tmp_path_factory.mktemp("programs"))
-    runner = mismatch.ClassSweep(problem, static, store=store)
+    runner = mismatch.Sweep(problem, {"youla": static}, store=store)
     scales = mismatch.grid(SPECS)
     # 4 grid points + the rigid-pole MJCF in one compiled program, chunk=3: 3 + 2 (padded) per call
-    rows = mismatch.sweep(problem, "youla", static, params, scales, others=[rigid_cartpole], runner=runner,
-                          chunk=3)
+    rows = mismatch.sweep(problem, {"youla": static}, {"youla": params}, scales, others=[rigid_cartpole],
+                          runner=runner, chunk=3)
     assert set(runner.programs.values()) == {"exported"}
     return problem, params, static, runner, scales, rows
 
@@ -165,7 +165,7 @@ def test_all_scales_one_is_the_nominal_closed_loop(setup, cartpole):
     nominal loop: spectrum = A + B K, observer and LRU modes, so with fast observer/LRU rates the margin is
     that of u = K x (analytic RK4, which MJX matches to ~1e-14)."""
     problem, params, static, runner, scales, rows = setup
-    nominal = runner(params, problem.nominal_params, None)  # Problem.evaluate + margin_fn, nominal model
+    nominal = runner({"youla": params}, problem.nominal_params, None)["youla"]  # the nominal model
     ref = sampled_lqr_margin(cartpole.phys, cartpole.dt, problem.ctx.K)
     for s in range(2):
         r = _row(rows, s, pole_mass=1.0, gear=1.0)
@@ -212,7 +212,7 @@ def test_vmapped_sweep_equals_recompiled_edited_mjcfs(setup, rigid_cartpole):
     problem, params, static, runner, scales, rows = setup
     for g in range(len(scales["gear"])):
         point = {k: float(v[g]) for k, v in scales.items()}
-        alone = runner(params, mjx.put_model(edited_mjcf(model.DEFAULT_MODEL, point)), None)
+        alone = runner({"youla": params}, mjx.put_model(edited_mjcf(model.DEFAULT_MODEL, point)), None)["youla"]
         for s in range(2):
             r = _row(rows, s, **point)
             np.testing.assert_allclose(r["stability_margin"], alone["stability_margin"][0, s], rtol=1e-9,
@@ -220,11 +220,32 @@ def test_vmapped_sweep_equals_recompiled_edited_mjcfs(setup, rigid_cartpole):
             np.testing.assert_allclose(r["eval_cost"], alone["eval_cost"][0, s], rtol=1e-9)
             assert r["collision_rate"] == alone["collision_rate"][0, s]
             assert r["goal_rate"] == alone["goal_rate"][0, s]
-    rigid = runner(params, mismatch.as_variant_of(problem.cartpole, rigid_cartpole), None)
+    rigid = runner({"youla": params}, mismatch.as_variant_of(problem.cartpole, rigid_cartpole), None)["youla"]
     for s in range(2):
         r = _row(rows, s, plant_model="cartpole_rigid_pole.xml")
         np.testing.assert_allclose(r["stability_margin"], rigid["stability_margin"][0, s], rtol=1e-9, atol=1e-9)
         np.testing.assert_allclose(r["eval_cost"], rigid["eval_cost"][0, s], rtol=1e-9)
+
+
+def test_classes_swept_together_equal_each_swept_alone(setup, cartpole, rigid_cartpole):
+    """One sweep program for the classes of a run (their rollouts in one loop per grid point and seed): the
+    Youla rows are those of its sweep alone, and lqr (no parameters: one seed) has the margin of the
+    sampled-data u = K x loop at nominal."""
+    problem, params, static, _, scales, rows = setup
+    lqr = eqx.partition(make_policy("lqr", key=None), eqx.is_inexact_array)
+    both = mismatch.sweep(problem, {"youla": static, "lqr": lqr[1]}, {"youla": params, "lqr": lqr[0]}, scales,
+                          others=[rigid_cartpole], chunk=3)
+    youla = [r for r in both if r["policy"] == "youla"]
+    assert [r["policy"] for r in both] == ["youla"] * len(rows) + ["lqr"] * (len(rows) // 2)
+    for a, b in zip(youla, rows):
+        assert (a["params"], a["seed"], a["plant_model"], a["in_grid"]) == (b["params"], b["seed"],
+                                                                            b["plant_model"], b["in_grid"])
+        for k in ("stability_margin", "eval_cost", "collision_rate", "goal_rate", "diverged_rate"):
+            np.testing.assert_allclose(a[k], b[k], rtol=1e-9, atol=1e-9, err_msg=k)
+        assert a["certified"] == b["certified"]
+    nominal = _row([r for r in both if r["policy"] == "lqr"], 0, pole_mass=1.0, gear=1.0)
+    np.testing.assert_allclose(nominal["stability_margin"],
+                               sampled_lqr_margin(cartpole.phys, cartpole.dt, problem.ctx.K), atol=1e-8)
 
 
 # -------------------------------------------------------------------------------------------- verdicts
@@ -241,9 +262,9 @@ def test_a_second_sweep_reads_its_traced_program_from_the_store(setup, rigid_car
     tracing it (most of a warm sweep), with the same rows; the key holds although ``mjx.Model`` puts memory
     addresses into its tree structure (``aot.tree_key``), so it holds across processes too."""
     problem, params, static, first, scales, rows = setup
-    runner = mismatch.ClassSweep(problem, static, store=first.store)
-    again = mismatch.sweep(problem, "youla", static, params, scales, others=[rigid_cartpole], runner=runner,
-                           chunk=3)
+    runner = mismatch.Sweep(problem, {"youla": static}, store=first.store)
+    again = mismatch.sweep(problem, {"youla": static}, {"youla": params}, scales, others=[rigid_cartpole],
+                           runner=runner, chunk=3)
     assert set(runner.programs.values()) == {"loaded"}
     assert again == rows
 

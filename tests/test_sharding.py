@@ -25,34 +25,36 @@ SCRIPT = textwrap.dedent(r"""
         cfg = trainer.TrainConfig(policy="residual_mlp", plant="analytic", seeds=seeds, batch=batch, epochs=3,
                                   chunk=3, horizon_s=0.25, policy_kwargs=(("width", 8),))
         problem = trainer.Problem(cfg, cp)
-        params, static = trainer.init_policies(problem)
-        state0 = trainer.init_state(problem, params)
-        one = trainer.make_train_chunk(problem, static)(state0, jnp.int32(3))
+        statics, state0 = {}, {}
+        for policy in ("residual_mlp", "mlp"):  # two classes in one program
+            params, statics[policy] = trainer.init_policies(problem, policy=policy)
+            state0[policy] = trainer.init_state(problem, params)
+        one = trainer.make_train_chunk(problem, statics)(state0, jnp.int32(3))
         plan = sharding.plan(seeds, batch)
         assert plan is not None and plan.mode == want, (plan and plan.mode, want)
-        placed = plan.place(state0)
-        chunk = trainer.make_train_chunk(problem, static, plan)
+        placed = {k: plan.place(v) for k, v in state0.items()}
+        chunk = trainer.make_train_chunk(problem, statics, plan)
         sharded = chunk(placed, jnp.int32(3))
         again = chunk(sharded, jnp.int32(0))  # fed its own output: the same program (no silent recompile)
         hlo = chunk.lower(placed, jnp.int32(3)).compile().as_text()
         store = Store()
-        stored = [aot.load_or_export(chunk, (placed, jnp.int32(1)), store=store, name="chunk",
-                                     description={"plan": plan.describe()}, out_tree=jax.tree.structure(placed))
-                  for _ in range(2)]   # exported, then read back
+        stored = [trainer.stored_chunk(chunk, placed, store, {"plan": plan.describe()}) for _ in range(2)]
         from_store = stored[1][0](placed, jnp.int32(3))
-        leaf = jax.tree.leaves(sharded.params)[0]
+        leaf = jax.tree.leaves(sharded["residual_mlp"].params)[0]
+        loss = lambda st: np.stack([np.asarray(st[k].loss) for k in ("residual_mlp", "mlp")]).tolist()
         out[name] = {
-            "loss_one": np.asarray(one.loss).tolist(), "loss_sharded": np.asarray(sharded.loss).tolist(),
+            "loss_one": loss(one), "loss_sharded": loss(sharded),
             "params_devices": sharding.n_devices_of(leaf),
             "shard_rows": sorted({s.data.shape[0] for s in leaf.addressable_shards}),
-            "loss_devices": sharding.n_devices_of(sharded.loss),
+            "loss_devices": sharding.n_devices_of(sharded["mlp"].loss),
             "all_reduce": "all-reduce" in hlo,
             "programs": chunk._cache_size(),
             "stored": [how for _, how in stored],
-            "store_loss": np.asarray(from_store.loss).tolist(),
-            "store_devices": sharding.n_devices_of(jax.tree.leaves(from_store.params)[0]),
+            "store_loss": loss(from_store),
+            "store_devices": sharding.n_devices_of(jax.tree.leaves(from_store["mlp"].params)[0]),
             "max_param_diff": max(float(jnp.max(jnp.abs(a - b))) for a, b in
-                                  zip(jax.tree.leaves(one.params), jax.tree.leaves(sharded.params))),
+                                  zip(jax.tree.leaves({k: v.params for k, v in one.items()}),
+                                      jax.tree.leaves({k: v.params for k, v in sharded.items()}))),
         }
     # one device: no plan, nothing changes
     out["one_device_plan"] = sharding.plan(4, 4, devices=jax.devices()[:1])
@@ -74,12 +76,13 @@ SWEEP_SCRIPT = textwrap.dedent(r"""
     pols = eqx.filter_vmap(lambda k: make_policy("residual_mlp", key=k, width=8))(
         jax.vmap(jax.random.PRNGKey)(jnp.arange(2)))
     params, static = eqx.partition(pols, eqx.is_inexact_array)
+    lqr_params, lqr_static = eqx.partition(make_policy("lqr", key=None), eqx.is_inexact_array)
     models, axes = plant.mjx_variants(problem.cartpole, {"pole_mass": np.array([0.5, 1.0, 2.0, 3.0, 4.0])})
     out = {}
     for name, devices in (("four", None), ("one", jax.devices()[:1])):
-        runner = mismatch.ClassSweep(problem, static, devices=devices)
-        m = runner(params, models, axes, chunk=2)   # chunk 2 -> 4 on 4 devices: 2 calls, the last padded
-        out[name] = {"metrics": {k: np.asarray(v).tolist() for k, v in m.items()},
+        runner = mismatch.Sweep(problem, {"residual_mlp": static, "lqr": lqr_static}, devices=devices)
+        m = runner({"residual_mlp": params, "lqr": lqr_params}, models, axes, chunk=2)   # chunk 2 -> 4 on 4 devices: 2 calls, the last padded
+        out[name] = {"metrics": {c: {k: np.asarray(v).tolist() for k, v in mc.items()} for c, mc in m.items()},
                      "devices": runner.last_devices}
     print("RESULT" + json.dumps(out))
 """)
@@ -151,7 +154,9 @@ def test_mismatch_grid_points_are_split_over_the_devices_with_the_same_numbers()
 
     r = _run_4_devices(SWEEP_SCRIPT)
     assert r["four"]["devices"] == 4 and r["one"]["devices"] == 1
-    for k, one in r["one"]["metrics"].items():
-        assert np.shape(one) == (5, 2), k   # 5 grid points x 2 seeds, padding dropped
-        # float32; the margin comes from eigenvalues of two differently compiled programs (seen: 1.2e-5)
-        np.testing.assert_allclose(r["four"]["metrics"][k], one, rtol=1e-4, atol=1e-6, err_msg=k)
+    assert list(r["one"]["metrics"]) == ["residual_mlp", "lqr"]
+    for c, seeds in (("residual_mlp", 2), ("lqr", 1)):  # a class without parameters is one seed
+        for k, one in r["one"]["metrics"][c].items():
+            assert np.shape(one) == (5, seeds), (c, k)   # 5 grid points, padding dropped
+            # float32; the margin comes from eigenvalues of two differently compiled programs (seen: 1.2e-5)
+            np.testing.assert_allclose(r["four"]["metrics"][c][k], one, rtol=1e-4, atol=1e-6, err_msg=(c, k))

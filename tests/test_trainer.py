@@ -22,7 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from _util import CompileLog, session_compilation_cache
+from _util import CompileLog, compiled, session_compilation_cache
 
 from train import runio
 from youla_mjx import certificate, cost, dynamics, trainer
@@ -211,7 +211,7 @@ def test_initial_state_batches(cartpole):
 
 def test_all_seeds_train_in_one_compiled_program(base_run, cartpole):
     res = base_run["result"]
-    chunk_compiles = [m for m in base_run["compiles"] if m.startswith("Compiling jit(chunk)")]
+    chunk_compiles = compiled(base_run["compiles"], "chunk")
     assert len(chunk_compiles) == 1, chunk_compiles  # 3 seeds, chunks of 2 and 1 epochs: one program
     st = res.state
     assert st.loss.shape == (6, 3) and int(st.epoch) == 6
@@ -237,67 +237,191 @@ def test_all_seeds_train_in_one_compiled_program(base_run, cartpole):
     assert [int(c[0].epoch) for c in base_run["ckpts"]] == [3, 6]
 
 
-def test_prepare_in_a_thread_compiles_ahead_and_train_reuses_it(base_run, cartpole):
-    """``trainer.prepare`` (run in another thread, as ``youla compare`` does for the next class) compiles the
-    chunk and the evaluator ahead; ``train(prepared=...)`` then compiles neither again and computes the same."""
-    import threading
-
-    out = {}
-
-    def ahead_of_time():
-        with jax.log_compiles(True):  # a thread-local JAX option: CompileLog sets it for this thread only
-            out["p"] = trainer.prepare(BASE, cartpole)
-
+def test_prepare_compiles_ahead_and_train_reuses_it(base_run, cartpole):
+    """``trainer.prepare`` compiles the chunk and the evaluator ahead; ``train(prepared=...)`` then compiles
+    neither again and computes the same."""
     with CompileLog() as log:
-        t = threading.Thread(target=ahead_of_time)
-        t.start()
-        t.join()
+        prepared = trainer.prepare(BASE, cartpole)
         ahead = list(log.messages)
-        res = train(BASE, cartpole, prepared=out["p"])
+        res = train(BASE, cartpole, prepared=prepared)
     during = log.messages[len(ahead):]
-    assert any(m.startswith("Compiling jit(chunk)") for m in ahead), ahead
-    assert any(m.startswith("Compiling jit(evaluate)") for m in ahead), ahead
-    assert not [m for m in during if m.startswith(("Compiling jit(chunk)", "Compiling jit(evaluate)"))], during
+    assert compiled(ahead, "chunk") and compiled(ahead, "evaluate"), ahead
+    assert not compiled(during, "chunk") + compiled(during, "evaluate"), during
     assert res.prepare_s > 0 and res.summary()["prepare_s"] == res.prepare_s
     assert_trees_equal(res.state, base_run["result"].state)
     assert [s.lqr_loss for s in res.seeds] == [s.lqr_loss for s in base_run["result"].seeds]
     with pytest.raises(ValueError, match="prepared"):
-        train(dataclasses.replace(BASE, epochs=5), cartpole, prepared=out["p"])
+        train(dataclasses.replace(BASE, epochs=5), cartpole, prepared=prepared)
 
 
-def test_runs_in_threads_evaluate_one_at_a_time(base_run, cartpole):
-    """``train`` holds ``trainer.EVALUATION_LOCK`` around each evaluation until its outputs are ready
-    (several evaluations at once hang jaxlib's CPU client; scripts/hang_probe.py), while the runs' training
-    goes on side by side; each run still computes what it computes alone."""
-    import threading
-    import time
+# ------------------------------------------------------------------------------------- classes together
 
-    prepared = trainer.prepare(BASE, cartpole)
-    active, most, calls = [0], [0], [0]
+CLASSES = [dataclasses.replace(BASE, policy=p) for p in ("mlp", "residual_mlp", "lqr")]
 
-    def evaluate(params):
-        active[0] += 1
-        most[0] = max(most[0], active[0])
-        calls[0] += 1
-        time.sleep(0.05)  # a slow evaluation: the other threads reach theirs meanwhile
-        active[0] -= 1
-        return prepared.evaluate(params)
 
-    p = dataclasses.replace(prepared, evaluate=evaluate)
-    results = [None] * 3
+@pytest.fixture(scope="module")
+def together(cartpole):
+    """CLASSES trained together (one program): results, progress events, checkpoints, compile log."""
+    events, ckpts = [], []
+    with CompileLog() as log:
+        res = trainer.train_classes(CLASSES, cartpole, progress_fn=events.append,
+                                    checkpoint_fn=lambda n, st, h: ckpts.append((n, int(st.epoch))))
+    return {"results": res, "events": events, "ckpts": ckpts, "compiles": log.messages}
 
-    def run(i):
-        results[i] = train(BASE, cartpole, prepared=p)
 
-    threads = [threading.Thread(target=run, args=(i,)) for i in range(3)]
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join()
-    assert calls[0] == 3 * 2 and most[0] == 1, (calls, most)  # 2 evaluations per run (epochs 3 and 6)
-    assert not trainer.EVALUATION_LOCK.locked()
-    for res in results:
-        assert_trees_equal(res.state, base_run["result"].state)
+@pytest.fixture(scope="module")
+def alone(cartpole, base_run):
+    """Each class of CLASSES trained by itself."""
+    return {"mlp": base_run["result"], **{c.policy: train(c, cartpole) for c in CLASSES[1:]}}
+
+
+def assert_results_close(a, b, rtol=1e-9):
+    assert a.policy == b.policy and a.n_params == b.n_params
+    assert a.eval_history["epochs"] == b.eval_history["epochs"]
+    for k in ("cost", "collision_rate", "goal_rate", "stability_margin"):
+        np.testing.assert_allclose(np.asarray(a.eval_history.get(k, []), float),
+                                   np.asarray(b.eval_history.get(k, []), float), rtol=rtol, atol=1e-12)
+    for sa, sb in zip(a.seeds, b.seeds):
+        np.testing.assert_allclose(sa.loss_curve, sb.loss_curve, rtol=rtol, atol=0)
+        np.testing.assert_allclose(sa.grad_norm_curve, sb.grad_norm_curve, rtol=rtol, atol=0)
+        for k in ("final_loss", "eval_cost", "collision_rate", "goal_rate", "stability_margin", "lqr_loss",
+                  "equilibrium_residual"):
+            np.testing.assert_allclose(getattr(sa, k), getattr(sb, k), rtol=rtol, atol=1e-12, err_msg=k)
+        for k in ("failed", "certified", "skipped_updates", "epochs_to_3"):
+            assert getattr(sa, k) == getattr(sb, k), k
+    for k in ("x", "u", "xhat"):
+        np.testing.assert_allclose(a.rollouts[k], b.rollouts[k], rtol=rtol, atol=1e-12)
+
+
+def test_classes_trained_together_equal_each_class_trained_alone(together, alone):
+    """One program for every class and seed: per class and seed the losses, curves, evaluations, certificates
+    and failure verdicts are those of the class trained by itself (float64, rtol 1e-9)."""
+    res = together["results"]
+    assert [r.policy for r in res] == ["mlp", "residual_mlp", "lqr"]
+    for r in res:
+        assert_results_close(r, alone[r.policy])
+    assert res[2].state is None and res[2].n_params == 0 and res[2].eval_history == {"epochs": [0]}
+    chunks, evals = compiled(together["compiles"], "chunk"), compiled(together["compiles"], "evaluate")
+    assert len(chunks) == 1 and len(evals) == 1, (chunks, evals)  # one training and one evaluation program
+    # progress per class, chunk by chunk; checkpoints of the trained classes at every evaluation
+    for name in ("mlp", "residual_mlp"):
+        ev = [e for e in together["events"] if e["kind"] == "train" and e["policy"] == name]
+        assert [list(e["epochs"]) for e in ev] == [[1, 2], [3], [4, 5], [6]]
+    assert not [e for e in together["events"] if e["kind"] == "train" and e["policy"] == "lqr"]
+    assert [e["epoch"] for e in together["events"] if e["kind"] == "eval" and e["policy"] == "lqr"] == [0]
+    assert together["ckpts"] == [("mlp", 3), ("residual_mlp", 3), ("mlp", 6), ("residual_mlp", 6)]
+
+
+def test_one_loop_on_randomized_mjx_plants_gives_each_class_its_own_loss_and_gradient(cartpole):
+    """``Problem.batch_losses`` of two classes in one loop (``mjx.step`` once per step for both, each rollout on
+    its own variant of a randomized pool: the batched model fields concatenated per class) gives the second
+    class the value and gradient of its ``batch_loss`` alone (float64, 3 steps; the full trainer's equality
+    on the analytic plant is above, on MJX in the slow suite)."""
+    cfg = TrainConfig(policy="lstm", plant="mjx", seeds=1, batch=3, horizon_s=3 * cartpole.dt,
+                      randomize=(("pole_mass", 0.5, 2.0), ("damping", 0.5, 2.0)), randomize_pool=4)
+    problem = trainer.Problem(cfg, cartpole)
+    key = problem.seed_key(0)
+    x0s = problem.epoch_x0(key, 0)
+    pp, axes = problem.epoch_plant_params(key, 0)
+    assert axes is not None
+    parts = [trainer.init_policies(problem, policy=p) for p in ("lstm", "mlp")]
+    params = [jax.tree.map(lambda a: a[0], p) for p, _ in parts]
+
+    def joint(ps):
+        losses = problem.batch_losses([eqx.combine(p, st) for p, (_, st) in zip(ps, parts)], x0s, pp, axes)
+        return jnp.sum(losses), losses
+
+    (_, losses), grads = jax.jit(jax.value_and_grad(joint, has_aux=True))(params)
+    assert np.all(np.isfinite(losses)) and losses[0] != losses[1]
+    # the second class: its rollouts are the second half of the loop, on the second copy of the variants
+    (p, (_, st)) = params[1], parts[1]
+    loss, grad = jax.jit(jax.value_and_grad(lambda q: problem.batch_loss(eqx.combine(q, st), x0s, pp, axes)))(p)
+    np.testing.assert_allclose(losses[1], loss, rtol=1e-12)
+    for a, b in zip(jax.tree.leaves(grads[1]), jax.tree.leaves(grad)):
+        np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-12)
+
+
+@pytest.mark.slow
+def test_every_class_trained_together_on_mjx_equals_each_alone(cartpole):
+    """The whole trainer on the MJX plant, every class of the default compare in one program against each class
+    trained by itself: tiny, 2 seeds x 2 epochs of 0.1 s."""
+    names = ("youla_mad", "youla", "residual_mlp", "residual_lstm", "mlp", "lstm", "lqr")
+    base = TrainConfig(policy=names[0], plant="mjx", seeds=2, epochs=2, batch=3, eval_batch=4, eval_every=2,
+                       chunk=2, horizon_s=0.1)
+    configs = [dataclasses.replace(base, policy=p) for p in names]
+    for r, c in zip(trainer.train_classes(configs, cartpole), configs):
+        assert_results_close(r, train(c, cartpole))
+
+
+def test_a_class_going_nonfinite_leaves_the_others_bit_identical(cartpole, together):
+    """mlp's every weight x 1e200 (each of its updates non-finite, skipped): residual_mlp and lqr, in the same
+    program, end bit for bit as in the run where mlp trains normally (nothing of mlp's reaches them)."""
+    def restore(name, template):
+        if name != "mlp":
+            return None
+        return template._replace(params=jax.tree.map(lambda a: a * 1e200, template.params)), None
+
+    bad, good, lqr = trainer.train_classes(CLASSES, cartpole, restore_fn=restore)
+    assert np.all(bad.state.skipped) and all(s.failed for s in bad.seeds)
+    _, ref, ref_lqr = together["results"]
+    assert_trees_equal(good.state, ref.state)  # params, Adam state, losses, grad norms, skip flags
+    assert good.seeds == ref.seeds and lqr.seeds == ref_lqr.seeds
+    assert good.eval_history == ref.eval_history
+
+
+def test_classes_at_different_epochs_resume_and_train_together_once_level(cartpole, together, base_run):
+    """A run resumed with mlp at epoch 3 (its evaluation checkpoint) and residual_mlp not started: residual_mlp
+    trains alone to epoch 3, then both together; every class ends as in the run that was never interrupted."""
+    state3, history3 = base_run["ckpts"][0]
+    events = []
+
+    def restore(name, template):
+        return (jax.tree.map(jnp.asarray, state3), copy.deepcopy(history3)) if name == "mlp" else None
+
+    with CompileLog() as log:
+        res = trainer.train_classes(CLASSES, cartpole, restore_fn=restore, progress_fn=events.append)
+    for r, want in zip(res, together["results"]):
+        assert_results_close(r, want)
+    assert [list(e["epochs"]) for e in events if e["kind"] == "train" and e["policy"] == "residual_mlp"] == [
+        [1, 2], [3], [4, 5], [6]]
+    assert [list(e["epochs"]) for e in events if e["kind"] == "train" and e["policy"] == "mlp"] == [[4, 5], [6]]
+    assert len(compiled(log.messages, "chunk")) == 2  # {residual_mlp}, then both
+
+
+def test_classes_trained_together_resume_through_checkpoint_files_bit_identically(cartpole, together, tmp_path):
+    """Stopped at the first chunk boundary (epoch 2) with every class checkpointed, then resumed from the files:
+    each class ends bit for bit as in the run that was never stopped."""
+    def path(name):
+        return tmp_path / f"{name}.ckpt"
+
+    def expect(name):
+        return {"policy": name, "config": dataclasses.replace(BASE, policy=name).to_dict()}
+
+    def save(name, state, history):
+        runio.save_checkpoint(path(name), state, {**expect(name), "epoch": int(state.epoch), "history": history})
+
+    part = trainer.train_classes(CLASSES, cartpole, checkpoint_fn=save, should_stop=lambda: True)
+    assert [r.seeds for r in part] == [[], [], []] and int(part[0].state.epoch) == 2
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["mlp.ckpt", "residual_mlp.ckpt"]
+
+    def restore(name, template):
+        state, header = runio.load_checkpoint(path(name), template, expect(name))
+        return state, header["history"]
+
+    resumed = trainer.train_classes(CLASSES, cartpole, restore_fn=restore)
+    for a, b in zip(resumed, together["results"]):
+        if b.state is not None:
+            assert_trees_equal(a.state, b.state)
+        assert a.seeds == b.seeds and a.eval_history == b.eval_history
+
+
+def test_the_classes_of_one_run_differ_only_in_their_policy(cartpole):
+    with pytest.raises(ValueError, match="differs from 'mlp' in epochs"):
+        trainer.check_classes([BASE, dataclasses.replace(BASE, policy="lqr", epochs=7)])
+    with pytest.raises(ValueError, match="each class once"):
+        trainer.check_classes([BASE, BASE])
+    with pytest.raises(ValueError, match="at least one"):
+        trainer.check_classes([])
 
 
 def test_resume_through_checkpoint_files_is_bit_identical(base_run, cartpole, tmp_path):

@@ -8,11 +8,9 @@ checkpoints, the progress bar and the optional Rerun recording to the trainer's 
 from __future__ import annotations
 
 import dataclasses
-import os
 import platform
 import signal
 import sys
-import threading
 import time
 from pathlib import Path
 
@@ -23,8 +21,7 @@ from train import runio
 from youla_mjx import aot
 from youla_mjx import model as model_lib
 from youla_mjx import sharding
-from youla_mjx.policies import LEARNABLE
-from youla_mjx.trainer import TrainConfig, TrainResult, prepare, train
+from youla_mjx.trainer import TrainConfig, TrainResult, prepare, train_classes
 
 DEFAULT_COMPARE = ("youla_mad", "youla", "residual_mlp", "residual_lstm", "mlp", "lstm", "lqr")
 
@@ -69,8 +66,8 @@ class Interrupt:
 
 class LineProgress:
     """Progress as plain lines, for logs (stderr not a terminal: headless runs, batch jobs): one line per
-    class at every tenth of its epochs and at least once a minute, whole lines only, so that classes
-    trained side by side (``--parallel``) never mix within a line. The subset of tqdm's API that
+    class at every tenth of its epochs and at least once a minute, whole lines only, so that the lines of
+    classes trained together never mix. The subset of tqdm's API that
     :class:`Progress` uses."""
 
     def __init__(self, total: int, desc: str, disable: bool = False, file=None, every_s: float = 60.0):
@@ -164,66 +161,54 @@ class Progress:
 
 
 def run_classes(configs: list[TrainConfig], cartpole, out: Path, *, run_config: dict, recording_opts: dict,
-                quiet=False, store=None, parallel: int = 1) -> dict:
-    """Train each config (one class each) into ``out``, resuming from checkpoints; returns the summary.
-    ``store``: where traced programs are kept between runs (``runio.program_store``; None: trace every time).
-    ``parallel``: how many classes train at once, each in its own thread on the same devices (the classes
-    share nothing, so the results are those of one after the other; :func:`train_classes`)."""
+                quiet=False, store=None) -> dict:
+    """Train every config (one class each) into ``out`` in one compiled program (``trainer.train_classes``),
+    resuming from checkpoints; returns the summary. ``store``: where traced programs are kept between runs
+    (``runio.program_store``; None: trace every time)."""
     out = Path(out)
-    if parallel < 1:
-        raise ValueError(f"parallel: must be >= 1 (classes trained at once), got {parallel}")
-    if parallel > 1 and jax.process_count() > 1:
-        raise ValueError(f"parallel: several processes (--distributed) train one class at a time, got {parallel}")
     preflight(configs, cartpole)
     with runio.FolderLock(out) as lock:  # held by process 0 (the writer) until the run ends
         return _run_classes(configs, cartpole, out, lock, run_config=run_config, recording_opts=recording_opts,
-                            quiet=quiet, store=store, parallel=parallel)
+                            quiet=quiet, store=store)
 
 
-def _run_classes(configs, cartpole, out: Path, lock, *, run_config, recording_opts, quiet, store, parallel) -> dict:
+def _run_classes(configs, cartpole, out: Path, lock, *, run_config, recording_opts, quiet, store) -> dict:
     lead = sharding.is_lead()  # with several processes (--distributed) process 0 alone reads and writes `out`
     done = on_lead(lambda: claim(out, configs, cartpole, run_config, lock), f"process 0 refused --out {out}")
     if not lead:
         quiet, recording_opts = True, {**recording_opts, "disabled": True}
     recording = open_recording(out, run_config, cartpole, recording_opts)
-    if recording is not None and parallel > 1:
-        recording = Serialized(recording)
     t0 = time.perf_counter()
     summary = {"config": run_config, "versions": versions(), "policies": {}}
-    rollouts = {}
-    finished = {c.policy for c in configs if done.get(c.policy) == c.epochs}  # nothing left to train
-    ahead = Ahead(configs, cartpole, store=store, finished=finished, parallel=parallel)
     try:
-        with Interrupt() as intr:
-            def one(i, position, stop):
-                cfg = configs[i]
-                # class i's programs; the next classes' now compile while it trains
-                prepared = ahead.take(i, on_wait=None if quiet else lambda: print(
-                    f"youla: preparing '{cfg.policy}' (tracing and compiling its programs"
-                    f"{': up to minutes the first time, seconds once they are cached)' if store else ')'}",
-                    file=sys.stderr, flush=True))
-                # with several classes at once, evaluations run one at a time (trainer.EVALUATION_LOCK)
-                return train_one(cfg, cartpole, out, recording, intr, quiet=quiet, prepared=prepared,
-                                 position=position, stop=stop)
-
-            for cfg, res in zip(configs, train_classes(len(configs), parallel, one)):
-                if res is None:  # interrupted (with several classes at once: every unfinished one stopped)
-                    if recording is not None:
-                        recording.close()
-                    if not lead:
-                        print(f"youla: stopped during '{cfg.policy}' with the other processes; process 0 saved "
-                              "the checkpoint", file=sys.stderr)
-                        raise SystemExit(intr.exit_code)
-                    print(f"youla: interrupted during '{cfg.policy}'; checkpoint saved in {out}/checkpoints"
-                          f"{' and recording in ' + str(out / 'recording.rrd') if recording is not None else ''}. "
-                          "Re-run the same command (same --out) to resume.", file=sys.stderr)
-                    raise SystemExit(intr.exit_code)
-                summary["policies"][cfg.policy] = policy_summary(res)
-                report_failures(res)
-                rollouts[cfg.policy] = res.rollouts
-                if recording is not None and res.rollouts:
-                    recording.log_rollouts(cfg.policy, res.rollouts["t"], res.rollouts["x"], res.rollouts["u"],
-                                           res.rollouts["xhat"] if cfg.policy.startswith("youla") else None)
+        with Interrupt() as intr:  # from here on a signal stops the run at a chunk boundary (compiling included)
+            prepared = prepare(configs, cartpole, store=store, precompile=False)
+            if any(done.get(n) != prepared.states[n].loss.shape[0] for n in prepared.states):  # training left
+                if not quiet:
+                    print(f"youla: preparing {len(configs)} class(es) (tracing and compiling one program for all "
+                          f"of them{': up to minutes the first time, seconds once it is cached)' if store else ')'}",
+                          file=sys.stderr, flush=True)
+                prepared.precompile()
+            results = train_all(prepared, cartpole, out, recording, intr, quiet=quiet)
+        if results is None:  # interrupted: every class checkpointed at the same epoch
+            if recording is not None:
+                recording.close()
+            if not lead:
+                print("youla: stopped with the other processes; process 0 saved the checkpoints", file=sys.stderr)
+                raise SystemExit(intr.exit_code)
+            print(f"youla: interrupted; checkpoint saved in {out}/checkpoints for every class"
+                  f"{' and recording in ' + str(out / 'recording.rrd') if recording is not None else ''}. "
+                  "Re-run the same command (same --out) to resume.", file=sys.stderr)
+            raise SystemExit(intr.exit_code)
+        rollouts = {}
+        for res in results:
+            summary["policies"][res.policy] = policy_summary(res)
+            report_failures(res)
+            rollouts[res.policy] = res.rollouts
+            if recording is not None and res.rollouts:
+                observer = prepared.statics[res.policy].has_observer
+                recording.log_rollouts(res.policy, res.rollouts["t"], res.rollouts["x"], res.rollouts["u"],
+                                       res.rollouts["xhat"] if observer else None)
     finally:
         if recording is not None and not getattr(recording, "closed", False):
             recording.close()
@@ -235,77 +220,6 @@ def _run_classes(configs, cartpole, out: Path, lock, *, run_config, recording_op
     save_rollouts(out / "rollouts.npz", rollouts)
     make_figures(out, summary, rollouts, cartpole)
     return summary
-
-
-def train_classes(n: int, parallel: int, one):
-    """``one(i, position, stop)`` for i = 0 .. n-1, yielding the results in order of i.
-
-    ``parallel == 1``: one after the other in this thread. Otherwise up to ``parallel`` at once in worker
-    threads (``position``: the worker's slot, for its progress bar; XLA runs outside the GIL, so on a
-    latency-bound device or a CPU whose programs use a core each, classes side by side finish sooner). A class
-    that returns None (interrupted) or raises stops the others: ``stop()`` turns True, so each running one
-    checkpoints and returns None at its next chunk boundary and the ones not yet started return None
-    without starting. Results are yielded as soon as they and all before them are in; an error is raised
-    again in order, once every worker has stopped."""
-    if parallel <= 1:
-        for i in range(n):
-            yield one(i, None, lambda: False)
-        return
-    import concurrent.futures
-    import queue
-
-    halt = threading.Event()
-    slots: queue.Queue = queue.Queue()
-    for k in range(parallel):
-        slots.put(k)
-
-    def work(i):
-        if halt.is_set():
-            return None
-        k = slots.get()
-        try:
-            res = one(i, k, halt.is_set)
-        except BaseException:
-            halt.set()
-            raise
-        finally:
-            slots.put(k)
-        if res is None:
-            halt.set()
-        return res
-
-    with concurrent.futures.ThreadPoolExecutor(max_workers=parallel, thread_name_prefix="youla-train") as pool:
-        futures = [pool.submit(work, i) for i in range(n)]
-        try:
-            for f in futures:
-                res = f.result()
-                if res is None:  # the others stop too; wait for them (their checkpoints) before saying so
-                    halt.set()
-                    concurrent.futures.wait(futures)
-                    errors = [g.exception() for g in futures if g.exception() is not None]
-                    if errors:  # stopped because another class failed: that error, not "interrupted"
-                        raise errors[0]
-                yield res
-        finally:
-            halt.set()  # an error here, or the caller stopped early: the others stop at their next chunk
-
-
-class Serialized:
-    """A recording shared by classes training in several threads: one ``log_*`` call at a time."""
-
-    def __init__(self, recording):
-        self._recording, self._lock = recording, threading.Lock()
-
-    def __getattr__(self, name):
-        attr = getattr(self._recording, name)
-        if not callable(attr):
-            return attr
-
-        def locked(*args, **kwargs):
-            with self._lock:
-                return attr(*args, **kwargs)
-
-        return locked
 
 
 def on_lead(fn, failure: str):
@@ -356,58 +270,6 @@ def warn_other_code(path: Path, written_by: dict | None) -> None:
     if diff:
         print(f"youla: {path} was written by other code ({'; '.join(diff)}); resuming with this code",
               file=sys.stderr)
-
-
-class Ahead:
-    """Prepares (``trainer.prepare``: builds and compiles) the next ``depth`` classes in background threads while
-    the current one trains: XLA compiles outside the GIL, so with several classes most compile time is hidden.
-    Default depth: 1 on a machine of up to 4 cores (compiling competes with training for them), else 3. The
-    threads are daemons: an interrupted run exits without waiting for compiles it no longer needs. Classes in
-    ``finished`` (their checkpoint holds every epoch) are built without compiling a training chunk they will
-    not run (their final evaluation compiles when it runs)."""
-
-    def __init__(self, configs: list[TrainConfig], cartpole, depth: int | None = None, store=None,
-                 finished=frozenset(), parallel: int = 1):
-        self.configs, self.cartpole, self.store, self.finished = configs, cartpole, store, set(finished)
-        self.depth = depth if depth is not None else (1 if (os.cpu_count() or 1) <= 4 else 3)
-        self.depth = max(self.depth, parallel)  # classes training at once each want their successor ready
-        self.pending: dict[int, tuple[threading.Thread, dict]] = {}
-        self.started: set[int] = set()
-        self.lock = threading.Lock()  # take() from several training threads (run_classes' parallel)
-
-    def _start(self, i: int) -> None:
-        if i >= len(self.configs) or i in self.started:
-            return
-        self.started.add(i)
-        box: dict = {}
-
-        def work():
-            try:
-                cfg = self.configs[i]
-                box["prepared"] = prepare(cfg, self.cartpole, store=self.store,
-                                          precompile=cfg.policy not in self.finished)
-            except BaseException as err:  # raised again in the main thread by take()
-                box["error"] = err
-
-        t = threading.Thread(target=work, name=f"youla-prepare-{self.configs[i].policy}", daemon=True)
-        t.start()
-        self.pending[i] = (t, box)
-
-    def take(self, i: int, on_wait=None):
-        """Class i's ``Prepared`` (waits for it); starts preparing the classes up to i + depth. ``on_wait()``
-        is called first when it is not ready yet (the run is about to wait for a compile)."""
-        with self.lock:
-            self._start(i)
-            t, box = self.pending.pop(i)
-        if on_wait is not None and t.is_alive():
-            on_wait()
-        t.join()
-        with self.lock:
-            for j in range(i + 1, i + 1 + self.depth):
-                self._start(j)
-        if "error" in box:
-            raise box["error"]
-        return box["prepared"]
 
 
 def ckpt_path(out: Path, cfg: TrainConfig) -> Path:
@@ -494,31 +356,31 @@ def _replay(recording, policy: str, state, history: dict) -> None:
             if history.get(k)})
 
 
-def train_one(cfg: TrainConfig, cartpole, out: Path, recording, intr, quiet=False, prepared=None,
-              position: int | None = None, stop=lambda: False) -> TrainResult | None:
-    ckpt = ckpt_path(out, cfg)
-    expect = ckpt_expect(cfg)
-
+def train_all(prepared, cartpole, out: Path, recording, intr, quiet=False) -> list[TrainResult] | None:
+    """``trainer.train_classes`` of the prepared classes with the run folder's checkpoints, progress per class
+    and the recording; None when a signal (here or, with several processes, on another one) stopped it."""
     lead = sharding.is_lead()
+    configs = {c.policy: c for c in prepared.configs}
 
-    def save(state, history):
+    def save(policy, state, history):
         if not lead:  # several processes: process 0 writes the checkpoints
             return
+        ckpt = ckpt_path(out, configs[policy])
         if not _params_finite(state):  # never reached (apply_if_finite); never replace a good checkpoint
-            print(f"youla: {cfg.policy}: non-finite parameters at epoch {int(state.epoch)}; keeping the last "
+            print(f"youla: {policy}: non-finite parameters at epoch {int(state.epoch)}; keeping the last "
                   f"checkpoint {ckpt}", file=sys.stderr)
             return
-        runio.save_checkpoint(ckpt, state, {**expect, "epoch": int(state.epoch), "history": history,
-                                            "code": aot.code_version()})
+        runio.save_checkpoint(ckpt, state, {**ckpt_expect(configs[policy]), "epoch": int(state.epoch),
+                                            "history": history, "code": aot.code_version()})
 
-    def restore(template):
+    def restore(policy, template):
         # several processes: process 0 reads the checkpoint and sends it to the others (no shared disk needed)
-        loaded = {}
+        ckpt, loaded = ckpt_path(out, configs[policy]), {}
 
         def read():
             if not ckpt.exists():
                 return None
-            loaded["state"], header = runio.load_checkpoint(ckpt, template, expect)
+            loaded["state"], header = runio.load_checkpoint(ckpt, template, ckpt_expect(configs[policy]))
             return header
 
         header = on_lead(read, f"process 0 could not resume {ckpt}")
@@ -526,18 +388,21 @@ def train_one(cfg: TrainConfig, cartpole, out: Path, recording, intr, quiet=Fals
             return None
         state = loaded["state"] if lead else jax.tree.map(lambda a: np.zeros(a.shape, a.dtype), template)
         state = sharding.broadcast_from_lead(state)
-        _replay(recording, cfg.policy, state, header["history"])
+        _replay(recording, policy, state, header["history"])
         return state, header["history"]
 
-    prog = Progress(cfg.policy, cfg.epochs if cfg.policy != "lqr" else 0, recording, quiet, position)
+    progress = {n: Progress(n, configs[n].epochs if n in prepared.states else 0, recording, quiet, position=i)
+                for i, n in enumerate(configs)}
     try:
-        res = train(cfg, cartpole, progress_fn=prog, checkpoint_fn=save, restore_fn=restore,
-                    should_stop=lambda: sharding.any_process(intr.flag or stop()), prepared=prepared)
+        results = train_classes(prepared.configs, cartpole, progress_fn=lambda ev: progress[ev["policy"]](ev),
+                                checkpoint_fn=save, restore_fn=restore, prepared=prepared,
+                                should_stop=lambda: sharding.any_process(intr.flag))
     finally:
-        prog.close()
-    if not res.seeds:  # stopped early (a signal here or, with several processes, on another one)
+        for p in progress.values():
+            p.close()
+    if any(not res.seeds for res in results):  # stopped early
         return None
-    return res
+    return results
 
 
 def open_recording(out: Path, run_config: dict, cartpole, opts: dict):
@@ -652,4 +517,4 @@ def load_model(path):
 
 
 __all__ = ["run_classes", "class_configs", "run_config_dict", "parse_policies", "table", "DEFAULT_COMPARE",
-           "LEARNABLE", "load_rollouts"]
+           "load_rollouts"]

@@ -12,8 +12,9 @@ rollout forward + backward + Adam update of all seeds, one program) and measures
   ``first_call_s`` adds the first epoch;
 * ``epoch_s``: median wall time of ``E`` further calls of one epoch each (``block_until_ready``), after one
   warm-up call; ``epoch_cpu_s``: the same in process CPU time (a steadier figure on a shared CPU);
-* ``steps_per_s``: closed-loop plant steps per second, forward and backward, every rollout of every seed:
-  ``seeds * batch * n_steps / epoch_s``;
+* ``steps_per_s``: closed-loop plant steps per second, forward and backward, every rollout of every seed and
+  class: ``classes * seeds * batch * n_steps / epoch_s`` (``--policy a,b,c``: the classes train together in
+  one program, as in ``youla compare``);
 * ``peak_mem_mb``: the process peak so far -- device ``peak_bytes_in_use`` on an accelerator, the RSS high-water
   mark (``getrusage``) on CPU -- and ``program_mem_mb``: XLA's own account of the compiled program (arguments,
   outputs and temporaries; the per-configuration figure, e.g. with and without ``--remat``);
@@ -58,6 +59,7 @@ class Args:
     plant: str = "analytic"
     """analytic (RK4 neural ODE) or mjx (MuJoCo MJX true plant)."""
     policy: str = "youla"
+    """Policy class, or comma-separated classes trained together in one program (as `youla compare` does)."""
     batch: str = "16"
     """Batch sizes (rollouts per seed), comma-separated: 16,256,4096."""
     seeds: int = 1
@@ -108,11 +110,14 @@ def parse_batches(text: str) -> list[int]:
 def validate(a: Args) -> list[int]:
     from youla_mjx.policies import LEARNABLE
 
+    from train.app import parse_policies
+
     batches = parse_batches(a.batch)
     if a.plant not in ("analytic", "mjx"):
         raise ValueError(f"plant: unknown '{a.plant}' (allowed: analytic, mjx)")
-    if a.policy not in LEARNABLE:
-        raise ValueError(f"policy: unknown '{a.policy}' (allowed: {', '.join(LEARNABLE)})")
+    for p in parse_policies(a.policy, "policy"):
+        if p not in LEARNABLE:
+            raise ValueError(f"policy: unknown '{p}' (allowed: {', '.join(LEARNABLE)})")
     for name in ("seeds", "epochs", "grad_batch"):
         v = getattr(a, name)
         if not isinstance(v, int) or v < 1:
@@ -175,21 +180,26 @@ def program_mem_mb(compiled) -> float | None:
 
 
 def build(a: Args, batch: int, cartpole, epochs_total: int):
-    """(problem, static, state, chunk, plan) for one batch size, state placed on the device mesh."""
+    """(problem, statics, states, chunk, plan) for one batch size: ``statics``/``states`` ``{policy: ...}``
+    of the classes (one program trains them all), the states placed on the device mesh."""
+    from train.app import parse_policies
     from youla_mjx import sharding, trainer
 
-    cfg = trainer.TrainConfig(policy=a.policy, plant=a.plant, preset=a.preset, seeds=a.seeds,
+    policies = parse_policies(a.policy, "policy")
+    cfg = trainer.TrainConfig(policy=policies[0], plant=a.plant, preset=a.preset, seeds=a.seeds,
                               epochs=epochs_total, batch=batch, horizon_s=a.horizon_s, chunk=1,
                               remat=a.remat, unroll=a.unroll).validate()
     problem = trainer.Problem(cfg, cartpole)
-    params, static = trainer.init_policies(problem)
-    state = trainer.init_state(problem, params)
     plan = None
     if a.sharding != "none":
         plan = sharding.plan(a.seeds, batch, mode=None if a.sharding == "auto" else a.sharding)
-    if plan is not None:
-        state = plan.place(state)
-    return problem, static, state, trainer.make_train_chunk(problem, static, plan), plan
+    statics, states = {}, {}
+    for p in policies:
+        params, statics[p] = trainer.init_policies(problem, policy=p)
+        states[p] = trainer.init_state(problem, params)
+        if plan is not None:
+            states[p] = plan.place(states[p])
+    return problem, statics, states, trainer.make_train_chunk(problem, statics, plan), plan
 
 
 def measure_row(a: Args, batch: int, cartpole) -> dict:
@@ -197,7 +207,7 @@ def measure_row(a: Args, batch: int, cartpole) -> dict:
     import jax.numpy as jnp
     import numpy as np
 
-    problem, static, state, chunk, plan = build(a, batch, cartpole, a.epochs + 2)
+    problem, statics, state, chunk, plan = build(a, batch, cartpole, a.epochs + 2)
     one = jnp.int32(1)
     # Ahead-of-time: the very program the trainer's jit runs, compiled once; the Compiled object refuses
     # arguments of other types instead of recompiling, and reports its memory.
@@ -217,15 +227,18 @@ def measure_row(a: Args, batch: int, cartpole) -> dict:
         cpu.append(cpu_s() - c0)
     epoch_s = float(np.median(wall))
     n_steps = problem.n_steps
-    loss = np.asarray(state.loss)[: a.epochs + 2]
+    loss = np.concatenate([np.asarray(st.loss)[: a.epochs + 2] for st in state.values()], axis=1)
     from youla_mjx.policies import count_params
 
-    p0 = jax.tree.map(lambda x: x[0], state.params)
     import equinox as eqx
+
+    n_params = sum(count_params(eqx.combine(jax.tree.map(lambda x: x[0], st.params), statics[p]))
+                   for p, st in state.items())
 
     return {
         "plant": a.plant, "policy": a.policy, "batch": batch, "seeds": a.seeds, "epoch_s": epoch_s,
-        "compile_s": t_compiled - t_start, "steps_per_s": a.seeds * batch * n_steps / epoch_s,
+        "compile_s": t_compiled - t_start, "steps_per_s": len(state) * a.seeds * batch * n_steps / epoch_s,
+        "classes": len(state),
         "peak_mem_mb": peak_mem_mb(), **device_info(),
         "trace_lower_s": t_lowered - t_start, "xla_compile_s": t_compiled - t_lowered,
         "first_call_s": t_first - t_start,
@@ -235,7 +248,7 @@ def measure_row(a: Args, batch: int, cartpole) -> dict:
         "matmul_precision": a.matmul_precision, "dtype": str(problem.dtype), "timed_epochs": a.epochs,
         "sharding": plan.mode if plan is not None else "none",
         "final_loss": [float(v) for v in loss[-1]], "loss_finite": bool(np.isfinite(loss).all()),
-        "n_params": count_params(eqx.combine(p0, static)), "jax": jax.__version__,
+        "n_params": n_params, "jax": jax.__version__,
     }
 
 
@@ -276,9 +289,10 @@ def _compile_child(spec: dict) -> dict:
 
     cartpole = model_lib.load(a.model) if a.model else model_lib.load()
     t_setup = time.perf_counter()
-    problem, static, state, chunk, _ = build(a, spec["batch"], cartpole, 3)
+    problem, _, state, chunk, _ = build(a, spec["batch"], cartpole, 3)
     t0 = time.perf_counter()
-    program, how = trainer.stored_chunk(problem, chunk, state, runio.program_store(info["compilation_cache"]))
+    program, how = trainer.stored_chunk(chunk, state, runio.program_store(info["compilation_cache"]),
+                                        {**trainer.describe(problem), "trained": list(state)})
     lowered = program.lower(state, jnp.int32(1))
     t1 = time.perf_counter()
     compiled = lowered.compile()
@@ -361,7 +375,8 @@ def grad_check(a: Args) -> dict:
     import numpy as np
 
     with tempfile.TemporaryDirectory(prefix="youla_grad_") as d:
-        base = {"policy": a.policy, "plant": a.plant, "batch": a.grad_batch, "horizon_s": a.horizon_s,
+        base = {"policy": a.policy.split(",")[0].strip(), "plant": a.plant, "batch": a.grad_batch,
+                "horizon_s": a.horizon_s,
                 "model": str(a.model) if a.model else None, "params_file": f"{d}/params.npz"}
         r32 = _run_child("_grad_child", {**base, "dtype": "float32", "grad_file": f"{d}/g32"})
         if "error" in r32:

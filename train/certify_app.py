@@ -2,7 +2,8 @@
 
 Draws N parameter sets (a fresh initialization per key, then every array leaf multiplied by S so that
 S > 1 includes wild weights), linearizes each closed loop at the origin (``youla_mjx.certificate``, one
-``jit(vmap(margin_fn))`` program for all N) and prints one JSON object to stdout::
+``jit(vmap(jacobian_fn))`` program for all N, eigenvalues on the host: ``certificate.verdict``) and prints
+one JSON object to stdout::
 
     {"policy", "plant", "form", "n", "scale", "fraction_certified", "worst_margin", "median_margin",
      "max_equilibrium_residual", "n_params"}
@@ -133,16 +134,13 @@ def run(args: CertifyArgs) -> dict:
 
         arrays, static = _draw(args.policy, keys)
         arrays = jax.tree.map(lambda leaf: leaf * jnp.asarray(args.scale, leaf.dtype), arrays)
-        f = certificate.margin_fn(static, ctx, true_plant, form=form)
+        f = certificate.jacobian_fn(static, ctx, true_plant, form=form)
         if jax.tree.leaves(arrays):
-            margin, residual = jax.jit(jax.vmap(f, in_axes=(0, None)))(arrays, params)
+            J, res = jax.jit(jax.vmap(f, in_axes=(0, None)))(arrays, params)
         else:  # no parameters (lqr): every draw is the same loop
-            m1, r1 = jax.jit(f)(arrays, params)
-            margin, residual = jnp.full((n,), m1), jnp.full((n,), r1)
-        margin = np.asarray(margin, np.float64)
-        residual = np.asarray(residual, np.float64)
+            J, res = (jnp.broadcast_to(a, (n,) + a.shape) for a in jax.jit(f)(arrays, params))
+        certified, margin, residual = certificate.verdict(static, J, res, form, true_plant.dt)
 
-    certified = np.isfinite(margin) & (margin < 0) & (residual <= certificate.EQUILIBRIUM_TOL)
     finite = bool(np.all(np.isfinite(margin)))
     result = {
         "policy": args.policy,

@@ -140,10 +140,7 @@ class TrainArgs(RunArgs):
 @dataclasses.dataclass
 class CompareArgs(RunArgs):
     policies: str = "youla_mad,youla,residual_mlp,residual_lstm,mlp,lstm,lqr"
-    """Comma-separated policy classes."""
-    parallel: int = 1
-    """Classes trained at once, one thread each on the same devices (same results; faster where one class
-    leaves the device idle: docs/benchmarks.md). 1: one after the other."""
+    """Comma-separated policy classes, trained together in one compiled program."""
 
 
 def parse_randomize(items) -> tuple:
@@ -204,8 +201,7 @@ def run_training(a: RunArgs, policies: list[str], kind: str) -> None:
 
     summary = app.run_classes(configs, cartpole, a.out, run_config=run_config, quiet=a.quiet, recording_opts={
         "disabled": a.no_recording, "connect": a.rerun_connect, "spawn": a.rerun_spawn, "kind": kind},
-        store=runio.program_store(jax_info["compilation_cache"], jax_info["cache_max_mb"]),
-        parallel=getattr(a, "parallel", 1))
+        store=runio.program_store(jax_info["compilation_cache"], jax_info["cache_max_mb"]))
     print(app.table(summary))
     from youla_mjx.sharding import is_lead
 

@@ -182,15 +182,15 @@ def plan(args: Args) -> Plan:
 
 
 def load_class(problem, cfg, runs: Path):
-    """``(params stacked over seeds, static)`` of one class from its checkpoint (``lqr``: no parameters)."""
-    import equinox as eqx
+    """``(params stacked over seeds, static)`` of one class from its checkpoint (a class without parameters,
+    ``lqr``, has no checkpoint: its fresh params have no leaves)."""
+    import jax
 
     from youla_mjx import trainer
-    from youla_mjx.policies import make_policy
 
-    if cfg.policy == "lqr":
-        return eqx.partition(make_policy("lqr", key=None), eqx.is_inexact_array)
-    params, static = trainer.init_policies(problem)
+    params, static = trainer.init_policies(problem, policy=cfg.policy, policy_kwargs=cfg.policy_kwargs)
+    if not jax.tree.leaves(params):
+        return params, static
     template = trainer.init_state(problem, params)
     expect = {"policy": cfg.policy, "config": cfg.to_dict()}
     state, header = runio.load_checkpoint(runs / "checkpoints" / f"{cfg.policy}.ckpt", template, expect)
@@ -217,11 +217,10 @@ def run(args: Args) -> dict:
     except model_lib.ModelError as err:
         raise ValueError(f"model: {err}") from None
     runs = Path(args.runs)
-    classes = {}
+    problem = mismatch.mjx_problem(dataclasses.replace(p.base, eval_batch=p.eval_batch), cp)
+    params, statics = {}, {}
     for name in p.policies:
-        cfg = dataclasses.replace(p.base, policy=name).validate()
-        problem = mismatch.mjx_problem(dataclasses.replace(cfg, eval_batch=p.eval_batch), cp)
-        classes[name] = (problem, *load_class(problem, cfg, runs))
+        params[name], statics[name] = load_class(problem, dataclasses.replace(p.base, policy=name).validate(), runs)
     out = Path(args.out)
     with runio.FolderLock(out) as lock:  # no second sweep writes this folder meanwhile
         resumed = runio.claim_folder(out, p.config, lock)
@@ -233,18 +232,13 @@ def run(args: Args) -> dict:
         scales = design(p.specs) if p.specs else {}
         G = len(next(iter(scales.values()))) if scales else 1
         others = [rigid] if rigid is not None else []
-        rows_all = []
         t0 = time.perf_counter()
-        for name, (problem, params, static) in classes.items():
-            t = time.perf_counter()
-            rows = mismatch.sweep(problem, name, static, params, scales, others=others, chunk=args.chunk,
-                                    store=store)
-            rows_all += rows
-            n_seeds = len({r["seed"] for r in rows})
-            print(f"youla mismatch: {name}: {n_seeds} seed(s) x {G} grid point(s)"
-                  f"{' + ' + ', '.join(o.path.name for o in others) if others else ''} x "
-                  f"{int(problem.eval_x0.shape[0])} initial states in {time.perf_counter() - t:.1f} s",
-                  file=sys.stderr, flush=True)
+        rows_all = mismatch.sweep(problem, statics, params, scales, others=others, chunk=args.chunk, store=store)
+        n_seeds = len({r["seed"] for r in rows_all})
+        print(f"youla mismatch: {', '.join(p.policies)}: {n_seeds} seed(s) x {G} grid point(s)"
+              f"{' + ' + ', '.join(o.path.name for o in others) if others else ''} x "
+              f"{int(problem.eval_x0.shape[0])} initial states in {time.perf_counter() - t0:.1f} s (one program)",
+              file=sys.stderr, flush=True)
         wall = time.perf_counter() - t0
         grid_rows = [r for r in rows_all if r["in_grid"]]
         nominal = list(mismatch.nominal_rows(rows_all, cp.path.name).values())

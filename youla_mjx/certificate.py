@@ -25,7 +25,8 @@ pushes the plant off the target whatever the Jacobian says, so ``certified`` req
 
 from __future__ import annotations
 
-from typing import NamedTuple
+import dataclasses
+from typing import NamedTuple, Sequence
 
 import equinox as eqx
 import jax
@@ -69,18 +70,47 @@ def resolve_form(policy: Policy, plant, form: str | None = None) -> str:
     return form
 
 
-def jacobians(policy: Policy, ctx: Context, plant, params, form: str):
-    """Pure-JAX (jit/vmap-able) Jacobian pieces at the origin for a resolved ``form``.
+@dataclasses.dataclass(frozen=True)
+class _Linearized:
+    """A plant replaced by its first-order expansion at (x*, u*) (``params``: ``(f0, Px, Pu, x*, u*)``, from
+    :func:`_linearize_plant`): its value and derivatives there are the true plant's, so by the chain rule the
+    closed loop's Jacobian at the equilibrium, and its residual, are exactly those of the simulated loop."""
 
-    Returns ``(J, residual, exo_J)``: ``J`` the verdict block (n_z, n_z); ``residual`` F(z*) (continuous) or
-    z+ - z* (sampled) on the verdict block; ``exo_J`` the exogenous LSTM block's Jacobian ((0, 0) if none).
-    """
+    dt: float
+    continuous: bool
+    name: str
+
+    def step(self, lin, x, u):
+        f0, px, pu, xs, us = lin
+        return f0 + px @ (x - xs) + pu @ (u - us)
+
+    vector_field = step
+
+
+def _linearize_plant(plant, params, x_star, u_star, form: str):
+    """``(f0, Px, Pu, x*, u*)``: the plant's step (sampled) or vector field (continuous) and its Jacobians in x
+    and u at (x*, u*); forward mode, 4 + 1 tangents."""
+    fn = plant.vector_field if form == "continuous" else plant.step
+    px, pu = jax.jacfwd(fn, argnums=(1, 2))(params, x_star, u_star)
+    return fn(params, x_star, u_star), px, pu, x_star, u_star
+
+
+def _equilibrium(policy: Policy, ctx: Context):
+    """``(x*, disc*, u*)``: the origin, the LSTM state there (its fixed point for x = 0 when it drives u, else
+    zero) and the control the policy applies there."""
+    dtype = ctx.K.dtype
+    x0 = jnp.zeros((4,), dtype)
+    nd = policy.n_disc
+    disc_star = _fixed_point_disc(policy, x0, nd, dtype) if policy.disc_in_loop else jnp.zeros((nd,), dtype)
+    disc = policy.update_disc(disc_star, x0) if nd else disc_star
+    return x0, disc_star, policy.action(jnp.zeros((policy.n_cont,), dtype), disc, x0, ctx)
+
+
+def _jacobians_at(policy: Policy, ctx: Context, plant, params, form: str, disc_star):
     dtype = ctx.K.dtype
     x0 = jnp.zeros((4,), dtype)
     nc, nd = policy.n_cont, policy.n_disc
     in_loop = policy.disc_in_loop and nd > 0
-    disc_star = (_fixed_point_disc(policy, x0, nd, dtype) if policy.disc_in_loop
-                 else jnp.zeros((nd,), dtype))
     no_exo = jnp.zeros((0, 0), dtype)
     if form == "continuous":
         disc = policy.update_disc(disc_star, x0) if nd else disc_star
@@ -104,6 +134,42 @@ def jacobians(policy: Policy, ctx: Context, plant, params, form: str):
     J = jax.jacfwd(lambda z: step(z, disc_star)[0])(z_star)
     exo = jax.jacfwd(lambda d: step(z_star, d)[1])(disc_star) if (nd and not in_loop) else no_exo
     return J, step(z_star, disc_star)[0] - z_star, exo
+
+
+def jacobians_many(policies: Sequence[Policy], ctx: Context, plant, params, forms: Sequence[str]) -> list:
+    """:func:`jacobians` of several policies on one true plant. A plant other than the analytic model (MJX)
+    meets the loop once per step (its sampled-data step at (x*, u*)), so it is linearized once for all of them (one batched forward-mode pass at every policy's (x*, u*)) and each closed loop's Jacobian is
+    taken through that linearization (:class:`_Linearized`): on the MJX plant, one small Jacobian of
+    ``mjx.step`` (4 + 1 tangents per policy) instead of one per policy with as many tangents as the loop has
+    states."""
+    eqs = [_equilibrium(p, ctx) for p in policies]
+    out = [None] * len(policies)
+    linear = _Linearized(plant.dt, plant.continuous, plant.name)
+    for form in dict.fromkeys(forms):
+        idx = [i for i, f in enumerate(forms) if f == form]
+        if plant.runs_model_code or (form == "sampled" and plant.continuous):
+            # The analytic plant runs the observer model's own code: differentiated as it is, its rows and the
+            # observer's agree to the last bit, so x - x_hat cancels exactly (_error_coordinates); and the
+            # one-step map of the RK4 neural ODE meets the plant at four stages, off (x*, u*) when the origin
+            # is no equilibrium.
+            for i in idx:
+                out[i] = _jacobians_at(policies[i], ctx, plant, params, form, eqs[i][1])
+            continue
+        u_stars = jnp.stack([eqs[i][2] for i in idx])
+        batch = jax.vmap(lambda u: _linearize_plant(plant, params, eqs[idx[0]][0], u, form))(u_stars)
+        for k, i in enumerate(idx):
+            out[i] = _jacobians_at(policies[i], ctx, linear, jax.tree.map(lambda a: a[k], batch), form, eqs[i][1])
+    return out
+
+
+def jacobians(policy: Policy, ctx: Context, plant, params, form: str):
+    """Pure-JAX (jit/vmap-able) Jacobian pieces at the origin for a resolved ``form``.
+
+    Returns ``(J, residual, exo_J)``: ``J`` the verdict block (n_z, n_z); ``residual`` F(z*) (continuous) or
+    z+ - z* (sampled) on the verdict block; ``exo_J`` the exogenous LSTM block's Jacobian ((0, 0) if none).
+    The true plant enters through its linearization at the equilibrium (:func:`jacobians_many`).
+    """
+    return jacobians_many([policy], ctx, plant, params, [form])[0]
 
 
 _jacobians_jit = eqx.filter_jit(jacobians)
@@ -134,32 +200,53 @@ def _error_coordinates(policy: Policy, J, xp=np):
     return T @ J @ T
 
 
-def _margin(eig, form, dt):
-    if eig.size == 0:
-        return float("nan")
+def _margins(eig, form, dt):
+    """Margin of each spectrum of ``eig`` (..., n): max Re (continuous) or log(max |lambda|)/dt (sampled);
+    NaN for an empty spectrum."""
+    eig = np.asarray(eig)
+    if eig.shape[-1] == 0:
+        return np.full(eig.shape[:-1], np.nan)
     if form == "continuous":
-        return float(np.max(eig.real))
-    rho = float(np.max(np.abs(eig)))
-    return float(np.log(rho) / dt) if rho > 0 else float("-inf")
+        return np.max(eig.real, axis=-1)
+    rho = np.max(np.abs(eig), axis=-1)
+    with np.errstate(divide="ignore"):
+        return np.where(rho > 0, np.log(np.where(rho > 0, rho, 1.0)) / dt, -np.inf)
+
+
+def verdict(policy: Policy, J, residual, form: str, dt: float):
+    """The host side of the certificate for Jacobians ``J`` (..., n, n) and equilibrium residuals (..., n),
+    any leading axes (seeds, grid points): ``(certified, margin, residual_norm)``, float64 arrays of shape
+    (...). The eigenvalues come from LAPACK in float64 (``numpy.linalg.eigvals``), in the error coordinates
+    of classes with an observer (:func:`_error_coordinates`); a non-finite Jacobian has margin NaN and is
+    not certified. ``policy``: the class (its static part will do)."""
+    J = np.asarray(J, np.float64)
+    lead = J.shape[:-2]
+    with np.errstate(over="ignore", invalid="ignore"):  # a wild residual's norm is inf: not certified
+        residual_norm = np.linalg.norm(np.asarray(residual, np.float64).reshape(lead + (-1,)), axis=-1)
+    flat = J.reshape((-1,) + J.shape[-2:])
+    margin = np.full(flat.shape[0], np.nan)
+    finite = np.all(np.isfinite(flat), axis=(1, 2))
+    if finite.any():
+        margin[finite] = _margins(np.linalg.eigvals(_error_coordinates(policy, flat[finite])), form, dt)
+    margin = margin.reshape(lead)
+    return np.isfinite(margin) & (margin < 0) & (residual_norm <= EQUILIBRIUM_TOL), margin, residual_norm
 
 
 def certify(policy: Policy, ctx: Context, plant, params, *, form: str | None = None) -> Certificate:
     """Certificate of local exponential stability of the origin of the closed loop (see module docstring)."""
     J, res, exo, form = linearize(policy, ctx, plant, params, form=form)
     dt = plant.dt
-    if not np.all(np.isfinite(J)):
-        return Certificate(False, float("nan"), float("nan"), float(np.linalg.norm(res)), form,
-                           np.full(J.shape[0], np.nan), float("nan"))
-    eig = np.linalg.eigvals(_error_coordinates(policy, J))
-    margin = _margin(eig, form, dt)
-    exo_margin = _margin(np.linalg.eigvals(exo) if exo.size else np.zeros(0), "sampled", dt) if exo.size else float("nan")
-    residual = float(np.linalg.norm(res))
-    ok = bool(margin < 0 and residual <= EQUILIBRIUM_TOL)
-    return Certificate(ok, margin, -margin, residual, form, eig, exo_margin)
+    ok, margin, residual = (v[()] for v in verdict(policy, J, res, form, dt))
+    eig = (np.linalg.eigvals(_error_coordinates(policy, J)) if np.all(np.isfinite(J))
+           else np.full(J.shape[0], np.nan))
+    exo_margin = (float(_margins(np.linalg.eigvals(exo), "sampled", dt)) if exo.size and np.all(np.isfinite(exo))
+                  else float("nan"))
+    return Certificate(bool(ok), float(margin), -float(margin), float(residual), form, eig, exo_margin)
 
 
-def margin_fn(policy_static, ctx: Context, plant, *, form: str):
-    """A jit/vmap-able ``(policy_arrays, plant_params) -> (margin, equilibrium_residual)``.
+def jacobian_fn(policy_static, ctx: Context, plant, *, form: str):
+    """A jit/vmap-able ``(policy_arrays, plant_params) -> (J, residual)`` (:func:`jacobians`' verdict block);
+    :func:`verdict` turns a batch of them into margins on the host.
 
     ``policy_static`` is the non-array part of an ``eqx.partition``-ed policy; ``form`` as :func:`resolve_form`
     (checked here: a continuous form would leave an in-loop LSTM state out of the verdict).
@@ -167,14 +254,8 @@ def margin_fn(policy_static, ctx: Context, plant, *, form: str):
     form = resolve_form(policy_static, plant, form)
 
     def f(arrays, params):
-        policy = eqx.combine(arrays, policy_static)
-        J, res, _ = jacobians(policy, ctx, plant, params, form)
-        ev = jnp.linalg.eigvals(_error_coordinates(policy, J, jnp))
-        if form == "continuous":
-            margin = jnp.max(jnp.real(ev))
-        else:
-            margin = jnp.log(jnp.max(jnp.abs(ev))) / plant.dt
-        return margin, jnp.linalg.norm(res)
+        J, res, _ = jacobians(eqx.combine(arrays, policy_static), ctx, plant, params, form)
+        return J, res
 
     return f
 

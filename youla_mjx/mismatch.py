@@ -9,19 +9,20 @@ or another MJCF altogether (the structural variant ``models/cartpole_rigid_pole.
 For every (variant, seed) one compiled program computes, on the held-out initial states of the run
 (``Problem.eval_x0``, rollouts of ``goal_factor`` x the training horizon):
 
-* the certificate of the *true* closed loop (:func:`youla_mjx.certificate.margin_fn`, sampled form, the
-  variant model as plant parameters): ``stability_margin`` = log(spectral radius of the one-step map)/dt
+* the certificate of the *true* closed loop (:func:`youla_mjx.certificate.jacobians_many`, sampled form, the
+  variant model as plant parameters; eigenvalues on the host, :func:`youla_mjx.certificate.verdict`): ``stability_margin`` = log(spectral radius of the one-step map)/dt
   [1/s], negative is stable; ``certified`` = margin < 0 and the origin is an equilibrium of the loop
   (residual <= ``certificate.EQUILIBRIUM_TOL``);
 * ``eval_cost`` (mean training-horizon cost), ``collision_rate`` (tip inside an obstacle at any sample),
   ``goal_rate``, and ``diverged`` (any rollout that left |x| <= ``rollout.DIVERGENCE_BOUND``: the divergence
   guard of :func:`youla_mjx.rollout.rollout` froze it there).
 
-The program is ``jit(vmap_G(vmap_S(evaluate)))``: vmap over the grid points with the ``in_axes`` tree of
-``mjx_variants`` (only the changed model fields are batched), over the seeds' stacked parameters, and over the
-initial states inside ``Problem.evaluate``. Grid points are processed in chunks of a fixed size (the last one
-padded), and the structural variant rides in the same batch (:func:`as_variant_of`), so a sweep of any size
-compiles once per class.
+The program is ``jit(vmap_G(vmap_S(evaluate)))`` for all classes of a run at once: vmap over the grid points
+with the ``in_axes`` tree of ``mjx_variants`` (only the changed model fields are batched), over the seeds'
+stacked parameters, and, inside ``Problem.evaluate``, one loop for every class's rollouts from the held-out
+initial states (the plant runs once per step for all of them). Grid points are processed in chunks of a
+fixed size (the last one padded), and the structural variant rides in the same batch
+(:func:`as_variant_of`), so a sweep of any size compiles once.
 
 Verdict of a sweep (:func:`holds`, :func:`summarize`). A (class, grid point) *holds* when every seed
 
@@ -168,17 +169,20 @@ def _add_axis(tree):
     return jax.tree.map(lambda a: a[None], tree)
 
 
-class ClassSweep:
-    """Compiled evaluation of one policy class on stacked true-plant variants.
+class Sweep:
+    """Compiled evaluation of every policy class of a run on stacked true-plant variants, in one program.
 
     ``problem``: the run's nominal Problem on the MJX plant (its ``ctx`` -- K and the observer's model -- is
-    used for every variant); ``static``: the non-array part of the class's ``eqx.partition``-ed policy;
-    ``plant``: the true plant (an :class:`MjxPlant`; default ``problem.plant``, i.e. the run's MJCF).
+    used for every variant); ``statics``: ``{policy: static part}`` of the classes' ``eqx.partition``-ed
+    policies; ``plant``: the true plant (an :class:`MjxPlant`; default ``problem.plant``, i.e. the run's MJCF).
 
-    ``runner(params, models, in_axes)`` with ``params`` stacked over S seeds (leading axis; a class without
-    parameters, ``lqr``, counts as one seed) and ``models`` an ``mjx.Model`` whose ``in_axes == 0`` leaves
-    have a leading axis G returns ``{metric: array (G, S)}`` (``METRICS``), float64 numpy. One compiled
-    program per ``in_axes`` tree; grid points go through it ``chunk`` at a time.
+    ``runner(params, models, in_axes)`` with ``params`` ``{policy: arrays stacked over S seeds}`` (a class
+    without parameters, ``lqr``, is one seed) and ``models`` an ``mjx.Model`` whose ``in_axes == 0`` leaves
+    have a leading axis G returns ``{policy: {metric: array (G, S)}}`` (``METRICS``), float64 numpy. At every
+    grid point and seed the classes' held-out rollouts share one loop (``Problem.evaluate``: the plant runs
+    once per step for all of them) and each closed loop is linearized at the origin; the eigenvalues are
+    computed on the host (``certificate.verdict``). One compiled program per ``in_axes`` tree; grid points
+    go through it ``chunk`` at a time.
 
     ``devices`` (default: this process's devices): with several, every chunk's grid points are split over
     them (``jax.sharding.NamedSharding`` on a 1-D mesh, chunk rounded up to a multiple of the device count;
@@ -186,19 +190,19 @@ class ClassSweep:
     same numbers as on one device. ``last_devices``: how many devices held the last chunk's output.
 
     ``store`` (``youla_mjx.aot``): keep the traced programs between processes (one process only), so that a
-    later sweep of the same run, class, plant and chunk shape skips tracing (most of a warm sweep: the MJX
-    rollout and the certificate's Jacobian under two vmaps). ``programs``: ``{key: how}`` of each program.
+    later sweep of the same run, classes, plant and chunk shape skips tracing (most of a warm sweep: the MJX
+    rollouts and the certificate's Jacobians under two vmaps). ``programs``: ``{key: how}`` of each program.
     """
 
-    def __init__(self, problem: Problem, static, plant=None, devices=None, store=None):
+    def __init__(self, problem: Problem, statics: Mapping[str, object], plant=None, devices=None, store=None):
         plant = problem.plant if plant is None else plant
         if not isinstance(plant, MjxPlant):
             raise ValueError(f"mismatch sweeps need an MJX true plant, got '{getattr(plant, 'name', plant)}' "
                              "(build the Problem with mismatch.mjx_problem)")
         self.problem = _problem_on(problem, plant)
-        self.static = static
+        self.statics = dict(statics)
         self.plant = plant
-        self.margin = certificate.margin_fn(static, problem.ctx, plant, form="sampled")
+        self.forms = {n: certificate.resolve_form(st, plant) for n, st in self.statics.items()}
         self._fns: dict = {}
         devices = list(jax.local_devices() if devices is None else devices)
         self.mesh = Mesh(np.asarray(devices), ("points",)) if len(devices) > 1 else None
@@ -217,23 +221,30 @@ class ClassSweep:
         return jax.tree.map(lambda leaf, ax: jax.device_put(leaf, rep if ax is None else split), tree, in_axes,
                             is_leaf=lambda x: x is None)
 
-    def _point_seed(self, p, pp):
-        m, _ = self.problem.evaluate(eqx.combine(p, self.static), pparams=pp, n_show=0)
-        mg, res = self.margin(p, pp)
-        return {"stability_margin": mg, "equilibrium_residual": res, "eval_cost": m["cost"],
-                "collision_rate": m["collision_rate"], "goal_rate": m["goal_rate"],
-                "diverged_rate": m["diverged_rate"]}
+    def _point(self, params, pp, n_seeds: int):
+        """Every class and seed at one true plant ``pp``: ``{policy: {output: (S, ...)}}``."""
+        names = list(self.statics)
 
-    def _fn(self, in_axes, seeded: bool, args: tuple):
+        def seed(ps, s):
+            policies = [eqx.combine(ps[n], self.statics[n]) for n in names]
+            jacs = certificate.jacobians_many(policies, self.problem.ctx, self.plant, pp,
+                                              [self.forms[n] for n in names])
+            evals = self.problem.evaluate(policies, pparams=pp, n_show=0)
+            return {n: {"jacobian": J, "residual": res, "eval_cost": m["cost"], "collision_rate": m["collision_rate"],
+                        "goal_rate": m["goal_rate"], "diverged_rate": m["diverged_rate"]}
+                    for n, (m, _), (J, res, _) in zip(names, evals, jacs)}
+
+        in_axes = ({n: 0 if jax.tree.leaves(params[n]) else None for n in names}, 0)
+        return jax.vmap(seed, in_axes=in_axes)(params, jnp.arange(n_seeds))
+
+    def _fn(self, in_axes, n_seeds: int, args: tuple):
         """The compiled program for ``in_axes``; ``args``: an example of its arguments (for the store's key)."""
         flat = jax.tree.flatten(in_axes, is_leaf=lambda x: x is None)
-        key = (tuple(flat[0]), flat[1], seeded)
+        key = (tuple(flat[0]), flat[1], n_seeds)
         if key not in self._fns:
-            seeds = (jax.vmap(self._point_seed, in_axes=(0, None)) if seeded
-                     else lambda p, pp: _add_axis(self._point_seed(p, pp)))
+            one = lambda p, pp: self._point(p, pp, n_seeds)
             batched = any(a == 0 for a in flat[0])
-            points = (jax.vmap(seeds, in_axes=(None, in_axes)) if batched
-                      else lambda p, pp: _add_axis(seeds(p, pp)))
+            points = jax.vmap(one, in_axes=(None, in_axes)) if batched else lambda p, pp: _add_axis(one(p, pp))
             fn = jax.jit(points)
             if self.store is not None:
                 fn, self.programs[str(key)] = aot.load_or_export(
@@ -243,27 +254,42 @@ class ClassSweep:
 
     def _describe(self, key) -> dict:
         """What a sweep program is a function of besides its argument types and the code (``aot``): the run
-        (config -- the class and its sizes too --, MJCF, task: held-out states, K and observer model), the true
-        plant's compiled model, the in_axes and the device layout."""
+        (config -- the classes and their sizes too --, MJCF, task: held-out states, K and observer model), the
+        true plant's compiled model, the in_axes and the device layout."""
         from youla_mjx import trainer
 
-        return {**trainer.describe(self.problem), "plant_mjb_sha256": trainer.mjb_sha256(self.plant.cartpole.mj),
+        return {**trainer.describe(self.problem), "classes": list(self.statics),
+                "plant_mjb_sha256": trainer.mjb_sha256(self.plant.cartpole.mj),
                 "plant_continuous": self.plant.continuous,
                 "in_axes": [list(key[0]), aot.tree_key(key[1]), key[2]],
                 "mesh": None if self.mesh is None else [str(d) for d in self.mesh.devices.flat]}
 
-    def __call__(self, params, models, in_axes, *, chunk: int | None = None) -> dict[str, np.ndarray]:
-        leaves = jax.tree.leaves(params)
-        seeded = bool(leaves)
-        S = int(leaves[0].shape[0]) if seeded else 1
+    def _metrics(self, out) -> dict[str, dict[str, np.ndarray]]:
+        """The device outputs ``{policy: {...}}`` (leading axes G, S) as ``{policy: {metric: (G, S)}}``."""
+        res = {}
+        for n in self.statics:  # the classes' order (a program's dict output comes back sorted by key)
+            o = out[n]
+            _, margin, residual = certificate.verdict(self.statics[n], o["jacobian"], o["residual"], self.forms[n],
+                                                      self.plant.dt)
+            res[n] = {"stability_margin": margin, "equilibrium_residual": residual,
+                      **{k: np.asarray(o[k], np.float64) for k in METRICS[2:]}}
+        return res
+
+    def __call__(self, params: Mapping, models, in_axes, *, chunk: int | None = None) -> dict:
+        params = {n: params[n] for n in self.statics}
+        fixed = {n for n, p in params.items() if not jax.tree.leaves(p)}
+        sizes = {int(jax.tree.leaves(p)[0].shape[0]) for p in params.values() if jax.tree.leaves(p)}
+        if len(sizes) > 1:
+            raise ValueError(f"mismatch: the classes of one sweep have one seed count, got {sorted(sizes)}")
+        S = sizes.pop() if sizes else 1
         batched = [(lf, ax) for lf, ax in zip(jax.tree.leaves(models), jax.tree.leaves(
             in_axes, is_leaf=lambda x: x is None)) if ax == 0]
         if not batched:  # a single model: evaluate once
-            out = self._fn(in_axes, seeded, (params, models))(params, models)
-            return {k: np.asarray(v, np.float64) for k, v in out.items()}
+            out = self._fn(in_axes, S, (params, models))(params, models)
+            return self._finish(self._metrics(out), fixed)
         G = int(batched[0][0].shape[0])
         B = int(self.problem.eval_x0.shape[0])
-        chunk = int(chunk or max(1, MAX_ROLLOUTS_PER_CALL // (S * B)))
+        chunk = int(chunk or max(1, MAX_ROLLOUTS_PER_CALL // (S * B * len(params))))
         chunk = max(1, min(chunk, G))
         if self.mesh is not None:
             chunk = -(-chunk // self.mesh.size) * self.mesh.size
@@ -272,11 +298,17 @@ class ClassSweep:
         for start in range(0, G, chunk):
             idx = np.minimum(np.arange(start, start + chunk), G - 1)  # pad the last chunk: no recompile
             sub = self._place(plant_lib.index_variants(models, in_axes, jnp.asarray(idx)), in_axes)
-            out = self._fn(in_axes, seeded, (params, sub))(params, sub)
+            out = self._fn(in_axes, S, (params, sub))(params, sub)
             self.last_devices = len(jax.tree.leaves(out)[0].sharding.device_set)
             n = min(chunk, G - start)
-            parts.append({k: np.asarray(v, np.float64)[:n] for k, v in out.items()})
-        return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+            parts.append(self._metrics(jax.tree.map(lambda a: np.asarray(a)[:n], out)))
+        return self._finish({n: {k: np.concatenate([p[n][k] for p in parts]) for k in parts[0][n]}
+                             for n in parts[0]}, fixed)
+
+    @staticmethod
+    def _finish(metrics: dict, fixed: set) -> dict:
+        """A class without parameters (in ``fixed``) is one seed: it was evaluated alike for every seed."""
+        return {n: {k: v[:, :1] for k, v in m.items()} if n in fixed else m for n, m in metrics.items()}
 
 
 def _model_name(mj) -> str:
@@ -369,21 +401,22 @@ def to_rows(policy: str, scales: Mapping[str, np.ndarray], metrics: Mapping[str,
     return rows
 
 
-def sweep(problem: Problem, policy: str, static, params, scales: Mapping[str, np.ndarray], *,
+def sweep(problem: Problem, statics: Mapping[str, object], params: Mapping, scales: Mapping[str, np.ndarray], *,
           others: Sequence[CartPole] = (), include_nominal: bool = True, chunk: int | None = None,
-          runner: ClassSweep | None = None, store=None) -> list[dict]:
-    """Rows (:func:`to_rows`) of class ``policy`` on true MJX plants: the grid ``scales`` ``{name: (G,)}``
-    of the run's MJCF, then (``include_nominal``) the nominal point if the grid lacks it, then each MJCF in
-    ``others`` as it is (e.g. the rigid-pole model; ``params`` of its rows: every name at 1).
+          runner: Sweep | None = None, store=None) -> list[dict]:
+    """Rows (:func:`to_rows`) of every class of ``statics``/``params`` (``{policy: ...}``) on true MJX
+    plants: the grid ``scales`` ``{name: (G,)}`` of the run's MJCF, then (``include_nominal``) the nominal
+    point if the grid lacks it, then each MJCF in ``others`` as it is (e.g. the rigid-pole model; ``params``
+    of its rows: every name at 1). Rows come class by class, in the order of ``statics``.
 
-    Rows carry ``in_grid`` (False for the appended nominal point and for ``others``). Every variant goes
-    through one compiled program; an MJCF of ``others`` that cannot be stacked with the run's
+    Rows carry ``in_grid`` (False for the appended nominal point and for ``others``). Every variant of every
+    class goes through one compiled program; an MJCF of ``others`` that cannot be stacked with the run's
     (:func:`as_variant_of`) gets a program of its own (``MjxPlant`` of that MJCF). ``runner``: a
-    :class:`ClassSweep` of this class on the run's MJCF to reuse (saves a compile). ``store``: the
-    :class:`ClassSweep` program store (``youla_mjx.aot``) of the runners made here.
+    :class:`Sweep` of these classes on the run's MJCF to reuse (saves a compile). ``store``: the
+    :class:`Sweep` program store (``youla_mjx.aot``) of the runners made here.
     """
     cp = problem.cartpole
-    runner = runner or ClassSweep(problem, static, store=store)
+    runner = runner or Sweep(problem, statics, store=store)
     scales = {n: np.asarray(v, np.float64) for n, v in plant_lib.check_scales(scales).items()}
     G = len(next(iter(scales.values()))) if scales else 1
     all_scales = with_nominal(scales)[0] if include_nominal else scales
@@ -393,22 +426,27 @@ def sweep(problem: Problem, policy: str, static, params, scales: Mapping[str, np
         mx = as_variant_of(cp, other)
         (stackable if mx is not None else separate).append((other, mx))
     models, axes, n_models = stack_models(cp, all_scales, [mx for _, mx in stackable])
-    metrics = runner(params, models, axes, chunk=chunk)
-    if metrics["stability_margin"].shape[0] != n_models:  # one unbatched model stands for every point
-        metrics = {k: np.repeat(v, n_models, axis=0) for k, v in metrics.items()}
-    ones = {n: np.ones(1) for n in scales}
-    rows = to_rows(policy, all_scales, {k: v[:n_points] for k, v in metrics.items()}, cp.path.name)
-    S = metrics["stability_margin"].shape[1]
-    for i, r in enumerate(rows):
-        r["in_grid"] = i < G * S
-    for j, (other, _) in enumerate(stackable):
-        k = n_points + j
-        rows += to_rows(policy, ones, {m: v[k:k + 1] for m, v in metrics.items()}, other.path.name,
-                        in_grid=False)
+    by_class = runner(params, models, axes, chunk=chunk)
+    own = {}
     for other, _ in separate:
-        own = ClassSweep(problem, static, MjxPlant(other), store=store)
         mo, ao, _ = stack_models(other, {})
-        rows += to_rows(policy, ones, own(params, mo, ao), other.path.name, in_grid=False)
+        own[other.path.name] = Sweep(problem, statics, MjxPlant(other), store=store)(params, mo, ao)
+    ones = {n: np.ones(1) for n in scales}
+    rows = []
+    for policy, metrics in by_class.items():
+        if metrics["stability_margin"].shape[0] != n_models:  # one unbatched model stands for every point
+            metrics = {k: np.repeat(v, n_models, axis=0) for k, v in metrics.items()}
+        S = metrics["stability_margin"].shape[1]
+        grid_rows = to_rows(policy, all_scales, {k: v[:n_points] for k, v in metrics.items()}, cp.path.name)
+        for i, r in enumerate(grid_rows):
+            r["in_grid"] = i < G * S
+        rows += grid_rows
+        for j, (other, _) in enumerate(stackable):
+            k = n_points + j
+            rows += to_rows(policy, ones, {m: v[k:k + 1] for m, v in metrics.items()}, other.path.name,
+                            in_grid=False)
+        for name, res in own.items():
+            rows += to_rows(policy, ones, res[policy], name, in_grid=False)
     return rows
 
 
@@ -545,5 +583,5 @@ def summarize(rows: Sequence[dict], swept: Sequence[str], *, slack: float = COLL
     return out
 
 
-__all__ = ["COLLISION_SLACK", "ClassSweep", "check_specs", "grid", "star", "with_nominal", "mjx_problem", "sweep",
+__all__ = ["COLLISION_SLACK", "Sweep", "check_specs", "grid", "star", "with_nominal", "mjx_problem", "sweep",
            "stack_models", "as_variant_of", "to_rows", "certified", "holds", "safe", "nominal_rows", "summarize"]

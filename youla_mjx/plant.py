@@ -115,6 +115,13 @@ def index_variants(model, in_axes, idx):
                         is_leaf=lambda x: x is None)
 
 
+def concat_variants(models, in_axes):
+    """Stacked models (same ``in_axes``) one after the other: the batched leaves concatenated, the others
+    taken from the first (they are the same in all)."""
+    return jax.tree.map(lambda ax, *leaves: leaves[0] if ax is None else jnp.concatenate(leaves), in_axes,
+                        *models, is_leaf=lambda x: x is None)
+
+
 @dataclasses.dataclass(frozen=True)
 class AnalyticPlant:
     """The analytic input-affine model stepped by RK4 (``params``: ``PhysParams``).
@@ -126,6 +133,7 @@ class AnalyticPlant:
     dt: float
     continuous: bool = True
     name: str = "analytic"
+    runs_model_code: bool = True  # the observer's own model code (dynamics.rk4_step, vector_field)
 
     def step(self, params: PhysParams, x, u):
         return dynamics.rk4_step(x, u, self.dt, params)
@@ -149,6 +157,7 @@ class MjxPlant:
     cartpole: CartPole
     continuous: bool = False
     name: str = "mjx"
+    runs_model_code: bool = False
 
     @property
     def dt(self) -> float:

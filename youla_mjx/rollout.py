@@ -5,12 +5,20 @@
 * sampled data (MJX plant): ``plant.step`` advances the true plant with u held, the controller advances
   over the same dt (``Policy.cont_step``).
 
-The carry is ``(x_k, cont_k, disc_{k-1})``; one step is :func:`closed_loop_step`, which the stability
-certificate linearizes too, so the certified map is exactly the simulated one.
+Many policies share one loop (:func:`rollouts`): a *group* is one policy with its own batch of initial
+states, and at every step -- at every RK stage on the analytic plant -- the plant runs once, vmapped over the
+concatenated states of every group's rollouts (``mjx.step``, or the vector field), while each group's policy
+computes its controls on its own slice. Every rollout's arithmetic is its own (the plant and the policies
+are vmapped, so nothing mixes across rollouts), so a group computes what it would alone; on a GPU, whose
+steps are bound by kernel-launch latency, one loop for all groups costs about what one group does.
+
+The carry of a rollout is ``(x_k, cont_k, disc_{k-1})``; one step is :func:`closed_loop_step` (the one-group,
+one-rollout case of the same step), which the stability certificate linearizes, so the certified map is
+exactly the simulated one.
 
 Divergence guard: a closed loop that is unstable (a true plant far from the observer's nominal model, say)
 grows exponentially and overflows float32 within a few seconds; one such rollout makes the batch loss and
-its gradient NaN, and training against randomized plants could then never take a step. :func:`rollout`
+its gradient NaN, and training against randomized plants could then never take a step. :func:`rollouts`
 therefore *freezes* a rollout at its last state inside ``bound`` (every entry of x and of the controller
 state finite and ``|.| <= bound``) and flags it (``Trajectory.ok``). The frozen rollout keeps paying the
 running cost of that state, so its loss is large but finite and its gradient (through the steps before the
@@ -20,7 +28,7 @@ the bound -- every stable one -- are computed exactly as without the guard.
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import NamedTuple, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -32,9 +40,10 @@ DIVERGENCE_BOUND = 1e3
 
 
 class Trajectory(NamedTuple):
-    """``x`` (N+1, 4) states at t = k dt; ``u`` (N, 1) controls held over [t_k, t_k+1); ``xhat`` (N+1, 4)
-    the observer estimate (Youla classes; a copy of ``x`` otherwise); ``gate`` (N, 1) the MAD factor D;
-    ``ok`` (N,) False from the step at which the divergence guard froze the rollout on."""
+    """``x`` (..., N+1, 4) states at t = k dt; ``u`` (..., N, 1) controls held over [t_k, t_k+1); ``xhat``
+    (..., N+1, 4) the observer estimate (Youla classes; a copy of ``x`` otherwise); ``gate`` (..., N, 1) the
+    MAD factor D; ``ok`` (..., N) False from the step at which the divergence guard froze the rollout on.
+    The leading axes are the rollouts' (none for :func:`rollout`, (B,) for a group of :func:`rollouts`)."""
 
     x: jnp.ndarray
     u: jnp.ndarray
@@ -48,63 +57,116 @@ def _inside(tree, bound):
 
 
 def diverged(tr: Trajectory, bound: float = DIVERGENCE_BOUND):
-    """A rollout diverged: the guard froze it, or (``bound`` raised) a state is non-finite or beyond ``bound``."""
-    return jnp.any(~tr.ok) | jnp.any(~jnp.isfinite(tr.x)) | jnp.any(jnp.abs(tr.x) > bound)
+    """A rollout diverged: the guard froze it, or (``bound`` raised) a state is non-finite or beyond ``bound``
+    (per rollout: reduces the time and state axes)."""
+    return (jnp.any(~tr.ok, axis=-1) | jnp.any(~jnp.isfinite(tr.x), axis=(-2, -1))
+            | jnp.any(jnp.abs(tr.x) > bound, axis=(-2, -1)))
 
 
-def closed_loop_step(policy: Policy, ctx: Context, plant, params, carry):
-    """One control step of the closed loop. ``carry = (x, cont, disc_prev)``; returns ``(carry', (u, D))``."""
-    x, cont, disc_prev = carry
-    disc = policy.update_disc(disc_prev, x)
+def _plant_map(fn, params, p_axes, xs: Sequence, us: Sequence) -> list:
+    """``fn(params, x, u)`` once, vmapped over the rollouts of every group (concatenated); split back."""
+    sizes = [x.shape[0] for x in xs]
+    out = jax.vmap(fn, in_axes=(p_axes, 0, 0))(params, jnp.concatenate(xs), jnp.concatenate(us))
+    cuts = [sum(sizes[:i + 1]) for i in range(len(sizes) - 1)]
+    return jnp.split(out, cuts)
+
+
+def joint_step(policies: Sequence[Policy], ctx: Context, plant, params, carries, *, p_axes=None):
+    """One control step of several closed loops at once.
+
+    ``carries``: one ``(x (B, 4), cont (B, n_cont), disc_prev (B, n_disc))`` per policy (its B rollouts);
+    ``params``: the true plant's parameters, shared (``p_axes=None``) or batched over the concatenated
+    rollouts of all policies (``p_axes``: their ``in_axes`` tree). Returns ``(carries', [(u, D)])``.
+    """
+    xs = [c[0] for c in carries]
+    conts = [c[1] for c in carries]
+    discs = [jax.vmap(pol.update_disc)(c[2], c[0]) for pol, c in zip(policies, carries)]
     dt = plant.dt
+
+    def actions(cs, xs_):
+        return [jax.vmap(lambda c, d, x, p=pol: p.action(c, d, x, ctx))(c, d, x)
+                for pol, c, d, x in zip(policies, cs, discs, xs_)]
+
+    us = actions(conts, xs)
     if plant.continuous:
         def field(z):
-            xs, cs = z
-            u = policy.action(cs, disc, xs, ctx)
-            return plant.vector_field(params, xs, u), policy.cont_field(cs, disc, xs, u, ctx)
+            zx, zc = z
+            u_stage = actions(zc, zx)
+            fx = _plant_map(plant.vector_field, params, p_axes, zx, u_stage)
+            fc = [jax.vmap(lambda c, d, x, u, p=pol: p.cont_field(c, d, x, u, ctx))(c, d, x, u)
+                  for pol, c, d, x, u in zip(policies, zc, discs, zx, u_stage)]
+            return fx, fc
 
         def axpy(a, k, z):
             return jax.tree.map(lambda zi, ki: zi + a * ki, z, k)
 
-        z = (x, cont)
+        z = (xs, conts)
         k1 = field(z)
         k2 = field(axpy(0.5 * dt, k1, z))
         k3 = field(axpy(0.5 * dt, k2, z))
         k4 = field(axpy(dt, k3, z))
         x1, c1 = jax.tree.map(lambda zi, a, b, c, d: zi + dt / 6.0 * (a + 2 * b + 2 * c + d), z, k1, k2, k3, k4)
-        u = policy.action(cont, disc, x, ctx)
     else:
-        u = policy.action(cont, disc, x, ctx)
-        x1 = plant.step(params, x, u)
-        c1 = policy.cont_step(cont, disc, x, u, dt, ctx)
-    return (x1, c1, disc), (u, policy.gate(disc))
+        x1 = _plant_map(plant.step, params, p_axes, xs, us)
+        c1 = [jax.vmap(lambda c, d, x, u, p=pol: p.cont_step(c, d, x, u, dt, ctx))(c, d, x, u)
+              for pol, c, d, x, u in zip(policies, conts, discs, xs, us)]
+    gates = [jax.vmap(pol.gate)(d) for pol, d in zip(policies, discs)]
+    return list(zip(x1, c1, discs)), list(zip(us, gates))
+
+
+def closed_loop_step(policy: Policy, ctx: Context, plant, params, carry):
+    """One control step of one closed loop (:func:`joint_step` with one rollout). ``carry = (x, cont,
+    disc_prev)``; returns ``(carry', (u, D))``."""
+    (new,), ((u, gate),) = joint_step([policy], ctx, plant, params, [jax.tree.map(lambda a: a[None], carry)])
+    return jax.tree.map(lambda a: a[0], tuple(new)), (u[0], gate[0])
+
+
+def rollouts(groups: Sequence[tuple[Policy, jnp.ndarray]], ctx: Context, plant, params, n_steps: int, *,
+             p_axes=None, remat: bool = False, bound: float | None = DIVERGENCE_BOUND,
+             unroll: int = 1) -> list[Trajectory]:
+    """Simulate ``n_steps`` control steps of every group ``(policy, x0 of shape (B, 4))`` in one loop.
+
+    ``params``/``p_axes`` as :func:`joint_step`. Returns one :class:`Trajectory` per group, leading axis B.
+    ``remat`` wraps the step in ``jax.checkpoint`` (recompute in the backward pass: memory O(1) in the RK
+    stages per step). ``unroll``: steps per iteration of the compiled loop (``lax.scan(unroll=...)``; same
+    results, fewer loop iterations -- on a GPU each iteration launches the body's kernels anew -- and a longer
+    compile). ``bound``: the divergence guard (module docstring); ``float('inf')`` still freezes at the first
+    non-finite state, ``None`` turns the guard off (the raw dynamics, for diagnostics)."""
+    policies = [pol for pol, _ in groups]
+    init = []
+    for pol, x0 in groups:
+        st = jax.vmap(lambda x, p=pol: p.init_state(x, ctx))(x0)
+        init.append((x0, st.cont, st.disc))
+
+    def body(carries, _):
+        new, outs = joint_step(policies, ctx, plant, params, carries, p_axes=p_axes)
+        ys, kept = [], []
+        for pol, old, nw, (u, gate) in zip(policies, carries, new, outs):
+            if bound is None:
+                ok = jnp.ones(old[0].shape[:1], bool)
+            else:
+                ok = jax.vmap(lambda a, b: _inside((a, b), bound))(nw[0], nw[1])
+                nw = jax.tree.map(lambda a, b: jnp.where(ok.reshape((-1,) + (1,) * (a.ndim - 1)), a, b), nw, old)
+            kept.append(nw)
+            xhat = old[1][:, :4] if pol.has_observer else old[0]
+            ys.append((old[0], u, xhat, gate, ok))
+        return kept, ys
+
+    if remat:
+        body = jax.checkpoint(body)
+    final, ys = jax.lax.scan(body, init, None, length=n_steps, unroll=unroll)
+    out = []
+    for pol, (xN, cN, _), (xs, us, xh, gs, ok) in zip(policies, final, ys):
+        xhN = cN[:, :4] if pol.has_observer else xN
+        t_last = lambda a: jnp.moveaxis(a, 0, 1)  # (N, B, ...) -> (B, N, ...)
+        out.append(Trajectory(x=t_last(jnp.concatenate([xs, xN[None]])), u=t_last(us),
+                              xhat=t_last(jnp.concatenate([xh, xhN[None]])), gate=t_last(gs), ok=t_last(ok)))
+    return out
 
 
 def rollout(policy: Policy, ctx: Context, plant, params, x0, n_steps: int, *, remat: bool = False,
             bound: float | None = DIVERGENCE_BOUND, unroll: int = 1) -> Trajectory:
-    """Simulate ``n_steps`` control steps from ``x0`` (shape (4,)). ``remat`` wraps the step in
-    ``jax.checkpoint`` (recompute in the backward pass: memory O(1) in the RK stages per step). ``unroll``:
-    steps per iteration of the compiled loop (``lax.scan(unroll=...)``; same results, fewer loop iterations --
-    on a GPU each iteration launches the body's kernels anew -- and a longer compile). ``bound``:
-    the divergence guard (module docstring); ``float('inf')`` still freezes at the first non-finite state,
-    ``None`` turns the guard off (the raw dynamics, for diagnostics)."""
-    state = policy.init_state(x0, ctx)
-
-    def body(carry, _):
-        x, cont, _ = carry
-        new, (u, gate) = closed_loop_step(policy, ctx, plant, params, carry)
-        if bound is None:
-            ok = jnp.ones((), bool)
-        else:
-            ok = _inside(new[:2], bound)
-            new = jax.tree.map(lambda a, b: jnp.where(ok, a, b), new, carry)
-        xhat = cont[:4] if policy.has_observer else x
-        return new, (x, u, xhat, gate, ok)
-
-    if remat:
-        body = jax.checkpoint(body)
-    (xN, cN, _), (xs, us, xh, gs, ok) = jax.lax.scan(body, (x0, state.cont, state.disc), None, length=n_steps,
-                                                   unroll=unroll)
-    xhN = cN[:4] if policy.has_observer else xN
-    return Trajectory(x=jnp.concatenate([xs, xN[None]]), u=us, xhat=jnp.concatenate([xh, xhN[None]]), gate=gs,
-                      ok=ok)
+    """One rollout from ``x0`` (shape (4,)): :func:`rollouts` with one group of one rollout; fields without a
+    leading rollout axis."""
+    (tr,) = rollouts([(policy, x0[None])], ctx, plant, params, n_steps, remat=remat, bound=bound, unroll=unroll)
+    return jax.tree.map(lambda a: a[0], tr)

@@ -1,14 +1,23 @@
 """One generic trainer for every policy class and both plants (Sections 3-4 of the paper).
 
-``train(config, cartpole, ...)`` trains all seeds of one policy class in one compiled program (vmap over
-seeds): gradients of the rollout cost come from differentiating through the closed-loop rollout (analytic
-RK4 neural ODE or MJX sampled data), Adam updates come from optax, and non-finite updates are skipped by
-``optax.apply_if_finite`` (and counted). Compiled work -- several epochs scanned inside one jitted call --
-is kept apart from the Python work of the thin outer loop (evaluation, checkpoints, progress), which reaches
-loggers through ``progress_fn``, as in Brax.
+``train_classes(configs, cartpole, ...)`` trains every seed of every class of a run in one compiled program:
+the seeds are vmapped, and in each seed's epoch the rollouts of all classes share one closed-loop loop
+(``rollout.rollouts``: the plant runs once per step -- once per RK stage on the analytic plant -- over all of
+them, each class's policy on its own slice). The loss is the sum of the class losses; the classes'
+parameters are disjoint, so each one's gradient is its own, and each has its own optimizer state.
+Gradients of the rollout cost come from differentiating through the closed loop (analytic RK4 neural ODE or
+MJX sampled data), Adam updates from optax, and non-finite updates are skipped by ``optax.apply_if_finite``
+(and counted, per class and seed). Held-out evaluation and the certificates' Jacobians of every class are
+one program as well. ``train(config, ...)`` is the one-class case. On a GPU each step is a chain of small
+kernels, bound by launch latency rather than work, so one program for all classes costs about what one
+class does; on a CPU it compiles the plant once instead of once per class.
+
+Compiled work -- several epochs scanned inside one jitted call -- is kept apart from the Python work of the
+thin outer loop (evaluation, checkpoints, progress), which reaches loggers through ``progress_fn``, as in
+Brax.
 
 Nothing here touches files, the CLI or Rerun: checkpoints go through the ``checkpoint_fn`` callback, and
-resuming takes the state it wrote back (``resume``).
+resuming takes the state it wrote back (``restore_fn``).
 
 Randomness: seed s of a run draws its initialization from ``fold_in(PRNGKey(config.seed), s)`` and epoch e's
 initial states from ``fold_in(fold_in(that, 1), e)``, so a run resumed from any checkpoint replays exactly
@@ -20,9 +29,8 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import threading
 import time
-from typing import Callable, NamedTuple, Sequence
+from typing import Callable, Mapping, NamedTuple, Sequence
 
 import equinox as eqx
 import jax
@@ -33,8 +41,8 @@ import optax
 from youla_mjx import aot, certificate, cost, plant as plant_lib, sharding
 from youla_mjx.cost import CostWeights
 from youla_mjx.model import CartPole
-from youla_mjx.policies import LEARNABLE, POLICIES, Context, make_context, make_policy, count_params
-from youla_mjx.rollout import DIVERGENCE_BOUND, diverged, rollout
+from youla_mjx.policies import POLICIES, Context, make_context, make_policy, count_params
+from youla_mjx.rollout import DIVERGENCE_BOUND, diverged, rollout, rollouts
 
 EVAL_KEY_OFFSET = 1_000_003
 LOSS_THRESHOLD = 3.0  # the paper's sample-efficiency measure: first epoch with loss below 3.0
@@ -238,40 +246,53 @@ class Problem:
         return plant_lib.index_variants(self.pool, self.pool_axes, idx), self.pool_axes
 
     # cost --------------------------------------------------------------------------------------------
-    def rollout_cost(self, policy, x0, pparams, n_steps=None):
-        tr = rollout(policy, self.ctx, self.plant, pparams, x0, n_steps or self.n_steps, remat=self.config.remat,
-                     bound=self.config.divergence_bound, unroll=self.config.unroll)
-        return cost.trajectory_cost(tr.x, tr.u, self.plant.dt, self.task, self.plant.tip_length(pparams),
-                                    self.weights)
+    def _joint(self, policies, x0s, pparams, p_axes, n_steps, **kw):
+        """Rollouts of every policy from the same ``x0s`` (B, 4) in one loop, each rollout b on plant
+        ``pparams`` (batched over B along ``p_axes``, or shared); returns ``(trajectories, tip lengths)``."""
+        C = len(policies)
+        joint = pparams if p_axes is None else plant_lib.concat_variants([pparams] * C, p_axes)
+        trs = rollouts([(p, x0s) for p in policies], self.ctx, self.plant, joint, n_steps, p_axes=p_axes,
+                       bound=self.config.divergence_bound, unroll=self.config.unroll, **kw)
+        L = (self.plant.tip_length(pparams) if p_axes is None
+             else jax.vmap(self.plant.tip_length, in_axes=(p_axes,))(pparams))
+        return trs, L
+
+    def batch_losses(self, policies, x0s, pparams, p_axes=None):
+        """Per policy, the mean over the batch of sum_k l(x_k, u_k) dt + gamma_T ||x_N||^2 (``reference``:
+        gamma_T = 0); shape (len(policies),). All rollouts run in one loop (``rollout.rollouts``)."""
+        trs, L = self._joint(policies, x0s, pparams, p_axes, self.n_steps, remat=self.config.remat)
+        cost_fn = jax.vmap(cost.trajectory_cost, in_axes=(0, 0, None, None, None if p_axes is None else 0, None))
+        return jnp.stack([jnp.mean(cost_fn(tr.x, tr.u, self.plant.dt, self.task, L, self.weights)) for tr in trs])
 
     def batch_loss(self, policy, x0s, pparams, p_axes=None):
-        """Mean over the batch of sum_k l(x_k, u_k) dt + gamma_T ||x_N||^2 (``reference``: gamma_T = 0)."""
-        costs = jax.vmap(self.rollout_cost, in_axes=(None, 0, p_axes))(policy, x0s, pparams)
-        return jnp.mean(costs)
+        """:meth:`batch_losses` of one policy (a scalar)."""
+        return self.batch_losses([policy], x0s, pparams, p_axes)[0]
 
-    def evaluate(self, policy, x0s=None, pparams=None, p_axes=None, n_show=4):
-        """Held-out metrics on ``x0s`` (default: the fixed eval set) over goal_factor x the horizon.
+    def evaluate(self, policies, x0s=None, pparams=None, p_axes=None, n_show=4):
+        """Held-out metrics of every policy on ``x0s`` (default: the fixed eval set) over goal_factor x the
+        horizon, all rollouts in one loop.
 
-        Returns ``(metrics, show)``: metrics ``cost`` (mean training-horizon cost), ``collision_rate``,
-        ``goal_rate``, ``diverged_rate``; ``show``: the first ``n_show`` trajectories (x, u, xhat).
+        Returns one ``(metrics, show)`` per policy: metrics ``cost`` (mean training-horizon cost),
+        ``collision_rate``, ``goal_rate``, ``diverged_rate``; ``show``: the first ``n_show`` trajectories
+        (x, u, xhat).
         """
         x0s = self.eval_x0 if x0s is None else x0s
         pparams = self.nominal_params if pparams is None else pparams
         N = self.n_steps
+        trs, L = self._joint(policies, x0s, pparams, p_axes, self.n_eval_steps)
+        l_ax = None if p_axes is None else 0
 
-        def one(x0, pp):
-            tr = rollout(policy, self.ctx, self.plant, pp, x0, self.n_eval_steps, bound=self.config.divergence_bound,
-                         unroll=self.config.unroll)
-            L = self.plant.tip_length(pp)
-            c = cost.trajectory_cost(tr.x[:N + 1], tr.u[:N], self.plant.dt, self.task, L, self.weights)
-            return (c, cost.collided(tr.x, self.task, L), cost.reached_goal(tr.x, self.plant.dt),
-                    diverged(tr, self.config.divergence_bound), tr)
+        def one(x, u, tip):
+            c = cost.trajectory_cost(x[:N + 1], u[:N], self.plant.dt, self.task, tip, self.weights)
+            return c, cost.collided(x, self.task, tip), cost.reached_goal(x, self.plant.dt)
 
-        c, col, goal, div, tr = jax.vmap(one, in_axes=(0, p_axes))(x0s, pparams)
-        metrics = {"cost": jnp.mean(c), "collision_rate": jnp.mean(col), "goal_rate": jnp.mean(goal),
-                   "diverged_rate": jnp.mean(div)}
-        show = {"x": tr.x[:n_show], "u": tr.u[:n_show], "xhat": tr.xhat[:n_show]}
-        return metrics, show
+        out = []
+        for tr in trs:
+            c, col, goal = jax.vmap(one, in_axes=(0, 0, l_ax))(tr.x, tr.u, L)
+            metrics = {"cost": jnp.mean(c), "collision_rate": jnp.mean(col), "goal_rate": jnp.mean(goal),
+                       "diverged_rate": jnp.mean(diverged(tr, self.config.divergence_bound))}
+            out.append((metrics, {"x": tr.x[:n_show], "u": tr.u[:n_show], "xhat": tr.xhat[:n_show]}))
+        return out
 
 
 # optax >= 0.2.5 names it optax.tree.norm (optax.global_norm warns there); older releases only have the latter
@@ -287,14 +308,18 @@ def make_optimizer(lr: float, clip_norm: float | None = None):
     return optax.apply_if_finite(inner, max_consecutive_errors=2 ** 30)
 
 
-def init_policies(problem: Problem, n_seeds: int | None = None):
-    """Per-seed policies stacked along a leading axis: ``(params, static)`` from ``eqx.partition``."""
+def init_policies(problem: Problem, n_seeds: int | None = None, policy: str | None = None,
+                  policy_kwargs: tuple | None = None):
+    """Per-seed policies of class ``policy`` (default ``problem.config.policy``) stacked along a leading axis:
+    ``(params, static)`` from ``eqx.partition``. Seed s is initialized from ``fold_in(seed_key(s), 0)``, the
+    same key for every class. A class without parameters (``lqr``) gets ``params`` without array leaves."""
     cfg = problem.config
     S = n_seeds or cfg.seeds
-    kwargs = dict(cfg.policy_kwargs)
+    name = policy or cfg.policy
+    kwargs = dict(cfg.policy_kwargs if policy_kwargs is None else policy_kwargs)
 
     def make(s):
-        return make_policy(cfg.policy, key=jax.random.fold_in(problem.seed_key(s), 0), **kwargs)
+        return make_policy(name, key=jax.random.fold_in(problem.seed_key(s), 0), **kwargs)
 
     stacked = eqx.filter_vmap(make)(jnp.arange(S))
     params, static = eqx.partition(stacked, eqx.is_inexact_array)
@@ -311,85 +336,112 @@ def init_state(problem: Problem, params) -> TrainState:
     return TrainState(params, opt_state, jnp.zeros((), jnp.int32), nan, nan, jnp.zeros((E, S), bool))
 
 
-def make_train_chunk(problem: Problem, static, plan: "sharding.Plan | None" = None):
-    """A jitted ``(state, n) -> state`` that runs ``n <= config.chunk`` epochs for all seeds.
+def make_train_chunk(problem: Problem, statics: Mapping[str, object], plan: "sharding.Plan | None" = None):
+    """A jitted ``(states, n) -> states`` that runs ``n <= config.chunk`` epochs of every class in
+    ``statics`` (``{policy: static part}``) for all seeds; ``states``: ``{policy: TrainState}``, all at one
+    epoch.
+
+    One program for all classes: in each seed's epoch every class's rollouts share one loop
+    (``Problem.batch_losses``: the plant runs once per step over all of them), the loss is the sum of the
+    class losses, and since the classes' parameters are disjoint, each class's gradient is its own. Each class
+    keeps its own optimizer state, and ``optax.apply_if_finite`` decides per class and seed, so a class whose
+    loss or gradient goes non-finite leaves the others' updates as they would be without it.
 
     ``n`` is a traced argument, so every chunk -- a short last one, or one after a resume -- reuses one
     compiled program (no recompiles), and each epoch computes exactly what it would in any other chunking.
-    ``plan`` (``youla_mjx.sharding``) spreads seeds or the batch over devices; pass a state placed by
+    ``plan`` (``youla_mjx.sharding``) spreads seeds or the batch over devices; pass states placed by
     ``plan.place``.
     """
+    names = tuple(statics)
     cfg = problem.config
     opt = make_optimizer(cfg.lr, cfg.clip_norm)
 
-    def seed_epoch(params, opt_state, s, epoch):
+    def seed_epoch(params, opt_states, s, epoch):
         key = problem.seed_key(s)
         x0s = problem.epoch_x0(key, epoch)
         if plan is not None:
             x0s = plan.constrain_batch(x0s)
         pp, axes = problem.epoch_plant_params(key, epoch)
 
-        def loss_fn(p):
-            return problem.batch_loss(eqx.combine(p, static), x0s, pp, axes)
+        def loss_fn(ps):
+            losses = problem.batch_losses([eqx.combine(p, statics[n]) for n, p in zip(names, ps)], x0s, pp, axes)
+            return jnp.sum(losses), losses
 
-        loss, grads = jax.value_and_grad(loss_fn)(params)
-        updates, new_opt = opt.update(grads, opt_state, params)
-        new_params = optax.apply_updates(params, updates)
-        gnorm = _tree_norm(grads)
-        skipped = ~(jnp.isfinite(gnorm) & jnp.isfinite(loss))
-        return new_params, new_opt, loss, gnorm, skipped
+        (_, losses), grads = jax.value_and_grad(loss_fn, has_aux=True)(params)
+        out = []
+        for p, o, g, loss in zip(params, opt_states, grads, losses):
+            updates, new_o = opt.update(g, o, p)
+            gnorm = _tree_norm(g)
+            out.append((optax.apply_updates(p, updates), new_o, loss, gnorm,
+                        ~(jnp.isfinite(gnorm) & jnp.isfinite(loss))))
+        return tuple(out)
 
     seeds = jnp.arange(cfg.seeds)
 
-    @jax.jit
-    def chunk(state: TrainState, n):
-        def body(i, st: TrainState):
-            e = st.epoch
-            p, o, loss, g, sk = jax.vmap(seed_epoch, in_axes=(0, 0, 0, None))(st.params, st.opt_state, seeds, e)
-            return TrainState(p, o, e + 1, st.loss.at[e].set(loss), st.grad_norm.at[e].set(g),
-                              st.skipped.at[e].set(sk))
+    def body(_, states):
+        e = states[names[0]].epoch
+        outs = jax.vmap(seed_epoch, in_axes=(0, 0, 0, None))(
+            tuple(states[n].params for n in names), tuple(states[n].opt_state for n in names), seeds, e)
+        return {n: TrainState(p, o, e + 1, states[n].loss.at[e].set(loss), states[n].grad_norm.at[e].set(g),
+                              states[n].skipped.at[e].set(sk))
+                for n, (p, o, loss, g, sk) in zip(names, outs)}
 
+    @jax.jit
+    def chunk(states, n):
         if plan is None:
-            return jax.lax.fori_loop(0, n, body, state)
-        out = jax.lax.fori_loop(0, n, lambda i, st: plan.constrain_state(body(i, st)), plan.constrain_state(state))
-        return plan.output_state(out)
+            return jax.lax.fori_loop(0, n, body, states)
+        constrain = lambda sts: {k: plan.constrain_state(v) for k, v in sts.items()}
+        out = jax.lax.fori_loop(0, n, lambda i, st: constrain(body(i, st)), constrain(states))
+        return {k: plan.output_state(v) for k, v in out.items()}
 
     return chunk
 
 
-def make_evaluator(problem: Problem, static, n_show=4):
-    """A jitted ``params (stacked) -> (metrics per seed, show per seed, margin, residual)``."""
-    cfg = problem.config
-    probe = make_policy(cfg.policy, key=jax.random.PRNGKey(0), **dict(cfg.policy_kwargs))
-    form = certificate.resolve_form(probe, problem.plant)
-    margin = certificate.margin_fn(static, problem.ctx, problem.plant, form=form)
+def make_evaluator(problem: Problem, statics: Mapping[str, object], n_show=4):
+    """``(evaluate, forms)``: a jitted ``params -> {policy: {"metrics", "show", "jacobian", "residual"}}``
+    for every class of ``statics`` (``params``: ``{policy: arrays stacked over seeds}``; a class without
+    parameters evaluates the same on every seed), and ``{policy: certificate form}``.
+
+    One program for all classes: their held-out rollouts share one loop (``Problem.evaluate``) and each
+    seed's closed loops are linearized at the origin (``certificate.jacobians_many``: the true plant once). The eigenvalues are left to
+    the host (``certificate.verdict``, LAPACK in float64), as ``youla certify`` computes them."""
+    names = tuple(statics)
+    forms = {n: certificate.resolve_form(statics[n], problem.plant) for n in names}
+    seeds = jnp.arange(problem.config.seeds)
 
     @jax.jit
     def evaluate(params):
-        def one(p):
-            m, show = problem.evaluate(eqx.combine(p, static), n_show=n_show)
-            mg, res = margin(p, problem.nominal_params)
-            return m, show, mg, res
+        def one(ps, s):
+            policies = [eqx.combine(ps[n], statics[n]) for n in names]
+            jacs = certificate.jacobians_many(policies, problem.ctx, problem.plant, problem.nominal_params,
+                                              [forms[n] for n in names])
+            return {n: {"metrics": m, "show": show, "jacobian": J, "residual": res}
+                    for n, (m, show), (J, res, _) in zip(names, problem.evaluate(policies, n_show=n_show), jacs)}
 
-        return jax.vmap(one)(params)
+        return jax.vmap(one)(params, seeds)
 
-    return evaluate, form
+    return evaluate, forms
 
 
-def lqr_losses(problem: Problem, epoch: int):
-    """Loss of u = K x on each seed's training batch of ``epoch`` (the bar a trained seed must beat)."""
-    lqr = make_policy("lqr", key=None)
+def reference_losses(problem: Problem, policies: Sequence, epoch: int) -> np.ndarray:
+    """Loss of each of ``policies`` (no trained parameters) on each seed's training batch of ``epoch``;
+    shape ``(len(policies), S)``, float64. All of them in one loop per seed."""
 
     @jax.jit
     def f():
         def one(s):
             key = problem.seed_key(s)
             pp, axes = problem.epoch_plant_params(key, epoch)
-            return problem.batch_loss(lqr, problem.epoch_x0(key, epoch), pp, axes)
+            return problem.batch_losses(list(policies), problem.epoch_x0(key, epoch), pp, axes)
 
         return jax.vmap(one)(jnp.arange(problem.config.seeds))
 
-    return np.asarray(f(), np.float64)
+    return np.asarray(f(), np.float64).T
+
+
+def lqr_losses(problem: Problem, epoch: int) -> np.ndarray:
+    """Loss of u = K x on each seed's training batch of ``epoch`` (the bar a trained seed must beat)."""
+    return reference_losses(problem, [make_policy("lqr", key=None)], epoch)[0]
 
 
 def nonfinite_diagnostics(problem: Problem, static, params_seed, seed: int, epoch: int) -> dict:
@@ -438,42 +490,23 @@ def _first_below(curve, thr):
     return int(idx[0]) + 1 if idx.size else None
 
 
-@dataclasses.dataclass
-class Prepared:
-    """What :func:`train` compiles and computes before its first epoch, built by :func:`prepare`.
-
-    ``prepare`` can run in another thread while an earlier class trains (``youla compare`` does this): XLA
-    compiles outside the GIL, so the next class's programs are ready when it starts. ``prepare_s``: the wall
-    time ``prepare`` took (tracing, compiling, the LQR reference losses).
-    """
-
-    config: TrainConfig
-    problem: Problem
-    n_show: int
-    static: object = None
-    state: TrainState | None = None        # the initial state, placed (:func:`place`)
-    plan: "sharding.Plan | None" = None
-    chunk_fn: Callable | None = None
-    evaluate: Callable | None = None
-    lqr: np.ndarray | None = None          # LQR's loss on each seed's last training batch
-    prepare_s: float = 0.0
-    programs: dict = dataclasses.field(default_factory=dict)  # {program: how aot.load_or_export made it}
-
-
-EVALUATION_LOCK = threading.Lock()
-"""Held by :func:`train` around every evaluation (held-out rollouts and the stability certificate, and the
-``lqr`` row) until its outputs are ready, so that runs in several threads of one process evaluate one at a
-time. Several such evaluations executing at once hang jaxlib 0.10.2's CPU client: every thread waits for its
-result and no XLA thread has work (``scripts/hang_probe.py`` reproduces it with two threads evaluating the
-same youla evaluator; the rollout alone or the certificate alone does not hang; docs/benchmarks.md).
-Training chunks, which never hung side by side, are not serialized. Code that calls a :class:`Prepared`'s
-``evaluate`` itself, beside runs in other threads, should go through :func:`evaluate_alone`."""
-
-
-def evaluate_alone(evaluate: Callable, *args):
-    """``evaluate(*args)`` holding :data:`EVALUATION_LOCK` until its outputs are ready."""
-    with EVALUATION_LOCK:
-        return jax.block_until_ready(evaluate(*args))
+def check_classes(configs) -> tuple[TrainConfig, ...]:
+    """The configs of the classes of one run, validated: at least one, distinct policies, and equal in every
+    field but ``policy`` and ``policy_kwargs`` (they share the problem: plant, task, seeds, batches)."""
+    configs = (configs,) if isinstance(configs, TrainConfig) else tuple(configs)
+    if not configs:
+        raise ValueError("policies: give at least one policy class")
+    configs = tuple(c.validate() for c in configs)
+    names = [c.policy for c in configs]
+    if len(set(names)) != len(names):
+        raise ValueError(f"policies: each class once, got {', '.join(names)}")
+    shared = [f.name for f in dataclasses.fields(TrainConfig) if f.name not in ("policy", "policy_kwargs")]
+    for c in configs[1:]:
+        diff = [f for f in shared if getattr(c, f) != getattr(configs[0], f)]
+        if diff:
+            raise ValueError(f"configs: the classes of one run differ only in policy and policy_kwargs; "
+                             f"'{c.policy}' differs from '{configs[0].policy}' in {', '.join(diff)}")
+    return configs
 
 
 def mjb_sha256(mj) -> str:
@@ -487,11 +520,13 @@ def mjb_sha256(mj) -> str:
     return hashlib.sha256(mjb.tobytes()).hexdigest()
 
 
-def describe(problem: Problem) -> dict:
-    """What a run's programs are a function of, besides the code (``aot.fingerprint``): the whole config, the
-    compiled model (its MJB bytes), the task and the dtype."""
-    return {"config": dataclasses.asdict(problem.config), "model_mjb_sha256": mjb_sha256(problem.cartpole.mj),
-            "phys": repr(problem.cartpole.phys), "task": repr(problem.task), "dtype": str(problem.dtype)}
+def describe(problem: Problem, configs: Sequence[TrainConfig] | None = None) -> dict:
+    """What a run's programs are a function of, besides the code (``aot.fingerprint``): the configs of its
+    classes (default: the problem's), the compiled model (its MJB bytes), the task and the dtype."""
+    configs = [problem.config] if configs is None else list(configs)
+    return {"config": dataclasses.asdict(configs[0]), "classes": [dataclasses.asdict(c) for c in configs[1:]],
+            "model_mjb_sha256": mjb_sha256(problem.cartpole.mj), "phys": repr(problem.cartpole.phys),
+            "task": repr(problem.task), "dtype": str(problem.dtype)}
 
 
 def place(state: TrainState, plan: "sharding.Plan | None") -> TrainState:
@@ -501,177 +536,279 @@ def place(state: TrainState, plan: "sharding.Plan | None") -> TrainState:
     return plan.place(state) if plan is not None else jax.device_put(state, jax.devices()[0])
 
 
-def stored_chunk(problem: Problem, chunk_fn, state: TrainState, store: "aot.ProgramStore", description=None):
-    """``(chunk, how)``: the training chunk through ``aot.load_or_export`` (traced once per config and code).
-    ``description``: ``describe(problem)`` when the caller has it already."""
-    return aot.load_or_export(chunk_fn, (state, jnp.int32(1)), store=store, name="train_chunk",
-                              description=description or describe(problem), out_tree=jax.tree.structure(state))
+def stored_chunk(chunk_fn, states: Mapping[str, TrainState], store: "aot.ProgramStore", description: dict):
+    """``(chunk, how)``: a training chunk through ``aot.load_or_export`` (traced once per description and
+    code). ``description``: what the program is a function of (:func:`describe`, the classes trained)."""
+    return aot.load_or_export(chunk_fn, (dict(states), jnp.int32(1)), store=store, name="train_chunk",
+                              description=description, out_tree=jax.tree.structure(dict(states)))
 
 
-def prepare(config: TrainConfig, cartpole: CartPole, *, n_show: int = 4, precompile: bool = True,
-            store: "aot.ProgramStore | None" = None) -> Prepared:
-    """Build the problem, the initial state and the compiled programs of a run (see :class:`Prepared`).
+@dataclasses.dataclass
+class Prepared:
+    """What :func:`train_classes` builds and compiles before its first epoch, made by :func:`prepare`.
+
+    ``statics``: ``{policy: static part}`` of every class; ``fixed``: ``{policy: params}`` of the classes
+    without parameters (nothing to train: ``lqr``); ``states``: ``{policy: initial TrainState}`` (placed) of
+    the others. ``evaluate`` evaluates every class in one program; :meth:`chunk_for` gives the one program
+    that trains a set of classes (the set of all trained classes is made here; a resumed run whose classes
+    stand at different epochs trains each set at one epoch apart). ``references``: ``{"lqr": LQR's loss on
+    each seed's last training batch (the failure bar), policy: loss of each fixed class}``.
+    """
+
+    configs: tuple
+    problem: Problem
+    n_show: int
+    statics: dict
+    fixed: dict
+    states: dict
+    plan: "sharding.Plan | None" = None
+    evaluate: Callable | None = None
+    forms: dict = dataclasses.field(default_factory=dict)
+    references: dict | None = None
+    prepare_s: float = 0.0
+    programs: dict = dataclasses.field(default_factory=dict)  # {program: how aot.load_or_export made it}
+    store: "aot.ProgramStore | None" = None
+    _chunks: dict = dataclasses.field(default_factory=dict)
+
+    def description(self) -> dict:
+        desc = describe(self.problem, self.configs)
+        return desc if self.plan is None else {**desc, "plan": self.plan.describe()}
+
+    def chunk_for(self, names: Sequence[str]):
+        """The compiled training chunk of the classes ``names`` (made once, through the store if any)."""
+        names = tuple(n for n in self.states if n in set(names))
+        if names not in self._chunks:
+            fn = make_train_chunk(self.problem, {n: self.statics[n] for n in names}, self.plan)
+            if self.store is not None:
+                key = "train_chunk" if names == tuple(self.states) else f"train_chunk[{','.join(names)}]"
+                fn, self.programs[key] = stored_chunk(
+                    fn, {n: self.states[n] for n in names}, self.store,
+                    {**self.description(), "trained": list(names)})
+            self._chunks[names] = fn
+        return self._chunks[names]
+
+    def params(self, states: Mapping[str, TrainState]) -> dict:
+        """The evaluator's argument: the fixed classes' params and the trained ones' from ``states``."""
+        return {**self.fixed, **{n: st.params for n, st in states.items()}}
+
+    def precompile(self) -> None:
+        """Lower and compile the training chunk of every trained class and the evaluator now (JAX keeps the
+        executables: the run's first calls only look them up) and compute the reference losses; the time is
+        added to ``prepare_s``."""
+        t0 = time.perf_counter()
+        if self.states:
+            self.chunk_for(self.states).lower(self.states, jnp.int32(1)).compile()
+        self.evaluate.lower(self.params(self.states)).compile()
+        self.references = self.compute_references()
+        self.prepare_s += time.perf_counter() - t0
+
+    def compute_references(self) -> dict:
+        names = list(self.fixed)
+        pols = [make_policy("lqr", key=None)] + [eqx.combine(jax.tree.map(lambda a: a[0], self.fixed[n]),
+                                                             self.statics[n]) for n in names]
+        losses = reference_losses(self.problem, pols, self.problem.config.epochs - 1)
+        return {"lqr": losses[0], **dict(zip(names, losses[1:]))}
+
+
+def prepare(configs: TrainConfig | Sequence[TrainConfig], cartpole: CartPole, *, n_show: int = 4,
+            precompile: bool = True, store: "aot.ProgramStore | None" = None) -> Prepared:
+    """Build the problem, the initial states and the compiled programs of a run of one or more classes
+    (see :class:`Prepared`; ``configs`` as :func:`check_classes`).
 
     With ``precompile`` the training chunk and the evaluator are lowered and compiled now, ahead of time, for
-    the initial state's types (JAX keeps the executables, so :func:`train`'s first calls only look them up),
-    and the LQR reference losses are computed; otherwise they compile at their first call, inside ``train``.
+    the initial states' types (JAX keeps the executables, so :func:`train_classes`' first calls only look
+    them up), and the reference losses are computed; otherwise they compile at their first call.
     ``store`` (``youla_mjx.aot``): keep the traced programs between processes, so that a later run of the
-    same config, code and device layout skips tracing them (with several processes too: each reads its own
+    same configs, code and device layout skips tracing them (with several processes too: each reads its own
     store, and one that traces again builds the same program).
     """
     t0 = time.perf_counter()
-    cfg = config.validate()
+    configs = check_classes(configs)
+    cfg = configs[0]
     problem = Problem(cfg, cartpole)
-    if cfg.policy == "lqr":
-        return Prepared(cfg, problem, n_show, prepare_s=time.perf_counter() - t0)
-    params, static = init_policies(problem)
-    plan = sharding.plan(cfg.seeds, cfg.batch)  # None on one device
-    state = place(init_state(problem, params), plan)
-    chunk_fn = make_train_chunk(problem, static, plan)
-    evaluate, _ = make_evaluator(problem, static, n_show)
-    programs = {}
+    statics, fixed, trained = {}, {}, {}
+    for c in configs:
+        params, statics[c.policy] = init_policies(problem, policy=c.policy, policy_kwargs=c.policy_kwargs)
+        (trained if jax.tree.leaves(params) else fixed)[c.policy] = params
+    plan = sharding.plan(cfg.seeds, cfg.batch) if trained else None  # None on one device
+    states = {n: place(init_state(problem, p), plan) for n, p in trained.items()}
+    prep = Prepared(configs, problem, n_show, statics, fixed, states, plan, store=store)
+    prep.evaluate, prep.forms = make_evaluator(problem, statics, n_show)
+    params = prep.params(states)
     if store is not None:
-        desc = describe(problem) if plan is None else {**describe(problem), "plan": plan.describe()}
-        chunk_fn, programs["train_chunk"] = stored_chunk(problem, chunk_fn, state, store, desc)
-        evaluate, programs["evaluate"] = aot.load_or_export(evaluate, (state.params,), store=store, name="evaluate",
-                                                            description={**desc, "n_show": n_show})
-    lqr = None
+        prep.evaluate, prep.programs["evaluate"] = aot.load_or_export(
+            prep.evaluate, (params,), store=store, name="evaluate",
+            description={**prep.description(), "n_show": n_show})
+    prep.prepare_s = time.perf_counter() - t0
     if precompile:
-        chunk_fn.lower(state, jnp.int32(1)).compile()
-        evaluate.lower(state.params).compile()
-        lqr = lqr_losses(problem, cfg.epochs - 1)
-    return Prepared(cfg, problem, n_show, static, state, plan, chunk_fn, evaluate, lqr, time.perf_counter() - t0,
-                    programs)
+        prep.precompile()
+    return prep
+
+
+def _history() -> dict:
+    return {"epochs": [], "cost": [], "collision_rate": [], "goal_rate": [], "certified": [], "stability_margin": []}
+
+
+def train_classes(configs: Sequence[TrainConfig], cartpole: CartPole, *, progress_fn: Callable | None = None,
+                  checkpoint_fn: Callable | None = None, restore_fn: Callable | None = None,
+                  should_stop: Callable[[], bool] | None = None, n_show: int = 4,
+                  prepared: Prepared | None = None) -> list[TrainResult]:
+    """Train ``config.seeds`` seeds of every class of ``configs`` in one compiled program (see the module
+    docstring and :func:`make_train_chunk`); returns one :class:`TrainResult` per config, in order.
+
+    ``progress_fn(event: dict)`` receives ``{"kind": "train", "policy", "epochs": (n,), "loss": (n, S),
+    "grad_norm": (n, S), "skipped": (n, S)}`` per class after every chunk and ``{"kind": "eval", "policy",
+    "epoch", metric: (S,)}`` per class after every evaluation (``"diagnostic"`` events with ``debug_nans``).
+    ``checkpoint_fn(policy, state, eval_history)`` is called for each trained class at every evaluation and at
+    the end; ``restore_fn(policy, template_state)`` may return a saved ``(state, eval_history)`` (same
+    structure as the template) to continue from. ``should_stop()`` is polled between chunks (e.g. SIGINT):
+    the run then checkpoints every class and returns early, each result with ``state`` set and ``seeds``
+    empty. ``prepared``: the output of :func:`prepare` for the same configs; by default it is made here,
+    compiling at first use. ``TrainResult.wall_s`` is the whole run's, counted from here (work done in
+    ``prepare`` ahead of the call is in ``TrainResult.prepare_s``).
+    """
+    t_start = time.perf_counter()
+    configs = check_classes(configs)
+    if prepared is None:
+        prepared = prepare(configs, cartpole, n_show=n_show, precompile=False)
+    elif prepared.configs != configs or prepared.n_show != n_show:
+        raise ValueError("prepared: made for other configs or n_show (trainer.prepare(configs, ...) of this run)")
+    problem, cfg = prepared.problem, configs[0]
+    emit = progress_fn or (lambda event: None)
+    states = dict(prepared.states)
+    histories = {n: None for n in states}
+    if restore_fn is not None:
+        for n in states:
+            restored = restore_fn(n, states[n])
+            if restored is not None:
+                st, histories[n] = restored
+                states[n] = place(st, prepared.plan)
+    histories = {n: h or _history() for n, h in histories.items()}
+    diagnostics = {n: [] for n in prepared.statics}
+    chunk_len = 1 if cfg.debug_nans else cfg.chunk
+    dt = problem.plant.dt
+
+    def run_eval(record: Sequence[str]) -> dict:
+        """Every class evaluated (one program); ``record``: the classes whose history takes it."""
+        out = jax.block_until_ready(prepared.evaluate(prepared.params(states)))
+        recs = {}
+        for n, o in out.items():
+            certified, margin, residual = certificate.verdict(prepared.statics[n], o["jacobian"], o["residual"],
+                                                              prepared.forms[n], dt)
+            recs[n] = {"cost": np.asarray(o["metrics"]["cost"]),
+                       "collision_rate": np.asarray(o["metrics"]["collision_rate"]),
+                       "goal_rate": np.asarray(o["metrics"]["goal_rate"]), "certified": certified,
+                       "stability_margin": margin, "equilibrium_residual": residual,
+                       "show": {k: np.asarray(v) for k, v in o["show"].items()}}
+        for n in record:
+            e, h = int(states[n].epoch), histories[n]
+            if not h["epochs"] or h["epochs"][-1] != e:
+                h["epochs"].append(e)
+                for k in ("cost", "collision_rate", "goal_rate", "certified", "stability_margin"):
+                    h[k].append(np.asarray(recs[n][k]).tolist())
+            emit({"kind": "eval", "policy": n, "epoch": e, **{k: v for k, v in recs[n].items() if k != "show"}})
+        return recs
+
+    def checkpoint(names):
+        if checkpoint_fn is not None:
+            for n in names:
+                checkpoint_fn(n, states[n], histories[n])
+
+    stopped = False
+    while not stopped:
+        pending = {n: int(st.epoch) for n, st in states.items() if int(st.epoch) < cfg.epochs}
+        if not pending:
+            break
+        epoch = min(pending.values())
+        group = [n for n, e in pending.items() if e == epoch]  # the classes at the lowest epoch train together
+        target = min([e for e in pending.values() if e > epoch] + [cfg.epochs])  # until the next ones join
+        chunk_fn = prepared.chunk_for(group)
+        while epoch < target:
+            n = min(chunk_len, target - epoch, cfg.eval_every - epoch % cfg.eval_every)
+            before = {g: states[g] for g in group}
+            states.update(chunk_fn(before, jnp.int32(n)))
+            new_epoch = int(states[group[0]].epoch)
+            for g in group:
+                st = states[g]
+                skipped = np.asarray(st.skipped[epoch:new_epoch])
+                emit({"kind": "train", "policy": g, "epochs": np.arange(epoch + 1, new_epoch + 1),
+                      "loss": np.asarray(st.loss[epoch:new_epoch]), "grad_norm": np.asarray(st.grad_norm[epoch:new_epoch]),
+                      "skipped": skipped})
+                if cfg.debug_nans:
+                    for s in np.flatnonzero(skipped.any(0)):
+                        d = nonfinite_diagnostics(problem, prepared.statics[g],
+                                                  jax.tree.map(lambda a: a[s], before[g].params), int(s), epoch)
+                        diagnostics[g].append(d)
+                        emit({"kind": "diagnostic", "policy": g, **d})
+            epoch = new_epoch
+            if epoch % cfg.eval_every == 0 and epoch < cfg.epochs:
+                run_eval(group)
+                checkpoint(group)
+            if should_stop is not None and should_stop() and epoch < cfg.epochs:
+                stopped = True
+                break
+    if stopped:
+        checkpoint(states)
+        wall = time.perf_counter() - t_start
+        return [TrainResult(c.policy, _n_params(prepared, c.policy, states), [], histories.get(c.policy, {}), {},
+                            wall, states.get(c.policy), diagnostics[c.policy], prepared.prepare_s, prepared.programs)
+                for c in configs]
+
+    recs = run_eval(list(states))
+    checkpoint(states)
+    refs = prepared.references if prepared.references is not None else prepared.compute_references()
+    for n in prepared.fixed:  # nothing trained: one evaluation, at epoch 0
+        emit({"kind": "eval", "policy": n, "epoch": 0, **{k: v for k, v in recs[n].items() if k != "show"}})
+    wall = time.perf_counter() - t_start
+    t = np.arange(problem.n_eval_steps + 1) * dt
+    results = []
+    for c in configs:
+        n = c.policy
+        rec, bar = recs[n], refs["lqr"]
+        if n in states:
+            st = states[n]
+            loss, gnorm, skipped = (np.asarray(st.loss, np.float64), np.asarray(st.grad_norm, np.float64),
+                                    np.asarray(st.skipped))
+            finals, history = loss[-1], histories[n]
+        else:
+            E = 0
+            loss = gnorm = np.zeros((E, cfg.seeds))
+            skipped = np.zeros((E, cfg.seeds), bool)
+            finals, history = refs[n], {"epochs": [0]}
+        seeds = []
+        for s in range(cfg.seeds):
+            final = float(finals[s])
+            failure = None
+            if not np.isfinite(final):
+                failure = "final loss is not finite"
+            elif final > bar[s]:
+                failure = f"final loss {final:.4g} above the LQR-only loss {bar[s]:.4g}"
+            seeds.append(SeedResult(
+                seed=s, final_loss=final, loss_curve=loss[:, s].tolist(), grad_norm_curve=gnorm[:, s].tolist(),
+                eval_cost=float(rec["cost"][s]), collision_rate=float(rec["collision_rate"][s]),
+                goal_rate=float(rec["goal_rate"][s]), failed=failure is not None, failure=failure,
+                certified=bool(rec["certified"][s]), stability_margin=float(rec["stability_margin"][s]),
+                equilibrium_residual=float(rec["equilibrium_residual"][s]),
+                skipped_updates=int(skipped[:, s].sum()), epochs_to_3=_first_below(loss[:, s], LOSS_THRESHOLD),
+                lqr_loss=float(bar[s])))
+        results.append(TrainResult(n, _n_params(prepared, n, states), seeds, history, {"t": t, **rec["show"]},
+                                   wall, states.get(n), diagnostics[n], prepared.prepare_s, prepared.programs))
+    return results
+
+
+def _n_params(prepared: Prepared, name: str, states) -> int:
+    params = states[name].params if name in states else prepared.fixed[name]
+    return count_params(eqx.combine(jax.tree.map(lambda a: a[0], params), prepared.statics[name]))
 
 
 def train(config: TrainConfig, cartpole: CartPole, *, progress_fn: Callable | None = None,
           checkpoint_fn: Callable | None = None, restore_fn: Callable | None = None,
           should_stop: Callable[[], bool] | None = None, n_show: int = 4,
           prepared: Prepared | None = None) -> TrainResult:
-    """Train ``config.seeds`` seeds of ``config.policy`` (see module docstring).
-
-    ``progress_fn(event: dict)`` receives ``{"kind": "train", "policy", "epochs": (n,), "loss": (n, S),
-    "grad_norm": (n, S)}`` after every chunk and ``{"kind": "eval", "policy", "epoch", metric: (S,)}`` after
-    every evaluation (``"diagnostic"`` events with ``debug_nans``). ``checkpoint_fn(state, eval_history)``
-    is called at every evaluation and at the end; ``restore_fn(template_state)`` may return a saved
-    ``(state, eval_history)`` (same structure as the template) to continue from; ``should_stop()`` is polled between chunks (e.g. SIGINT):
-    the run then checkpoints and returns early with ``state`` set (``result.seeds`` empty). ``prepared``: the
-    output of :func:`prepare` for the same config (made ahead, e.g. in another thread); by default it is
-    made here, compiling at first use. ``TrainResult.wall_s`` counts from here, so work done in ``prepare``
-    ahead of the call is not in it (``TrainResult.prepare_s`` says how long that took).
-    """
-    t_start = time.perf_counter()
-    cfg = config.validate()
-    if prepared is None:
-        prepared = prepare(cfg, cartpole, n_show=n_show, precompile=False)
-    elif prepared.config != cfg or prepared.n_show != n_show:
-        raise ValueError("prepared: made for another config or n_show (trainer.prepare(config, ...) of this run)")
-    problem = prepared.problem
-    emit = progress_fn or (lambda event: None)
-    if cfg.policy == "lqr":
-        return dataclasses.replace(_evaluate_lqr(problem, emit, t_start, n_show), prepare_s=prepared.prepare_s)
-
-    static, plan, chunk_fn, evaluate = prepared.static, prepared.plan, prepared.chunk_fn, prepared.evaluate
-    state, history = prepared.state, None
-    if restore_fn is not None:
-        restored = restore_fn(state)
-        if restored is not None:
-            state, history = restored
-            state = place(state, plan)
-    history = history or {"epochs": [], "cost": [], "collision_rate": [], "goal_rate": [], "certified": [],
-                          "stability_margin": []}
-    diagnostics = []
-    chunk_len = 1 if cfg.debug_nans else cfg.chunk
-
-    def run_eval(st):
-        m, show, mg, res = evaluate_alone(evaluate, st.params)
-        e = int(st.epoch)
-        certified = (np.asarray(mg) < 0) & (np.asarray(res) <= certificate.EQUILIBRIUM_TOL)
-        rec = {"cost": np.asarray(m["cost"]), "collision_rate": np.asarray(m["collision_rate"]),
-               "goal_rate": np.asarray(m["goal_rate"]), "certified": certified,
-               "stability_margin": np.asarray(mg), "equilibrium_residual": np.asarray(res)}
-        if not history["epochs"] or history["epochs"][-1] != e:
-            history["epochs"].append(e)
-            for k in ("cost", "collision_rate", "goal_rate", "certified", "stability_margin"):
-                history[k].append(np.asarray(rec[k]).tolist())
-        emit({"kind": "eval", "policy": cfg.policy, "epoch": e, **{k: v for k, v in rec.items()}})
-        return rec, show
-
-    epoch = int(state.epoch)
-    stopped = False
-    while epoch < cfg.epochs:
-        n = min(chunk_len, cfg.epochs - epoch, cfg.eval_every - epoch % cfg.eval_every)
-        prev = state
-        state = chunk_fn(state, jnp.int32(n))
-        new_epoch = int(state.epoch)
-        loss = np.asarray(state.loss[epoch:new_epoch])
-        gn = np.asarray(state.grad_norm[epoch:new_epoch])
-        emit({"kind": "train", "policy": cfg.policy, "epochs": np.arange(epoch + 1, new_epoch + 1),
-              "loss": loss, "grad_norm": gn, "skipped": np.asarray(state.skipped[epoch:new_epoch])})
-        if cfg.debug_nans:
-            sk = np.asarray(state.skipped[epoch:new_epoch])
-            for s in np.flatnonzero(sk.any(0)):
-                d = nonfinite_diagnostics(problem, static, jax.tree.map(lambda a: a[s], prev.params), int(s), epoch)
-                diagnostics.append(d)
-                emit({"kind": "diagnostic", "policy": cfg.policy, **d})
-        epoch = new_epoch
-        if epoch % cfg.eval_every == 0 and epoch < cfg.epochs:
-            run_eval(state)
-            if checkpoint_fn:
-                checkpoint_fn(state, history)
-        if should_stop is not None and should_stop() and epoch < cfg.epochs:
-            stopped = True
-            break
-    if stopped:
-        if checkpoint_fn:
-            checkpoint_fn(state, history)
-        return TrainResult(cfg.policy, count_params(eqx.combine(jax.tree.map(lambda a: a[0], state.params), static)),
-                           [], history, {}, time.perf_counter() - t_start, state, diagnostics, prepared.prepare_s,
-                           prepared.programs)
-
-    rec, show = run_eval(state)
-    if checkpoint_fn:
-        checkpoint_fn(state, history)
-    lqr = prepared.lqr if prepared.lqr is not None else lqr_losses(problem, cfg.epochs - 1)
-    loss = np.asarray(state.loss, np.float64)
-    gnorm = np.asarray(state.grad_norm, np.float64)
-    skipped = np.asarray(state.skipped)
-    seeds = []
-    for s in range(cfg.seeds):
-        final = float(loss[-1, s])
-        failure = None
-        if not np.isfinite(final):
-            failure = "final loss is not finite"
-        elif final > lqr[s]:
-            failure = f"final loss {final:.4g} above the LQR-only loss {lqr[s]:.4g}"
-        seeds.append(SeedResult(
-            seed=s, final_loss=final, loss_curve=loss[:, s].tolist(), grad_norm_curve=gnorm[:, s].tolist(),
-            eval_cost=float(rec["cost"][s]), collision_rate=float(rec["collision_rate"][s]),
-            goal_rate=float(rec["goal_rate"][s]), failed=failure is not None, failure=failure,
-            certified=bool(rec["certified"][s]), stability_margin=float(rec["stability_margin"][s]),
-            equilibrium_residual=float(rec["equilibrium_residual"][s]), skipped_updates=int(skipped[:, s].sum()),
-            epochs_to_3=_first_below(loss[:, s], LOSS_THRESHOLD), lqr_loss=float(lqr[s])))
-    policy0 = eqx.combine(jax.tree.map(lambda a: a[0], state.params), static)
-    t = np.arange(problem.n_eval_steps + 1) * problem.plant.dt
-    rollouts = {"t": t, **{k: np.asarray(v) for k, v in show.items()}}
-    return TrainResult(cfg.policy, count_params(policy0), seeds, history, rollouts,
-                       time.perf_counter() - t_start, state, diagnostics, prepared.prepare_s, prepared.programs)
-
-
-def _evaluate_lqr(problem: Problem, emit, t_start, n_show) -> TrainResult:
-    """The ``lqr`` row: nothing to train; its loss on every seed's batches, held-out metrics, certificate."""
-    cfg = problem.config
-    lqr = make_policy("lqr", key=None)
-    with EVALUATION_LOCK:  # an evaluation only
-        m, show = jax.block_until_ready(jax.jit(lambda: problem.evaluate(lqr, n_show=n_show))())
-        cert = certificate.certify(lqr, problem.ctx, problem.plant, problem.nominal_params)
-        losses = lqr_losses(problem, cfg.epochs - 1)
-    seeds = [SeedResult(seed=s, final_loss=float(losses[s]), loss_curve=[], grad_norm_curve=[],
-                        eval_cost=float(m["cost"]), collision_rate=float(m["collision_rate"]),
-                        goal_rate=float(m["goal_rate"]), failed=False, failure=None, certified=cert.certified,
-                        stability_margin=cert.margin, equilibrium_residual=cert.equilibrium_residual,
-                        skipped_updates=0, epochs_to_3=None, lqr_loss=float(losses[s])) for s in range(cfg.seeds)]
-    emit({"kind": "eval", "policy": "lqr", "epoch": 0, "cost": np.full(cfg.seeds, float(m["cost"]))})
-    t = np.arange(problem.n_eval_steps + 1) * problem.plant.dt
-    rollouts = {"t": t, **{k: np.repeat(np.asarray(v)[None], cfg.seeds, 0) for k, v in show.items()}}
-    return TrainResult("lqr", 0, seeds, {"epochs": [0]}, rollouts, time.perf_counter() - t_start, None, [])
+    """One class: :func:`train_classes` of ``[config]``, with ``checkpoint_fn(state, eval_history)`` and
+    ``restore_fn(template_state)`` (no policy argument)."""
+    res, = train_classes(
+        [config], cartpole, progress_fn=progress_fn, should_stop=should_stop, n_show=n_show, prepared=prepared,
+        checkpoint_fn=None if checkpoint_fn is None else lambda n, st, h: checkpoint_fn(st, h),
+        restore_fn=None if restore_fn is None else lambda n, template: restore_fn(template))
+    return res
