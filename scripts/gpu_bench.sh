@@ -1,20 +1,22 @@
 #!/usr/bin/env bash
-# The whole GPU benchmark of issue 7 (docs/benchmarks.md has the results), in this order:
+# The whole GPU benchmark (docs/benchmarks.md has the results), in this order:
 #
+#   joint_mjx_{cold,warm}  youla compare --plant mjx (7 classes x 5 seeds x JEPOCHS=300, reference preset):
+#                     every class in one program, cold (empty cache) and warm
+#   mjx_step          scripts/mjx_step_profile.py: one batched mjx.step forward and backward, kernel counts, time
+#                     per pipeline stage, for the MJCF and copies without its visual-only elements
+#   joint_mjx_short, alone_mjx_CLASS  the baseline on the same card: a compare of BEPOCHS=30 epochs and each
+#                     class by itself (youla train) for as long, both cold
+#   mismatch_joint, mismatch_alone_CLASS  youla mismatch of the first compare run there is (joint_mjx_cold, ...):
+#                     all classes in one program, then class by class
+#   joint_analytic_*, alone_analytic_*  the same on the analytic plant (--unroll AUNROLL=4)
 #   xla_help          the GPU backend's own list of XLA flags and their defaults (the process exits 1 after it)
 #   latency_*         the per-step latency levers at the compare's size (5 seeds x batch 16): lax.scan unroll
 #                     (--unroll K) and XLA's CUDA-graph command buffers for loops (XLA_FLAGS below)
 #   grad_mjx          float32 vs float64 gradients through MJX on the GPU (matmul precision highest and default)
 #   cache_mjx         cold vs warm compile of the MJX training step, fresh caches (targets 30 s / 3 s)
 #   bench_mjx         youla bench, MJX plant, youla, batch 16 ... 65536 (target >= 1e7 steps/s at >= 16k, one H100)
-#   compare_analytic  youla compare --plant analytic (6 classes + lqr x 5 seeds x 300 epochs; target <= 20 s)
-#   compare_parallel  the same with --parallel PARALLEL (default 6: the classes train side by side)
-#   compare_parallel_seq_cold  the same with --parallel 1, cold (its own cache): the baseline on the same card
-#   compare_parallel_warm, compare_parallel_seq_warm   both again with warm caches
-#   hang_cpu, hang_gpu  scripts/hang_probe.py: evaluations at once in threads, on the CPU backend and the GPU
-#   concurrency       scripts/concurrency_probe.py: PROBE_POLICIES one after the other vs at once, same losses
 #   bench_analytic    youla bench, analytic plant, batch 16 ... 65536, and float32 vs float64 gradients
-#   compare_mjx       youla compare --plant mjx (target <= 60 s, compile included)
 #   remat_mjx, remat_analytic, horizon_analytic   memory with and without --remat, against batch and horizon
 #
 # Each part has its own time limit and the whole run stays under BUDGET_S (default 560 s, for a 600 s
@@ -45,11 +47,11 @@ SUMMARY=$OUT/summary.txt
 
 if [[ ${SMOKE:-0} == 1 ]]; then   # tiny sizes: the script's plumbing on a CPU
   D_BIG=4,8; D_SWEEP=2,4; D_MSWEEP=2,4; SMALL=2; EPOCHS=2; CMP=(--seeds 2 --epochs 4 --eval-every 2 --eval-batch 8
-    --batch 4 --horizon-s 0.25 --policies youla,residual_mlp,lqr); GB=4; H=(--horizon-s 0.25); D_HORIZONS="0.25 0.5"
-  PROBE_ARGS=(--seeds 2 --batch 4 --horizon-s 0.25); PROBE_EPOCHS=${PROBE_EPOCHS:-4}
+    --batch 4 --horizon-s 0.25); GB=4; H=(--horizon-s 0.25); D_HORIZONS="0.25 0.5"
+  CLASSES=${CLASSES:-"youla residual_mlp lqr"}
 else
   D_BIG=16384,65536; D_SWEEP=16,256,4096,16384,65536; D_MSWEEP=16,4096,16384,65536; SMALL=16; EPOCHS=5; CMP=()
-  GB=256; H=(); D_HORIZONS="5 20"; PROBE_ARGS=()
+  GB=256; H=(); D_HORIZONS="5 20"
 fi
 read -ra CMP_EXTRA <<< "${CMP_ARGS:-}"   # extra flags for both compares, e.g. CMP_ARGS="--unroll 4"
 CMP+=("${CMP_EXTRA[@]}")
@@ -87,7 +89,7 @@ def ver(p):
         return md.version(p)
     except md.PackageNotFoundError:
         return None
-print({p: ver(p) for p in ("jax", "jaxlib", "mujoco", "mujoco-mjx", "optax", "equinox", "tyro", "tqdm")})
+print({p: ver(p) for p in ("jax", "jaxlib", "mujoco-core", "mujoco-mjx", "optax", "equinox", "tyro", "tqdm")})
 print("devices", jax.devices())
 for m in ("rerun", "matplotlib"):
     try:
@@ -97,6 +99,49 @@ for m in ("rerun", "matplotlib"):
 PY
 } > "$WORK/env.log" 2>&1
 log "env: $(tr '\n' ' ' < "$WORK/env.log" | cut -c1-400)"
+
+mjx() { [[ ${SKIP_MJX:-0} == 1 ]] && { log "$1: skipped (SKIP_MJX=1)"; return 1; }; return 0; }
+
+# One program for every class (issue 19): the MJX step taken apart; the compares cold (their own empty cache)
+# and warm; the same classes one at a time as `youla train` runs (the baseline, on the same card: JEPOCHS for
+# the compares, BEPOCHS for the baseline and a compare of the same length); the mismatch sweep of a compare's
+# run, all classes in one program and class by class.
+CLASSES=${CLASSES:-"youla_mad youla residual_mlp residual_lstm mlp lstm lqr"}
+REF=(--preset reference --seeds 5 --no-recording)
+POL=(--policies "${CLASSES// /,}")
+joint() {  # joint PLANT: the compares of every class in one program
+  local plant=$1 U=(); [[ $plant == analytic ]] && U=(--unroll "${AUNROLL:-4}")
+  part "joint_${plant}_cold" 450 "YOULA_CACHE_DIR=$WORK/cache_joint_$plant" youla compare --plant "$plant" "${POL[@]}" \
+    "${REF[@]}" --epochs "${JEPOCHS:-300}" "${U[@]}" "${CMP[@]}" --out "$WORK/joint_${plant}_cold"
+  part "joint_${plant}_warm" 300 "YOULA_CACHE_DIR=$WORK/cache_joint_$plant" youla compare --plant "$plant" "${POL[@]}" \
+    "${REF[@]}" --epochs "${JEPOCHS:-300}" "${U[@]}" "${CMP[@]}" --out "$WORK/joint_${plant}_warm"
+}
+alone() {  # alone PLANT: the baseline, one class at a time, and a compare of the same length (both cold)
+  local plant=$1 U=(); [[ $plant == analytic ]] && U=(--unroll "${AUNROLL:-4}")
+  part "joint_${plant}_short" 300 "YOULA_CACHE_DIR=$WORK/cache_short_$plant" youla compare --plant "$plant" \
+    "${POL[@]}" "${REF[@]}" --epochs "${BEPOCHS:-30}" "${U[@]}" "${CMP[@]}" --out "$WORK/joint_${plant}_short"
+  for p in $CLASSES; do
+    part "alone_${plant}_$p" 150 "YOULA_CACHE_DIR=$WORK/cache_alone_$plant" youla train --policy "$p" --plant "$plant" \
+      "${REF[@]}" --epochs "${BEPOCHS:-30}" "${U[@]}" "${CMP[@]}" --out "$WORK/alone_${plant}_$p"
+  done
+}
+sweeps() {  # the mismatch sweep of the first compare run there is: all classes in one program, then one by one
+  local run; for run in joint_mjx_cold joint_mjx_short joint_analytic_cold joint_analytic_short; do
+    [[ -f $WORK/$run/summary.json ]] && break; done
+  [[ -f $WORK/$run/summary.json ]] || { log "mismatch: no compare run to sweep"; return; }
+  local MM=(--runs "$WORK/$run" --param pole_mass=0.5:3:6 --param cart_mass=0.5:2:4 --no-rigid-pole)
+  part mismatch_joint 300 "YOULA_CACHE_DIR=$WORK/cache_mm" youla mismatch "${MM[@]}" --out "$WORK/mismatch_joint"
+  for p in $CLASSES; do
+    part "mismatch_alone_$p" 120 "YOULA_CACHE_DIR=$WORK/cache_mm_alone" youla mismatch "${MM[@]}" --policies "$p" \
+      --out "$WORK/mismatch_alone_$p"
+  done
+}
+mjx joint_mjx && joint mjx
+part mjx_step 240 "$PY" scripts/mjx_step_profile.py --batch "${PBATCH:-560}" --reps "${PREPS:-50}" --out "$WORK/mjx_step.json"
+mjx alone_mjx && alone mjx
+joint analytic
+alone analytic
+sweeps
 
 # the latency levers (run first when named in ONLY: they decide the compare's settings)
 CB="--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL"   # loops as CUDA graphs (conditional nodes)
@@ -114,39 +159,14 @@ for u in ${MUNROLLS:-1}; do
     --out "$WORK/latency_mjx_cb_u$u.json"
 done
 
-mjx() { [[ ${SKIP_MJX:-0} == 1 ]] && { log "$1: skipped (SKIP_MJX=1)"; return 1; }; return 0; }
 mjx grad_mjx && part grad_mjx 240 youla bench --plant mjx --policy youla --batch "$SMALL" --epochs 2 "${H[@]}" \
   --grad-check --grad-batch "$GB" --out "$WORK/grad_mjx.json"
 mjx cache_mjx && part cache_mjx 200 youla bench --plant mjx --policy youla --batch "$SMALL" --epochs 2 "${H[@]}" \
   --cache-test --no-cache --out "$WORK/cache_mjx.json"
 mjx bench_mjx && part bench_mjx 300 youla bench --plant mjx --policy youla --batch "$MSWEEP" --epochs "$EPOCHS" \
   "${H[@]}" --out "$WORK/bench_mjx.json"
-# the analytic compare unrolls 4 steps per loop iteration (AUNROLL; -40 % epoch time on an H100, session 5);
-# the MJX one does not (no faster there, and its compile grows several-fold)
-part compare_analytic 300 youla compare --plant analytic --no-recording --unroll "${AUNROLL:-4}" "${CMP[@]}" \
-  --out "$WORK/compare_analytic"
-# classes side by side (--parallel P: one thread each on the GPU), then the same classes one after the other
-# and at once in a probe that checks the losses are identical (scripts/concurrency_probe.py)
-part compare_parallel 300 youla compare --plant analytic --no-recording --unroll "${AUNROLL:-4}" \
-  --parallel "${PARALLEL:-6}" "${CMP[@]}" --out "$WORK/compare_parallel"
-# its baseline on the same card: one class at a time, also cold (its own empty cache, outside $WORK)
-part compare_parallel_seq_cold 300 "YOULA_CACHE_DIR=$WORK.seq_cache" youla compare --plant analytic \
-  --no-recording --unroll "${AUNROLL:-4}" --parallel 1 "${CMP[@]}" --out "$WORK/compare_parallel_seq_cold"
-# warm: the same compare again with the caches the cold run filled, side by side (and, below, one at a time)
-part compare_parallel_warm 200 youla compare --plant analytic --no-recording --unroll "${AUNROLL:-4}" \
-  --parallel "${PARALLEL:-6}" "${CMP[@]}" --out "$WORK/compare_parallel_warm"
-# the CPU client's hang with evaluations at once (jaxlib 0.10.2 on the 2-core CPU; trainer.EVALUATION_LOCK): does
-# this host's jax hang too, on its CPU backend and on the GPU? (scripts/hang_probe.py; exit 3 = hung)
-HANG=(--plant analytic --trials "${HANG_TRIALS:-3}" --timeout-s 60 "${PROBE_ARGS[@]}")
-part hang_cpu 200 JAX_PLATFORMS=cpu "$PY" scripts/hang_probe.py "${HANG[@]}" --out "$WORK/hang_cpu.json"
-part hang_gpu 150 "$PY" scripts/hang_probe.py "${HANG[@]}" --out "$WORK/hang_gpu.json"
-part compare_parallel_seq_warm 200 youla compare --plant analytic --no-recording --unroll "${AUNROLL:-4}" \
-  --parallel 1 "${CMP[@]}" --out "$WORK/compare_parallel_seq_warm"
-part concurrency 240 "$PY" scripts/concurrency_probe.py --policies "${PROBE_POLICIES:-youla,residual_mlp,residual_lstm}" \
-  --epochs "${PROBE_EPOCHS:-100}" --unroll "${AUNROLL:-4}" "${PROBE_ARGS[@]}" --out "$WORK/concurrency.json"
 part bench_analytic 150 youla bench --plant analytic --policy youla --batch "$SWEEP" --epochs "$EPOCHS" "${H[@]}" \
   --grad-check --grad-batch "$GB" --out "$WORK/bench_analytic.json"
-mjx compare_mjx && part compare_mjx 400 youla compare --plant mjx --no-recording "${CMP[@]}" --out "$WORK/compare_mjx"
 mjx remat_mjx && part remat_mjx 200 youla bench --plant mjx --policy youla --batch "$BIG" \
   --epochs "$EPOCHS" "${H[@]}" --remat --out "$WORK/remat_mjx.json"
 part remat_analytic 120 youla bench --plant analytic --policy youla --batch "$SWEEP" --epochs "$EPOCHS" \
@@ -160,6 +180,8 @@ done; done
 import json, pathlib, sys
 w = pathlib.Path(sys.argv[1])
 for f in sorted(w.glob("*.json")):
+    if f.name == "mjx_step.json":
+        continue
     d = json.loads(f.read_text())
     for r in d.get("rows", []):
         if "error" in r:
@@ -178,16 +200,14 @@ for f in sorted(w.glob("*.json")):
         g = d["grad_check"]
         if "error" in g: print(f"{f.stem}: grad check error {g['error'][:300]}")
         else: print(f"{f.stem}: grad f32/f64 rel err highest {g['float32_highest']['rel_err']:.3e}, default {g['float32_default']['rel_err']:.3e}, cos {g['float32_default']['cosine']:.6f}")
-if (w / "concurrency.json").exists():
-    c = json.loads((w / "concurrency.json").read_text())
-    print(f"concurrency: {','.join(c['policies'])} x {c['epochs']} epochs (unroll {c['unroll']}): sequential "
-          f"{c['sequential_s']:.2f} s, at once {c['concurrent_s']:.2f} s ({c['speedup']:.2f}x), identical losses "
-          f"{c['identical_losses']}, per class at once {c['per_class_concurrent_s']}")
-for f in sorted(w.glob("hang_*.json")):
-    h = json.loads(f.read_text())
-    print(f"{f.stem}: {h['platform']} ({h['device']}), jax {h['jax_version']}: {len(h['policies'])} evaluations + "
-          f"{h['lqr_threads']} lqr at once: " + ", ".join("HUNG" if t["hung"] else f"{t['wall_s']:.2f} s" for t in h["trials"]))
-for s in sorted(w.glob("compare_*/summary.json")):
+if (w / "mjx_step.json").exists():
+    for r in json.loads((w / "mjx_step.json").read_text())["rows"]:
+        print(f"mjx_step {r['variant']}: fwd {r['step_fwd_ms']:.3f} ms, bwd {r['step_bwd_ms']:.3f} ms, fusions "
+              f"{r['kernels_fwd']['all_fusions']}/{r['kernels_bwd']['all_fusions']}, agreement {r['agreement']}, "
+              f"stages {r['stages_ms']}")
+for s in sorted(w.glob("mismatch_*/mismatch.json")):
+    print(f"{s.parent.name}: sweep wall {json.loads(s.read_text())['wall_s']:.1f} s")
+for s in sorted(w.glob("alone_*/summary.json")) + sorted(w.glob("joint_*/summary.json")):
     d = json.loads(s.read_text())
     print(f"{s.parent.name}: app wall {d.get('wall_s', 0):.1f} s; " + ", ".join(
         f"{k} {v['final_loss']['mean']:.3f} ({v.get('wall_s', 0):.1f}s, prepared in {v.get('prepare_s', 0):.1f}s)"

@@ -1,0 +1,183 @@
+"""One ``mjx.step`` of the cart-pole, forward and backward, taken apart: time per call, compiled kernel counts,
+and time per pipeline stage, for the MJCF as it is and for copies without its visual-only elements.
+
+    python scripts/mjx_step_profile.py [--batch 560] [--reps 50] [--model PATH] --out FILE.json
+
+Variants of the simulated model (each compiled from the MJCF with ``mujoco.MjSpec``):
+
+* ``as_is``: the MJCF;
+* ``no_light``: without its lights;
+* ``no_visual``: without lights, without the geoms that carry neither mass nor contacts
+  (``contype = conaffinity = 0``; the MJCF gives every body's inertia explicitly) and without every site but
+  the tip (the plant reads the tip length from it).
+
+For each: ``step_fwd_ms`` (one batched ``MjxPlant.step``: x, u -> x'), ``step_bwd_ms`` (its VJP, as training
+differentiates it), the compiled programs' kernel counts (``fusion`` and other top-level instructions of the
+optimized HLO, as the backend runs them: on a GPU each is a kernel launch), and ``stages_ms``: each stage of
+``mjx.forward`` jitted alone on the batch (``mjx.step`` with RK4 runs ``forward`` four times). ``agreement``:
+the largest difference of qpos/qvel over 200 steps of random controls between the variant and ``as_is``
+(MJX), and between the variant and MuJoCo C, both in float64 (the physics must not change). Medians over ``--reps`` calls after a warm-up, with
+``block_until_ready``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import re
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+
+from youla_mjx import dynamics, model as model_lib
+from youla_mjx._mjx import mjx
+from youla_mjx.plant import MjxPlant
+
+STAGES = ("kinematics", "com_pos", "camlight", "crb", "factor_m", "make_constraint", "transmission",
+          "com_vel", "passive", "rne", "fwd_actuation", "fwd_acceleration")
+
+
+def variant(path: Path, name: str) -> mujoco.MjModel:
+    spec = mujoco.MjSpec.from_file(str(path))
+    if name in ("no_light", "no_visual"):
+        for light in list(spec.lights):
+            spec.delete(light)
+    if name == "no_visual":
+        for geom in list(spec.geoms):
+            if geom.contype == 0 and geom.conaffinity == 0 and geom.mass == 0:
+                spec.delete(geom)
+        for site in list(spec.sites):
+            if site.name != model_lib.TIP_SITE:
+                spec.delete(site)
+    return spec.compile()
+
+
+def median_ms(fn, *args, reps: int) -> float:
+    jax.block_until_ready(fn(*args))  # warm-up (and compile)
+    times = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        times.append(time.perf_counter() - t0)
+    return 1e3 * statistics.median(times)
+
+
+def kernel_counts(fn, *args) -> dict:
+    """Instructions of the optimized HLO's entry computation (what the backend launches) by kind."""
+    text = fn.lower(*args).compile().as_text()
+    entry = text[text.index("ENTRY"):]
+    entry = entry[:entry.index("\n}")]
+    kinds = re.findall(r"=\s*\S+\s+(\w[\w-]*)\(", entry)
+    out = {}
+    for k in kinds:
+        out[k] = out.get(k, 0) + 1
+    whiles = len(re.findall(r"\bwhile\(", text))
+    return {"entry_instructions": len(kinds), "fusions": out.get("fusion", 0),
+            "custom_calls": out.get("custom-call", 0), "whiles": whiles,
+            "all_fusions": len(re.findall(r"\bfusion\(", text)), "hlo_chars": len(text)}
+
+
+def c_rollout(mj, x0, us):
+    d = mujoco.MjData(mj)
+    out = []
+    for x, u in zip(x0, us):
+        mujoco.mj_resetData(mj, d)
+        d.qpos[:] = [x[0], x[2]]
+        d.qvel[:] = [x[1], x[3]]
+        traj = []
+        for uk in u:
+            d.ctrl[0] = uk
+            mujoco.mj_step(mj, d)
+            traj.append([d.qpos[0], d.qvel[0], d.qpos[1], d.qvel[1]])
+        out.append(traj)
+    return np.asarray(out)
+
+
+def profile(path: Path, name: str, batch: int, reps: int) -> tuple[dict, mujoco.MjModel]:
+    mj = variant(path, name)
+    plant = MjxPlant(model_lib.load(path))  # its joint and actuator addresses are the variant's too
+    mx = mjx.put_model(mj)
+    key = jax.random.PRNGKey(0)
+    x = jnp.asarray([-2.0, 0.0, 0.0, 0.0]) + 0.05 * jax.random.normal(key, (batch, 4))
+    u = jax.random.normal(jax.random.fold_in(key, 1), (batch, 1))
+    fwd = jax.jit(jax.vmap(plant.step, in_axes=(None, 0, 0)))
+
+    def vjp(m, x, u, ct):
+        _, back = jax.vjp(lambda x, u: jax.vmap(plant.step, in_axes=(None, 0, 0))(m, x, u), x, u)
+        return back(ct)
+
+    bwd = jax.jit(vjp)
+    ct = jnp.ones_like(x)
+    row = {"variant": name, "nbody": mj.nbody, "ngeom": mj.ngeom, "nsite": mj.nsite, "nlight": mj.nlight,
+           "step_fwd_ms": median_ms(fwd, mx, x, u, reps=reps), "step_bwd_ms": median_ms(bwd, mx, x, u, ct, reps=reps),
+           "kernels_fwd": kernel_counts(fwd, mx, x, u), "kernels_bwd": kernel_counts(bwd, mx, x, u, ct)}
+    # each stage of mjx.forward alone, on data that has passed through the stages before it
+    data = jax.vmap(lambda xi: mjx.make_data(mx).replace(
+        qpos=jnp.stack([xi[0], xi[2]]), qvel=jnp.stack([xi[1], xi[3]])))(x)
+    from mujoco.mjx._src import constraint, forward, passive, smooth
+
+    fns = {"kinematics": smooth.kinematics, "com_pos": smooth.com_pos, "camlight": smooth.camlight,
+           "crb": smooth.crb, "factor_m": smooth.factor_m, "make_constraint": constraint.make_constraint,
+           "transmission": smooth.transmission, "com_vel": smooth.com_vel, "passive": passive.passive,
+           "rne": smooth.rne, "fwd_actuation": forward.fwd_actuation,
+           "fwd_acceleration": forward.fwd_acceleration}
+    stages = {}
+    for stage in STAGES:
+        f = jax.jit(jax.vmap(fns[stage], in_axes=(None, 0)))
+        stages[stage] = median_ms(f, mx, data, reps=reps)
+        data = f(mx, data)
+    row["stages_ms"] = stages
+    return row, mj
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--batch", type=int, default=560, help="rollouts stepped at once (7 classes x 5 seeds x 16)")
+    ap.add_argument("--reps", type=int, default=50)
+    ap.add_argument("--model", type=Path, default=model_lib.DEFAULT_MODEL)
+    ap.add_argument("--out", type=Path, required=True)
+    a = ap.parse_args(argv)
+    if a.batch < 1 or a.reps < 1:
+        ap.error("--batch and --reps must be >= 1")
+    if not a.model.is_file():
+        ap.error(f"--model {a.model}: no such file")
+    jax.config.update("jax_default_matmul_precision", "highest")
+    rows, models = [], {}
+    for name in ("as_is", "no_light", "no_visual"):
+        row, models[name] = profile(a.model, name, a.batch, a.reps)
+        rows.append(row)
+        print(f"{name}: fwd {row['step_fwd_ms']:.3f} ms, bwd {row['step_bwd_ms']:.3f} ms, fusions "
+              f"{row['kernels_fwd']['all_fusions']}/{row['kernels_bwd']['all_fusions']}", file=sys.stderr)
+    # the physics: 200 steps of random controls from 4 states, each variant against as_is (MJX, float32 or
+    # float64 as configured) and against MuJoCo C (float64)
+    rng = np.random.default_rng(0)
+    x0 = np.array([-2.0, 0.0, 0.0, 0.0]) + 0.05 * rng.standard_normal((4, 4))
+    us = rng.standard_normal((4, 200))
+    ref, plant = None, MjxPlant(model_lib.load(a.model))
+    with dynamics.x64():  # float64, as MuJoCo C
+        for row in rows:
+            mj = models[row["variant"]]
+            mx = mjx.put_model(mj)
+            xs = np.asarray(jax.jit(jax.vmap(lambda x, u: jax.lax.scan(
+                lambda xk, uk: (plant.step(mx, xk, uk[None]),) * 2, x, u)[1]))(jnp.asarray(x0), jnp.asarray(us)))
+            ref = xs if ref is None else ref
+            row["agreement"] = {"max_abs_vs_as_is": float(np.max(np.abs(xs - ref))),
+                                "max_abs_vs_mujoco_c": float(np.max(np.abs(xs - c_rollout(mj, x0, us))))}
+    result = {"command": " ".join(sys.argv), "batch": a.batch, "reps": a.reps, "model": str(a.model),
+              "device": str(jax.devices()[0]), "device_kind": jax.devices()[0].device_kind,
+              "jax": jax.__version__, "mujoco": mujoco.__version__, "timing_x64": bool(jax.config.jax_enable_x64),
+              "python": platform.python_version(), "rows": rows}
+    a.out.write_text(json.dumps(result, indent=1))
+    print(json.dumps({r["variant"]: {k: r[k] for k in ("step_fwd_ms", "step_bwd_ms", "agreement")} for r in rows}))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
