@@ -9,7 +9,10 @@ Variants of the simulated model (each compiled from the MJCF with ``mujoco.MjSpe
 * ``no_light``: without its lights;
 * ``no_visual``: without lights, without the geoms that carry neither mass nor contacts
   (``contype = conaffinity = 0``; the MJCF gives every body's inertia explicitly) and without every site but
-  the tip (the plant reads the tip length from it).
+  the tip (the plant reads the tip length from it);
+* ``no_stages``: ``no_visual`` with the option flags that switch off pipeline stages the cart-pole does not
+  use (``constraint``, ``warmstart``, ``sensor``, ``filterparent``; contacts are disabled in the MJCF
+  itself). Flags that change the physics (gravity, damper, actuation, clampctrl, ...) stay as they are.
 
 For each: ``step_fwd_ms`` (one batched ``MjxPlant.step``: x, u -> x'), ``step_bwd_ms`` (its VJP, as training
 differentiates it), the compiled programs' kernel counts (``fusion`` and other top-level instructions of the
@@ -43,19 +46,25 @@ from youla_mjx.plant import MjxPlant
 STAGES = ("kinematics", "com_pos", "camlight", "crb", "factor_m", "make_constraint", "transmission",
           "com_vel", "passive", "rne", "fwd_actuation", "fwd_acceleration")
 
+VARIANTS = ("as_is", "no_light", "no_visual", "no_stages")
+
 
 def variant(path: Path, name: str) -> mujoco.MjModel:
     spec = mujoco.MjSpec.from_file(str(path))
-    if name in ("no_light", "no_visual"):
+    if name in ("no_light", "no_visual", "no_stages"):
         for light in list(spec.lights):
             spec.delete(light)
-    if name == "no_visual":
+    if name in ("no_visual", "no_stages"):
         for geom in list(spec.geoms):
             if geom.contype == 0 and geom.conaffinity == 0 and geom.mass == 0:
                 spec.delete(geom)
         for site in list(spec.sites):
             if site.name != model_lib.TIP_SITE:
                 spec.delete(site)
+    if name == "no_stages":
+        bits = mujoco.mjtDisableBit
+        for bit in (bits.mjDSBL_CONSTRAINT, bits.mjDSBL_WARMSTART, bits.mjDSBL_SENSOR, bits.mjDSBL_FILTERPARENT):
+            spec.option.disableflags |= int(bit)
     return spec.compile()
 
 
@@ -150,7 +159,7 @@ def main(argv=None) -> int:
         ap.error(f"--model {a.model}: no such file")
     jax.config.update("jax_default_matmul_precision", "highest")
     rows, models = [], {}
-    for name in ("as_is", "no_light", "no_visual"):
+    for name in VARIANTS:
         row, models[name] = profile(a.model, name, a.batch, a.reps)
         rows.append(row)
         print(f"{name}: fwd {row['step_fwd_ms']:.3f} ms, bwd {row['step_bwd_ms']:.3f} ms, fusions "
