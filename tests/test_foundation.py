@@ -490,6 +490,28 @@ BAD_MJCF = {
     "limited_slider": (lambda text: text.replace('type="slide" axis="1 0 0"', 'type="slide" axis="1 0 0" range="-3 3"'),
                        r"unlimited"),
     "no_actuator": (_drop(r'\s*<motor [^>]*/>'), r"exactly one actuator"),
+    # the numbers the physics and the task read: finite and in range (model.check_numbers)
+    "zero_timestep": (lambda text: text.replace('timestep="0.025"', 'timestep="0"'),
+                      r"option timestep must be a finite number >= 1e-06 s, got 0"),
+    "tiny_timestep": (lambda text: text.replace('timestep="0.025"', 'timestep="1e-300"'),
+                      r"option timestep must be .* got 1e-300"),
+    "nan_gravity": (lambda text: text.replace('gravity="0 0 -9.81"', 'gravity="0 0 nan"'),
+                    r"option gravity must be finite"),
+    "infinite_pole_mass": (lambda text: text.replace('mass="0.3"', 'mass="inf"'),
+                           r"body 'pole' mass must be finite and in \(0, 1e\+06\] kg, got inf"),
+    "heavy_cart": (lambda text: text.replace('mass="1.0"', 'mass="1e9"'), r"body 'cart' mass must be .* got 1e\+09"),
+    "negative_damping": (lambda text: text.replace('damping="0.1"', 'damping="-0.1"'),
+                         r"joint 'slider' damping must be finite and >= 0, got -0.1"),
+    "zero_gear": (lambda text: text.replace('gear="1"', 'gear="0"'), r"actuator '\w+' gear must be finite and nonzero"),
+    "nan_gear": (lambda text: text.replace('gear="1"', 'gear="nan"'), r"gear must be finite and nonzero, got nan"),
+    "nan_obstacle": (lambda text: re.sub(r'(name="obstacle1" pos=")[^"]*"', r'\1nan 0 0.5"', text),
+                     r"site 'obstacle1' position and size must be finite, got pos \[nan"),
+    "infinite_goal": (lambda text: re.sub(r'(name="goal" pos=")[^"]*"', r'\1inf 0 0.5"', text),
+                      r"site 'goal' position and size must be finite"),
+    "nan_radius": (lambda text: re.sub(r'(name="obstacle2" pos="[^"]*" size=")[^"]*"', r'\1nan"', text),
+                   r"site 'obstacle2' position and size must be finite"),
+    "infinite_numeric": (lambda text: re.sub(r'(<numeric name="kappa" data=")[^"]*"', r'\1inf"', text),
+                         r"custom numeric 'kappa' must be finite"),
 }
 
 
@@ -511,18 +533,35 @@ def test_missing_file_raises_model_error(tmp_path):
 def test_zero_mass_in_compiled_model_raises_model_error(cartpole):
     mj = mujoco.MjModel.from_xml_path(str(cartpole.path))
     mj.body_mass[cartpole.body_ids["pole"]] = 0.0
-    with pytest.raises(model.ModelError, match="'pole' must have positive mass"):
+    with pytest.raises(model.ModelError, match=r"body 'pole' mass must be finite and in \(0, 1e\+06\] kg, got 0"):
         model.from_mjmodel(mj)
 
 
-def test_unstabilizable_linearization_raises_model_error(cartpole, tmp_path):
+def test_unstabilizable_linearization_raises_model_error(cartpole):
+    # gear 0: the input does not reach the plant (an MJCF with it is refused on loading: BAD_MJCF)
     with pytest.raises(model.ModelError, match="not stabilizable"):
         dynamics.lqr_gain(cartpole.phys._replace(gear=0.0))
-    # The same through the MJCF: a motor with gear 0 loads, but has no LQR gain.
-    cp = model.load(write_edited(tmp_path, lambda text: text.replace('gear="1"', 'gear="0"')))
-    assert cp.phys.gear == 0.0
-    with pytest.raises(model.ModelError, match="not stabilizable"):
-        dynamics.lqr_gain(cp.phys)
+
+
+def test_a_compiled_model_with_a_bad_number_is_refused(cartpole):
+    mj = mujoco.MjModel.from_xml_path(str(cartpole.path))
+    mj.opt.timestep = 0.0
+    with pytest.raises(model.ModelError, match="timestep"):
+        model.from_mjmodel(mj)
+    mj = mujoco.MjModel.from_xml_path(str(cartpole.path))
+    mj.site_pos[cartpole.body_ids["tip_site"], 0] = np.nan
+    with pytest.raises(model.ModelError, match="site 'tip' position"):
+        model.from_mjmodel(mj)
+
+
+def test_the_fingerprint_is_the_model_not_its_path_or_formatting(cartpole, tmp_path):
+    same = tmp_path / "elsewhere.xml"
+    same.write_text("<!-- a copy, reformatted -->\n" + model.DEFAULT_MODEL.read_text().replace("  ", "    "))
+    assert model.fingerprint(model.load(same)) == model.fingerprint(cartpole)
+    heavier = model.load(write_edited(tmp_path, lambda text: text.replace('mass="0.3"', 'mass="0.9"')))
+    a, b = model.fingerprint(cartpole), model.fingerprint(heavier)
+    assert a["sha256"] != b["sha256"] and (a["pole_mass"], b["pole_mass"]) == (0.3, 0.9)
+    assert {k for k in a if a[k] != b[k]} == {"sha256", "pole_mass"}
 
 
 def test_rigid_pole_only_as_mjx_plant(rigid_cartpole, cartpole):

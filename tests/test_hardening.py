@@ -374,8 +374,10 @@ BAD_MODELS = {
                        "Element name 'pole'"),
     "zero pole length": (lambda tmp: _edit(tmp, "l0.xml", lambda t: t.replace(
         'inertial pos="0 0 0.5"', 'inertial pos="0 0 0"')), "positive length"),
-    "unstabilizable": (lambda tmp: _edit(tmp, "g0.xml", lambda t: t.replace('gear="1"', 'gear="0"')),
-                       "not stabilizable"),
+    "zero gear (no input: nothing can stabilize it)": (
+        lambda tmp: _edit(tmp, "g0.xml", lambda t: t.replace('gear="1"', 'gear="0"')), "gear must be finite and nonzero"),
+    "zero timestep": (lambda tmp: _edit(tmp, "dt0.xml", lambda t: t.replace('timestep="0.025"', 'timestep="0"')),
+                      "option timestep must be a finite number"),
 }
 
 

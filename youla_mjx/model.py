@@ -8,8 +8,11 @@ constant: :func:`load` reads every one of them from the compiled ``mujoco.MjMode
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import importlib.resources
+import math
 import re
+import warnings
 from pathlib import Path
 from typing import NamedTuple
 
@@ -38,9 +41,19 @@ TASK_NUMERICS = ("eps_safe", "kappa", "beta")
 # A pole body whose rotational inertia about the hinge is below this fraction of m L^2 is a point mass.
 _POINT_MASS_RTOL = 1e-9
 
+# Ranges of the numbers the physics and the task read from the MJCF (:func:`check_numbers`). The floor on the
+# timestep keeps a horizon's step count and the rollout's memory within what a run can hold; the mass ceiling
+# keeps M + m sin^2(th) and the LQR's Riccati solve well inside float32's range.
+TIMESTEP_MIN = 1e-6  # [s]
+MASS_MAX = 1e6  # [kg]
+
 
 class ModelError(ValueError):
     """The MJCF cannot be used: the message names the file and the element at fault."""
+
+
+class ModelWarning(UserWarning):
+    """Something MuJoCo noticed while compiling an MJCF (the message names the file)."""
 
 
 class PhysParams(NamedTuple):
@@ -99,17 +112,27 @@ class CartPole:
 
 
 def compile_mjcf(path: str | Path) -> mujoco.MjModel:
-    """Compile an MJCF file, turning MuJoCo's compiler errors into :class:`ModelError`."""
+    """Compile an MJCF file, turning MuJoCo's compiler errors into :class:`ModelError`. MuJoCo's warnings
+    while compiling (e.g. "XML contains a 'NaN'") become Python warnings naming the file, instead of going to
+    MuJoCo's default handler, which writes ``MUJOCO_LOG.TXT`` into the working folder."""
     path = Path(path)
     if not path.exists():
         raise ModelError(f"model file not found: {path}")
     if not path.is_file():
         raise ModelError(f"model path is not a file: {path}")
+    caught = []
+    previous = mujoco.get_mju_user_warning()
+    mujoco.set_mju_user_warning(lambda msg: caught.append(" ".join(str(msg).split())))
     try:
-        return mujoco.MjModel.from_xml_path(str(path))
+        mj = mujoco.MjModel.from_xml_path(str(path))
     except ValueError as err:  # MuJoCo reports XML and compiler errors as ValueError
         msg = " ".join(str(err).split())
         raise ModelError(f"cannot compile MJCF {path}: {msg}") from None
+    finally:
+        mujoco.set_mju_user_warning(previous)
+    for msg in dict.fromkeys(caught):
+        warnings.warn(f"{path}: MuJoCo: {msg}", ModelWarning, stacklevel=2)
+    return mj
 
 
 def _id(mj, obj, name, path, what):
@@ -119,9 +142,53 @@ def _id(mj, obj, name, path, what):
     return i
 
 
+def _finite(values) -> bool:
+    return bool(np.all(np.isfinite(np.asarray(values, dtype=float))))
+
+
+def check_numbers(mj: mujoco.MjModel, path: str | Path = "<MjModel>") -> None:
+    """Every number the dynamics or the task reads from ``mj`` is finite and in its range, else a
+    :class:`ModelError` naming the file, the element and the rule: timestep in [``TIMESTEP_MIN``, inf) s,
+    gravity finite, body masses in (0, ``MASS_MAX``] kg (the world body aside), inertias and inertial
+    positions finite and >= 0, joint damping finite and >= 0, actuator gear finite and nonzero, every site's
+    position and size and every custom numeric finite."""
+    dt = float(mj.opt.timestep)
+    if not (math.isfinite(dt) and dt >= TIMESTEP_MIN):
+        raise ModelError(f"{path}: option timestep must be a finite number >= {TIMESTEP_MIN:g} s, got {dt:g}")
+    if not _finite(mj.opt.gravity):
+        raise ModelError(f"{path}: option gravity must be finite, got {mj.opt.gravity.tolist()}")
+    for i in range(1, mj.nbody):
+        name, m = mj.body(i).name or f"#{i}", float(mj.body_mass[i])
+        if not (math.isfinite(m) and 0 < m <= MASS_MAX):
+            raise ModelError(f"{path}: body '{name}' mass must be finite and in (0, {MASS_MAX:g}] kg, got {m:g}")
+        if not (_finite(mj.body_inertia[i]) and np.all(mj.body_inertia[i] >= 0)):
+            raise ModelError(f"{path}: body '{name}' inertia must be finite and >= 0, "
+                             f"got {mj.body_inertia[i].tolist()}")
+        if not (_finite(mj.body_ipos[i]) and _finite(mj.body_pos[i])):
+            raise ModelError(f"{path}: body '{name}' position and inertial position must be finite")
+    for j in range(mj.njnt):
+        name, b = mj.joint(j).name or f"#{j}", float(mj.dof_damping[mj.jnt_dofadr[j]])
+        if not (math.isfinite(b) and b >= 0):
+            raise ModelError(f"{path}: joint '{name}' damping must be finite and >= 0, got {b:g}")
+    for a in range(mj.nu):
+        name, gear = mj.actuator(a).name or f"#{a}", float(mj.actuator_gear[a, 0])
+        if not (math.isfinite(gear) and gear != 0):
+            raise ModelError(f"{path}: actuator '{name}' gear must be finite and nonzero, got {gear:g}")
+    for i in range(mj.nsite):
+        if not (_finite(mj.site_pos[i]) and _finite(mj.site_size[i])):
+            raise ModelError(f"{path}: site '{mj.site(i).name or f'#{i}'}' position and size must be finite, got "
+                             f"pos {mj.site_pos[i].tolist()}, size {mj.site_size[i].tolist()}")
+    for i in range(mj.nnumeric):
+        values = mj.numeric_data[mj.numeric_adr[i]: mj.numeric_adr[i] + mj.numeric_size[i]]
+        if not _finite(values):
+            raise ModelError(f"{path}: custom numeric '{mj.numeric(i).name}' must be finite, got {values.tolist()}")
+
+
 def from_mjmodel(mj: mujoco.MjModel, path: str | Path = "<MjModel>") -> CartPole:
-    """Validate a compiled model and read the cart-pole parameters and task geometry from it by name."""
+    """Validate a compiled model (its structure by name, and :func:`check_numbers`) and read the cart-pole
+    parameters and task geometry from it by name."""
     path = Path(path)
+    check_numbers(mj, path)
     J, B, S, A, N = (mujoco.mjtObj.mjOBJ_JOINT, mujoco.mjtObj.mjOBJ_BODY, mujoco.mjtObj.mjOBJ_SITE,
                      mujoco.mjtObj.mjOBJ_ACTUATOR, mujoco.mjtObj.mjOBJ_NUMERIC)
     slider = _id(mj, J, SLIDER_JOINT, path, "joint")
@@ -161,16 +228,12 @@ def from_mjmodel(mj: mujoco.MjModel, path: str | Path = "<MjModel>") -> CartPole
     m = float(mj.body_mass[pole])
     L = float(mj.body_ipos[pole][2])
     tip_length = float(mj.site_pos[tip][2])
-    if not m > 0:
-        raise ModelError(f"{path}: body '{POLE_BODY}' must have positive mass, got {m}")
     if not L > 0 or not tip_length > 0:
         raise ModelError(f"{path}: the pole must have positive length (inertial pos z = {L}, "
                          f"site '{TIP_SITE}' z = {tip_length})")
     if not np.allclose(mj.body_ipos[pole][:2], 0) or not np.allclose(mj.site_pos[tip][:2], 0):
         raise ModelError(f"{path}: the pole's mass and site '{TIP_SITE}' must lie on the pole axis (+z)")
     M = float(mj.body_mass[cart])
-    if not M > 0:
-        raise ModelError(f"{path}: body '{CART_BODY}' must have positive mass, got {M}")
     if mj.body_mass[0] != 0 or mj.nbody != 3:
         raise ModelError(f"{path}: expected exactly the bodies '{CART_BODY}' and '{POLE_BODY}'")
     gravity = float(-mj.opt.gravity[2])
@@ -202,6 +265,25 @@ def from_mjmodel(mj: mujoco.MjModel, path: str | Path = "<MjModel>") -> CartPole
         qpos_adr=(int(mj.jnt_qposadr[slider]), int(mj.jnt_qposadr[hinge])),
         qvel_adr=(int(mj.jnt_dofadr[slider]), int(mj.jnt_dofadr[hinge])),
         actuator_id=0, body_ids={"cart": cart, "pole": pole, "tip_site": tip}, point_mass=point_mass)
+
+
+def mjb_sha256(mj: mujoco.MjModel) -> str:
+    """sha256 of a compiled model's MJB bytes: every constant of the model (and so every constant a program
+    may bake in), independent of the file's path, comments and formatting."""
+    mjb = np.zeros(mujoco.mj_sizeModel(mj), np.uint8)
+    mujoco.mj_saveModel(mj, None, mjb)
+    return hashlib.sha256(mjb.tobytes()).hexdigest()
+
+
+def fingerprint(cp: CartPole) -> dict:
+    """What identifies a loaded model's physics and task: ``sha256`` (:func:`mjb_sha256`) and, to say how two
+    models differ, the numbers the dynamics and the task read (timestep, :class:`PhysParams`, :class:`Task`,
+    whether the pole is a point mass). The same model reached by another path has the same fingerprint."""
+    return {"sha256": mjb_sha256(cp.mj), "dt": cp.dt, **{k: float(v) for k, v in cp.phys._asdict().items()},
+            "obstacles": np.asarray(cp.task.obstacles).tolist(), "radius": cp.task.radius,
+            "eps_safe": cp.task.eps_safe, "kappa": cp.task.kappa, "beta": cp.task.beta,
+            "goal": np.asarray(cp.task.goal).tolist(), "tip_length": cp.task.tip_length,
+            "point_mass": cp.point_mass}
 
 
 def load(path: str | Path | None = None) -> CartPole:
