@@ -167,6 +167,7 @@ def run_classes(configs: list[TrainConfig], cartpole, out: Path, *, run_config: 
     (``runio.program_store``; None: trace every time)."""
     out = Path(out)
     preflight(configs, cartpole)
+    check_recording_opts(recording_opts)
     with runio.FolderLock(out) as lock:  # held by process 0 (the writer) until the run ends
         return _run_classes(configs, cartpole, out, lock, run_config=run_config, recording_opts=recording_opts,
                             quiet=quiet, store=store)
@@ -240,12 +241,17 @@ def on_lead(fn, failure: str):
     return result
 
 
+# Config fields that say where the model was read, not what it is: a resumed run may read the same model
+# from another path; its content (``model_content``, ``model.fingerprint``) must match.
+MODEL_PATH_FIELDS = ("model",)
+
+
 def claim(out: Path, configs: list[TrainConfig], cartpole, run_config: dict, lock=None) -> dict:
     """Make ``out`` this run's folder (``runio.claim_folder``); when it holds this run already, read every
     checkpoint in full before anything (the recording included) is written, and say where each class resumes.
     Returns ``{policy: epoch of its checkpoint}``."""
     done = {}
-    if not runio.claim_folder(out, run_config, lock):
+    if not runio.claim_folder(out, run_config, lock, ignore=MODEL_PATH_FIELDS):
         return done
     for cfg in configs:
         path = ckpt_path(out, cfg)
@@ -286,10 +292,19 @@ def preflight(configs: list[TrainConfig], cartpole) -> None:
     from youla_mjx import plant as plant_lib
     from youla_mjx.policies import make_context
 
-    for cfg in configs:
-        if int(round(cfg.horizon_s / cartpole.dt)) < 1:
-            raise ValueError(f"horizon_s: {cfg.horizon_s} s is shorter than one step dt = {cartpole.dt} s "
-                             f"of {cartpole.path}")
+    import jax
+
+    from youla_mjx import sizes
+    from youla_mjx.policies import count_params, make_policy
+
+    try:
+        sizes.n_steps(configs[0].horizon_s, cartpole.dt)
+        sizes.n_steps(configs[0].horizon_s, cartpole.dt, factor=configs[0].goal_factor)
+    except ValueError as err:
+        raise ValueError(f"{err} (the timestep of {cartpole.path})") from None
+    n_params = {c.policy: count_params(make_policy(c.policy, key=jax.random.PRNGKey(0), **dict(c.policy_kwargs)))
+                for c in configs}
+    sizes.check_training(configs, cartpole.dt, n_params, x64=bool(jax.config.jax_enable_x64))
     try:
         make_context(cartpole)  # the LQR gain K: none when the linearization is not stabilizable
     except model_lib.ModelError as err:
@@ -405,6 +420,22 @@ def train_all(prepared, cartpole, out: Path, recording, intr, quiet=False) -> li
     return results
 
 
+def check_recording_opts(opts: dict) -> None:
+    """The recording's options, checked before anything is written: a ``connect`` address must name a viewer
+    on this machine where a viewer listens (``viz.recording.loopback_url``, ``probe``). Without rerun-sdk
+    there is no recording to check."""
+    if opts.get("disabled") or not opts.get("connect"):
+        return
+    try:
+        from viz.recording import loopback_url, probe
+    except ImportError:
+        return
+    try:
+        probe(loopback_url(opts["connect"]))
+    except ValueError as err:
+        raise ValueError(f"rerun_connect: {err}") from None
+
+
 def open_recording(out: Path, run_config: dict, cartpole, opts: dict):
     if opts.get("disabled"):
         return None
@@ -492,7 +523,8 @@ def run_config_dict(base: TrainConfig, policies, cartpole, extra: dict) -> dict:
     d = base.to_dict()
     d.pop("policy")
     d["policies"] = list(policies)
-    d["model"] = str(cartpole.path)
+    d["model"] = str(cartpole.path)  # where it was read; the run's identity is its content (MODEL_PATH_FIELDS)
+    d["model_content"] = model_lib.fingerprint(cartpole)
     d.update(extra)
     return d
 

@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import os
 import platform
 import resource
@@ -124,6 +125,8 @@ def validate(a: Args) -> list[int]:
             raise ValueError(f"{name}: must be an integer >= 1, got {v!r}")
     if a.sharding not in SHARDING_MODES:
         raise ValueError(f"sharding: unknown '{a.sharding}' (allowed: {', '.join(SHARDING_MODES)})")
+    if not isinstance(a.horizon_s, (int, float)) or not math.isfinite(a.horizon_s) or a.horizon_s <= 0:
+        raise ValueError(f"horizon_s: must be a finite number > 0, got {a.horizon_s!r}")
     return batches
 
 
@@ -434,7 +437,10 @@ def run(a: Args) -> None:
     from train.app import versions
     from youla_mjx import model as model_lib
 
+    from youla_mjx import sizes
+
     cartpole = model_lib.load(a.model) if a.model else model_lib.load()
+    sizes.n_steps(a.horizon_s, cartpole.dt)  # bad input, refused before any row (a row's error is a measurement)
     doc = {"args": {k: (str(v) if isinstance(v, Path) else v) for k, v in dataclasses.asdict(a).items()},
            "jax_setup": jax_info, "versions": versions(), "rows": []}
 

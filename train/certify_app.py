@@ -34,7 +34,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from youla_mjx import certificate, dynamics, model, plant as plant_lib
+from youla_mjx import certificate, dynamics, model, plant as plant_lib, sizes
 from youla_mjx.policies import POLICIES, count_params, make_context, make_policy
 
 PLANTS = ("analytic", "mjx")
@@ -122,8 +122,9 @@ def run(args: CertifyArgs) -> dict:
 
         n = int(args.random)
         base = jax.random.PRNGKey(int(args.seed))
+        one = make_policy(args.policy, key=jax.random.fold_in(base, 0))  # draw 0
+        sizes.check_draws(n, count_params(one))  # before the n keys and draws are allocated
         keys = jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.arange(n))
-        one = make_policy(args.policy, key=keys[0])
         try:
             form = certificate.resolve_form(one, true_plant, args.form)
         except ValueError as err:

@@ -15,6 +15,8 @@ import dataclasses
 import math
 import os
 import sys
+import tempfile
+import warnings
 from pathlib import Path
 from typing import Annotated, Optional, Union
 
@@ -22,6 +24,25 @@ import tyro
 
 QUICK = dict(seeds=2, epochs=30, eval_every=15, eval_batch=64)
 CACHE_MAX_MB = 2048  # default size limit of the compilation cache and, separately, of its program store
+
+
+def usable_cache(cache_dir: Optional[Path]) -> Optional[Path]:
+    """The compilation cache folder: ``cache_dir``, else ``$YOULA_CACHE_DIR`` (set and not empty), else
+    ``~/.cache/youla_mjx/jax``; created if missing. A folder that cannot be created or written (a read-only
+    home, a file in the way) gives one warning naming it and ``None``: the run goes on without a cache."""
+    cache = cache_dir or os.environ.get("YOULA_CACHE_DIR") or None
+    try:
+        cache = Path(cache) if cache else Path.home() / ".cache" / "youla_mjx" / "jax"
+        cache.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=cache):
+            pass
+    except (OSError, RuntimeError) as err:  # RuntimeError: Path.home() without a home directory
+        reason = getattr(err, "strerror", None) or err
+        print(f"youla: warning: cannot use the compilation cache {cache} ({reason}); running without it "
+              "(every program compiles anew; --cache-dir picks another folder, --no-cache silences this)",
+              file=sys.stderr)
+        return None
+    return cache
 
 
 def setup_jax(*, cache_dir: Optional[Path], no_cache: bool, matmul_precision: str, x64: bool = False,
@@ -46,10 +67,8 @@ def setup_jax(*, cache_dir: Optional[Path], no_cache: bool, matmul_precision: st
     jax.config.update("jax_default_matmul_precision", matmul_precision)
     if x64:
         jax.config.update("jax_enable_x64", True)
-    cache = None
-    if not no_cache:
-        cache = Path(cache_dir or os.environ.get("YOULA_CACHE_DIR", Path.home() / ".cache" / "youla_mjx" / "jax"))
-        cache.mkdir(parents=True, exist_ok=True)
+    cache = None if no_cache else usable_cache(cache_dir)
+    if cache is not None:
         jax.config.update("jax_compilation_cache_dir", str(cache))
         # every program, the small ones of eager setup included: a warm start then reads the ~185 op
         # programs that building a problem and its initial parameters compile (7.2 -> 2.8 s per process on
@@ -299,6 +318,38 @@ def _parse(union, argv):
 
 
 def main(argv=None) -> int:
+    """The `youla` command; its exit status. Results go to stdout, diagnostics to stderr. A reader that closes
+    stdout early (``youla ... | head -1``) ends the command quietly with status 141 (128 + SIGPIPE, as a
+    shell reports a command killed by a closed pipe): the run's files are written before its results are
+    printed, so nothing is lost."""
+    try:
+        code = _main(argv)
+        sys.stdout.flush()  # a closed pipe shows up here when the output was buffered
+        return code
+    except BrokenPipeError:
+        # Python flushes stdout again at exit: point it at /dev/null so that this also stays quiet
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        return 141
+
+
+def _show_warning(message, category, filename, lineno, file=None, line=None, _default=warnings.showwarning):
+    """The library's model warnings as one ``youla: warning:`` line on stderr; others as Python shows them."""
+    from youla_mjx.model import ModelWarning
+
+    if issubclass(category, ModelWarning):
+        print(f"youla: warning: {message}", file=sys.stderr)
+    else:
+        _default(message, category, filename, lineno, file, line)
+
+
+def _main(argv) -> int:
+    with warnings.catch_warnings():  # the previous handler is back once the command returns
+        warnings.showwarning = _show_warning
+        return _run_command(argv)
+
+
+def _run_command(argv) -> int:
     from train.runio import RunFolderError  # noqa: F401  (a ValueError)
 
     cmds = _commands()
@@ -313,6 +364,8 @@ def main(argv=None) -> int:
         msg = " ".join(str(err).split())
         print(f"youla: error: {msg}", file=sys.stderr)
         return 2
+    except BrokenPipeError:
+        raise
     except OSError as err:  # unwritable output, disk full
         print(f"youla: error: {err.strerror or err}: {err.filename or ''} (earlier checkpoints are intact)",
               file=sys.stderr)

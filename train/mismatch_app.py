@@ -216,6 +216,14 @@ def run(args: Args) -> dict:
         rigid = model_lib.load(model_lib.RIGID_POLE_MODEL) if args.rigid_pole else None
     except model_lib.ModelError as err:
         raise ValueError(f"model: {err}") from None
+    if "model_content" in p.run_cfg:  # the run's model file, read again: it must still be the model trained on
+        have = {"model_content": p.run_cfg["model_content"]}
+        now = {"model_content": model_lib.fingerprint(cp)}
+        diffs = runio.differences(have, now)
+        if diffs:
+            raise ValueError(f"runs: the run's model {p.model_path} has changed since the run ('{diffs[0]}': "
+                             f"{runio.field_value(have, diffs[0])} then, {runio.field_value(now, diffs[0])} now); "
+                             "restore the file the run was trained on")
     runs = Path(args.runs)
     problem = mismatch.mjx_problem(dataclasses.replace(p.base, eval_batch=p.eval_batch), cp)
     params, statics = {}, {}

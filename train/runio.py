@@ -190,8 +190,15 @@ def write_json(path: Path, obj) -> None:
 
 
 def read_json(path: Path):
+    """A JSON file of a run folder; ``RunFolderError`` naming the file when it is a folder, not UTF-8 text or
+    not JSON."""
+    path = Path(path)
+    if path.is_dir():
+        raise RunFolderError(f"{path}: a folder where a JSON file belongs; move it away or use another folder")
     try:
-        return json.loads(Path(path).read_text())
+        return json.loads(path.read_text(encoding="utf-8"))
+    except UnicodeDecodeError as err:
+        raise RunFolderError(f"{path}: not UTF-8 text (byte {err.start}), so not a youla_mjx JSON file") from None
     except json.JSONDecodeError as err:
         raise RunFolderError(f"{path}: not valid JSON ({err.msg} at line {err.lineno})") from None
 
@@ -240,18 +247,44 @@ class FolderLock:
         self.release()
 
 
-def claim_folder(out: Path, config: dict, lock: FolderLock | None = None) -> bool:
+def differences(have, want, prefix: str = "") -> list[str]:
+    """The dotted names of the fields where two JSON objects differ; inside a nested object, its fields
+    (``model_content.pole_mass``), with a ``sha256`` field named only when nothing else there differs."""
+    out = []
+    for k in sorted(set(have) | set(want)):
+        a, b = have.get(k), want.get(k)
+        if a == b:
+            continue
+        if isinstance(a, dict) and isinstance(b, dict):
+            inner = differences(a, b, f"{prefix}{k}.")
+            named = [d for d in inner if not d.endswith(".sha256")]
+            out += named or inner
+        else:
+            out.append(f"{prefix}{k}")
+    return out
+
+
+def field_value(obj: dict, dotted: str):
+    for part in dotted.split("."):
+        obj = obj.get(part) if isinstance(obj, dict) else None
+    return obj
+
+
+def claim_folder(out: Path, config: dict, lock: FolderLock | None = None, ignore: tuple[str, ...] = ()) -> bool:
     """Make ``out`` this run's folder. Returns True when it already held this run (resume).
 
     Refuses (``RunFolderError``) a folder holding another configuration's run, naming the first field that
-    differs, so nothing of it is overwritten. With ``lock``, takes it (refusing a folder another live run
-    holds) before reading or writing anything but the lock file.
+    differs (inside a nested object, its field), so nothing of it is overwritten. Fields named in ``ignore``
+    are written but not compared (e.g. the model's path, when its content is compared). With ``lock``, takes
+    it (refusing a folder another live run holds) before reading or writing anything but the lock file.
     """
     out = Path(out)
     cfg_path = out / "config.json"
     want = _clean(config)
     if out.exists() and not out.is_dir():
         raise RunFolderError(f"{out} is not a folder; use another --out")
+    if out.is_symlink() and not out.exists():
+        raise RunFolderError(f"{out} is a symbolic link that leads nowhere (dangling, or a loop); use another --out")
 
     def foreign() -> bool:  # a run killed while claiming the folder leaves at most a temporary config file
         return (out.exists() and not cfg_path.exists()
@@ -267,14 +300,14 @@ def claim_folder(out: Path, config: dict, lock: FolderLock | None = None) -> boo
         if not isinstance(have, dict):
             raise RunFolderError(f"{cfg_path}: not a youla_mjx run configuration (a JSON {type(have).__name__}, "
                                  "not an object); use another --out")
-        if have != want:
-            keys = sorted(set(have) | set(want))
-            diffs = [k for k in keys if have.get(k) != want.get(k)]
+        diffs = differences({k: v for k, v in have.items() if k not in ignore},
+                             {k: v for k, v in want.items() if k not in ignore})
+        if diffs:
             diff = diffs[0]
             more = f"; also differs: {', '.join(repr(k) for k in diffs[1:])}" if diffs[1:] else ""
             raise RunFolderError(
-                f"{out} holds another run (config field '{diff}': {_short(have.get(diff))} there, "
-                f"{_short(want.get(diff))} now{more}); use another --out, or remove that folder to start over")
+                f"{out} holds another run (config field '{diff}': {_short(field_value(have, diff))} there, "
+                f"{_short(field_value(want, diff))} now{more}); use another --out, or remove that folder to start over")
         return True
     write_json(cfg_path, want)
     return False
@@ -300,6 +333,8 @@ def save_checkpoint(path: Path, state, header: dict) -> None:
 
 def _read_checkpoint(path: Path, expect: dict):
     path = Path(path)
+    if path.is_dir():
+        raise RunFolderError(f"{path}: a folder where a checkpoint file belongs; move it away to start over")
     data = path.read_bytes()
     if not data.startswith(CKPT_MAGIC) or len(data) < len(CKPT_MAGIC) + 8:
         raise RunFolderError(f"{path}: not a youla_mjx checkpoint (bad magic); move it away to start over")

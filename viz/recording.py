@@ -87,7 +87,7 @@ def _nan_if_not_finite(v) -> np.ndarray:
     return np.where(np.isfinite(v), v, np.nan)
 
 
-def _loopback_url(url: str) -> str:
+def loopback_url(url: str) -> str:
     """Check that a ``rerun+http://HOST:PORT/proxy`` address points at this machine; return it."""
     u = urllib.parse.urlparse(url)
     if not u.scheme.startswith("rerun") or not u.hostname:
@@ -104,7 +104,7 @@ def _loopback_url(url: str) -> str:
     return url
 
 
-def _probe(url: str, timeout: float = 1.0, spawned: bool = False) -> None:
+def probe(url: str, timeout: float = 1.0, spawned: bool = False) -> None:
     """Raise ValueError when nothing listens at the viewer address (rerun would retry for seconds per flush)."""
     u = urllib.parse.urlparse(url)
     port = u.port or 9876
@@ -242,9 +242,9 @@ class RunRecording:
         self._body_paths = self._kinematic_paths(cartpole.mj)
 
         # Check the viewer address before anything is written, so that a bad flag leaves no file behind.
-        url = _spawn_viewer(spawn_port) if spawn else (_loopback_url(connect) if connect else None)
+        url = _spawn_viewer(spawn_port) if spawn else (loopback_url(connect) if connect else None)
         if url is not None:
-            _probe(url, timeout=5.0 if spawn else 1.0, spawned=spawn)
+            probe(url, timeout=5.0 if spawn else 1.0, spawned=spawn)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         recording_id = str(uuid.uuid4())
         self._file = rr.RecordingStream(application_id, recording_id=recording_id)

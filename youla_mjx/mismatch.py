@@ -53,7 +53,7 @@ import mujoco
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
-from youla_mjx import aot, certificate, plant as plant_lib
+from youla_mjx import aot, certificate, model as model_lib, plant as plant_lib
 from youla_mjx._mjx import mjx
 from youla_mjx.model import CartPole
 from youla_mjx.plant import PARAM_NAMES, MjxPlant
@@ -259,7 +259,7 @@ class Sweep:
         from youla_mjx import trainer
 
         return {**trainer.describe(self.problem), "classes": list(self.statics),
-                "plant_mjb_sha256": trainer.mjb_sha256(self.plant.cartpole.mj),
+                "plant_mjb_sha256": model_lib.mjb_sha256(self.plant.cartpole.mj),
                 "plant_continuous": self.plant.continuous,
                 "in_axes": [list(key[0]), aot.tree_key(key[1]), key[2]],
                 "mesh": None if self.mesh is None else [str(d) for d in self.mesh.devices.flat]}

@@ -38,7 +38,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from youla_mjx import aot, certificate, cost, plant as plant_lib, sharding
+from youla_mjx import aot, certificate, cost, model as model_lib, plant as plant_lib, sharding, sizes
 from youla_mjx.cost import CostWeights
 from youla_mjx.model import CartPole
 from youla_mjx.policies import POLICIES, Context, make_context, make_policy, count_params
@@ -93,6 +93,9 @@ class TrainConfig:
             v = getattr(self, name)
             if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < 1:
                 raise ValueError(f"{name}: must be an integer >= 1, got {v!r}")
+        if self.epochs > sizes.MAX_EPOCHS:
+            raise ValueError(f"epochs: at most {sizes.MAX_EPOCHS:,} (the checkpoint's epoch counter), "
+                             f"got {self.epochs:,}")
         for name in ("lr", "horizon_s", "x0_std", "divergence_bound"):
             v = getattr(self, name)
             if not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
@@ -208,9 +211,8 @@ class Problem:
         self.ctx: Context = make_context(cartpole, self.dtype)
         self.task = cartpole.task
         self.weights = config.cost_weights()
-        self.n_steps = int(round(config.horizon_s / cartpole.dt))
-        if self.n_steps < 1:
-            raise ValueError(f"horizon_s: {config.horizon_s} s is shorter than one step dt = {cartpole.dt} s")
+        self.n_steps = sizes.n_steps(config.horizon_s, cartpole.dt)
+        sizes.n_steps(config.horizon_s, cartpole.dt, factor=config.goal_factor)  # the evaluation horizon too
         self.n_eval_steps = self.n_steps * config.goal_factor
         self.x0_mean = jnp.asarray(config.x0_mean, self.dtype)
         # Domain randomization: a pool of true-plant variants drawn once, sampled per rollout every epoch.
@@ -509,23 +511,12 @@ def check_classes(configs) -> tuple[TrainConfig, ...]:
     return configs
 
 
-def mjb_sha256(mj) -> str:
-    """sha256 of a compiled MuJoCo model's MJB bytes (every constant a program may bake in)."""
-    import hashlib
-
-    import mujoco
-
-    mjb = np.zeros(mujoco.mj_sizeModel(mj), np.uint8)
-    mujoco.mj_saveModel(mj, None, mjb)
-    return hashlib.sha256(mjb.tobytes()).hexdigest()
-
-
 def describe(problem: Problem, configs: Sequence[TrainConfig] | None = None) -> dict:
     """What a run's programs are a function of, besides the code (``aot.fingerprint``): the configs of its
     classes (default: the problem's), the compiled model (its MJB bytes), the task and the dtype."""
     configs = [problem.config] if configs is None else list(configs)
     return {"config": dataclasses.asdict(configs[0]), "classes": [dataclasses.asdict(c) for c in configs[1:]],
-            "model_mjb_sha256": mjb_sha256(problem.cartpole.mj), "phys": repr(problem.cartpole.phys),
+            "model_mjb_sha256": model_lib.mjb_sha256(problem.cartpole.mj), "phys": repr(problem.cartpole.phys),
             "task": repr(problem.task), "dtype": str(problem.dtype)}
 
 
@@ -660,7 +651,7 @@ def train_classes(configs: Sequence[TrainConfig], cartpole: CartPole, *, progres
     "grad_norm": (n, S), "skipped": (n, S)}`` per class after every chunk and ``{"kind": "eval", "policy",
     "epoch", metric: (S,)}`` per class after every evaluation (``"diagnostic"`` events with ``debug_nans``).
     ``checkpoint_fn(policy, state, eval_history)`` is called for each trained class at every evaluation and at
-    the end; ``restore_fn(policy, template_state)`` may return a saved ``(state, eval_history)`` (same
+    the end (not for a class restored finished, whose checkpoint has nothing new); ``restore_fn(policy, template_state)`` may return a saved ``(state, eval_history)`` (same
     structure as the template) to continue from. ``should_stop()`` is polled between chunks (e.g. SIGINT):
     the run then checkpoints every class and returns early, each result with ``state`` set and ``seeds``
     empty. ``prepared``: the output of :func:`prepare` for the same configs; by default it is made here,
@@ -684,6 +675,9 @@ def train_classes(configs: Sequence[TrainConfig], cartpole: CartPole, *, progres
                 st, histories[n] = restored
                 states[n] = place(st, prepared.plan)
     histories = {n: h or _history() for n, h in histories.items()}
+    # what a checkpoint holds as restored: a class that neither trains nor records an evaluation here (a
+    # finished class of a resumed run) keeps its checkpoint as it is, unwritten
+    restored_at = {n: (int(states[n].epoch), len(histories[n]["epochs"])) for n in states}
     diagnostics = {n: [] for n in prepared.statics}
     chunk_len = 1 if cfg.debug_nans else cfg.chunk
     dt = problem.plant.dt
@@ -747,15 +741,18 @@ def train_classes(configs: Sequence[TrainConfig], cartpole: CartPole, *, progres
             if should_stop is not None and should_stop() and epoch < cfg.epochs:
                 stopped = True
                 break
+    def changed():  # the classes with something new to checkpoint
+        return [n for n in states if (int(states[n].epoch), len(histories[n]["epochs"])) != restored_at[n]]
+
     if stopped:
-        checkpoint(states)
+        checkpoint(changed())
         wall = time.perf_counter() - t_start
         return [TrainResult(c.policy, _n_params(prepared, c.policy, states), [], histories.get(c.policy, {}), {},
                             wall, states.get(c.policy), diagnostics[c.policy], prepared.prepare_s, prepared.programs)
                 for c in configs]
 
     recs = run_eval(list(states))
-    checkpoint(states)
+    checkpoint(changed())
     refs = prepared.references if prepared.references is not None else prepared.compute_references()
     for n in prepared.fixed:  # nothing trained: one evaluation, at epoch 0
         emit({"kind": "eval", "policy": n, "epoch": 0, **{k: v for k, v in recs[n].items() if k != "show"}})
