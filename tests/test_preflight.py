@@ -230,14 +230,15 @@ def test_an_unusable_cache_warns_once_and_the_run_completes(tmp_path, capsys):
 # ------------------------------------------------------------------------------------------------ streams
 
 
-@pytest.mark.parametrize("argv", [["--help"], ["certify", "--policy", "lqr", "--random", "2"]])
-def test_a_closed_stdout_ends_the_command_quietly(argv):
+@pytest.mark.parametrize("argv, codes", [(["--help"], (0, 141)),  # tyro < 1 ends its help quietly itself
+                                         (["certify", "--policy", "lqr", "--random", "2"], (141,))])
+def test_a_closed_stdout_ends_the_command_quietly(argv, codes):
     """A reader that closes the pipe before the command writes (``youla ... | head -0``)."""
     proc = subprocess.Popen([sys.executable, "-m", "train.cli", *argv], cwd=REPO, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, env={**os.environ, "JAX_PLATFORMS": "cpu"})
     proc.stdout.close()
     err = proc.stderr.read().decode()
-    assert proc.wait(timeout=300) == 141, err
+    assert proc.wait(timeout=300) in codes, err
     assert "Traceback" not in err and "Exception ignored" not in err and "Broken pipe" not in err, err
 
 
