@@ -119,6 +119,14 @@ def test_the_memory_estimate_names_the_largest_part_and_its_flags():
     remat = TrainConfig(policy="youla", plant="mjx", seeds=5, batch=16, epochs=300, remat=True)
     assert sizes.training_parts([remat], 0.025, {"youla": 7326})[0].bytes == (
         5 * 16 * 200 * sizes.REMAT_BYTES_PER_ROLLOUT_STEP["mjx"])
+    # the preflight counts parameters from shapes alone: the same as counting an initialized policy
+    import jax
+
+    from youla_mjx.policies import POLICIES, count_params, count_params_of, make_policy
+
+    for name in POLICIES:
+        assert count_params_of(name) == count_params(make_policy(name, key=jax.random.PRNGKey(1))), name
+    assert count_params_of("mlp", width=8) == count_params(make_policy("mlp", key=jax.random.PRNGKey(1), width=8))
     limit, what = sizes.memory_limit()
     assert limit is not None and limit > 2**30 and what == "host memory"
 

@@ -295,15 +295,13 @@ def preflight(configs: list[TrainConfig], cartpole) -> None:
     import jax
 
     from youla_mjx import sizes
-    from youla_mjx.policies import count_params, make_policy
+    from youla_mjx.policies import count_params_of
 
-    try:
-        sizes.n_steps(configs[0].horizon_s, cartpole.dt)
+    try:  # the training horizon and the evaluation's, goal_factor times it
         sizes.n_steps(configs[0].horizon_s, cartpole.dt, factor=configs[0].goal_factor)
     except ValueError as err:
         raise ValueError(f"{err} (the timestep of {cartpole.path})") from None
-    n_params = {c.policy: count_params(make_policy(c.policy, key=jax.random.PRNGKey(0), **dict(c.policy_kwargs)))
-                for c in configs}
+    n_params = {c.policy: count_params_of(c.policy, **dict(c.policy_kwargs)) for c in configs}
     sizes.check_training(configs, cartpole.dt, n_params, x64=bool(jax.config.jax_enable_x64))
     try:
         make_context(cartpole)  # the LQR gain K: none when the linearization is not stabilizable

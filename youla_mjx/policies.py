@@ -376,3 +376,11 @@ def make_policy(name: str, *, key, **sizes) -> Policy:
 def count_params(policy: Policy) -> int:
     """Number of trainable scalars: the inexact array leaves of the policy pytree (all of them are used)."""
     return int(sum(x.size for x in jax.tree.leaves(eqx.filter(policy, eqx.is_inexact_array))))
+
+
+def count_params_of(name: str, **sizes) -> int:
+    """:func:`count_params` of ``make_policy(name, **sizes)`` from its shapes alone (``eqx.filter_eval_shape``:
+    nothing is initialized, so it costs a trace, not the eager initialization)."""
+    shapes = eqx.filter_eval_shape(lambda: make_policy(name, key=jax.random.PRNGKey(0), **sizes))
+    return int(sum(math.prod(x.shape) for x in jax.tree.leaves(shapes)
+                   if isinstance(x, jax.ShapeDtypeStruct) and jnp.issubdtype(x.dtype, jnp.inexact)))

@@ -121,8 +121,8 @@ def training_parts(configs, dt: float, n_params: dict[str, int], x64: bool = Fal
     cfg = configs[0]
     k = len(configs)
     width = 2 if x64 else 1
-    steps = n_steps(cfg.horizon_s, dt)
-    eval_steps = n_steps(cfg.horizon_s, dt, factor=cfg.goal_factor) * cfg.goal_factor
+    steps = n_steps(cfg.horizon_s, dt, factor=cfg.goal_factor)
+    eval_steps = steps * cfg.goal_factor
     per_step = (REMAT_BYTES_PER_ROLLOUT_STEP if cfg.remat else TRAIN_BYTES_PER_ROLLOUT_STEP)[cfg.plant]
     params = sum(n_params.get(c.policy, 0) for c in configs)
     return [

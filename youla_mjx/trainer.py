@@ -211,8 +211,8 @@ class Problem:
         self.ctx: Context = make_context(cartpole, self.dtype)
         self.task = cartpole.task
         self.weights = config.cost_weights()
-        self.n_steps = sizes.n_steps(config.horizon_s, cartpole.dt)
-        sizes.n_steps(config.horizon_s, cartpole.dt, factor=config.goal_factor)  # the evaluation horizon too
+        # checked for the evaluation horizon too (goal_factor times the training one)
+        self.n_steps = sizes.n_steps(config.horizon_s, cartpole.dt, factor=config.goal_factor)
         self.n_eval_steps = self.n_steps * config.goal_factor
         self.x0_mean = jnp.asarray(config.x0_mean, self.dtype)
         # Domain randomization: a pool of true-plant variants drawn once, sampled per rollout every epoch.
