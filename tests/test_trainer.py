@@ -312,11 +312,13 @@ def test_classes_trained_together_equal_each_class_trained_alone(together, alone
     assert together["ckpts"] == [("mlp", 3), ("residual_mlp", 3), ("mlp", 6), ("residual_mlp", 6)]
 
 
-def test_one_loop_on_randomized_mjx_plants_gives_each_class_its_own_loss_and_gradient(cartpole):
+@pytest.mark.parametrize("with_grad", [False, pytest.param(True, marks=pytest.mark.slow)])
+def test_one_loop_on_randomized_mjx_plants_gives_each_class_its_own_loss_and_gradient(cartpole, with_grad):
     """``Problem.batch_losses`` of two classes in one loop (``mjx.step`` once per step for both, each rollout on
-    its own variant of a randomized pool: the batched model fields concatenated per class) gives the second
-    class the value and gradient of its ``batch_loss`` alone (float64, 3 steps; the full trainer's equality
-    on the analytic plant is above, on MJX in the slow suite)."""
+    its own variant of a randomized pool: the batched model fields concatenated per class) gives each class the
+    value of its ``batch_loss`` alone, and in the slow suite the gradient too (float64, 3 steps; the default
+    suite compiles forward programs only, since each MJX backward compile costs about a minute on 2 CPU cores;
+    the full trainer's equality of gradients is above on the analytic plant, on MJX in the slow suite)."""
     cfg = TrainConfig(policy="lstm", plant="mjx", seeds=1, batch=3, horizon_s=3 * cartpole.dt,
                       randomize=(("pole_mass", 0.5, 2.0), ("damping", 0.5, 2.0)), randomize_pool=4)
     problem = trainer.Problem(cfg, cartpole)
@@ -331,14 +333,29 @@ def test_one_loop_on_randomized_mjx_plants_gives_each_class_its_own_loss_and_gra
         losses = problem.batch_losses([eqx.combine(p, st) for p, (_, st) in zip(ps, parts)], x0s, pp, axes)
         return jnp.sum(losses), losses
 
-    (_, losses), grads = jax.jit(jax.value_and_grad(joint, has_aux=True))(params)
+    def alone(q, st):
+        return problem.batch_loss(eqx.combine(q, st), x0s, pp, axes)
+
+    alone_value = eqx.filter_jit(alone)
+    alone_value_and_grad = eqx.filter_jit(eqx.filter_value_and_grad(alone))
+
+    if with_grad:
+        (_, losses), grads = jax.jit(jax.value_and_grad(joint, has_aux=True))(params)
+    else:
+        losses = jax.jit(joint)(params)[1]
     assert np.all(np.isfinite(losses)) and losses[0] != losses[1]
-    # the second class: its rollouts are the second half of the loop, on the second copy of the variants
-    (p, (_, st)) = params[1], parts[1]
-    loss, grad = jax.jit(jax.value_and_grad(lambda q: problem.batch_loss(eqx.combine(q, st), x0s, pp, axes)))(p)
-    np.testing.assert_allclose(losses[1], loss, rtol=1e-12)
-    for a, b in zip(jax.tree.leaves(grads[1]), jax.tree.leaves(grad)):
-        np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-12)
+    # each class: its rollouts are its part of the loop, on its own copy of the variants (the default suite
+    # checks the second class, whose rollouts and variants start at an offset)
+    for i, (p, (_, st)) in enumerate(zip(params, parts)):
+        if i == 0 and not with_grad:
+            continue
+        if not with_grad:
+            np.testing.assert_allclose(losses[i], alone_value(p, st), rtol=1e-12)
+            continue
+        loss, grad = alone_value_and_grad(p, st)
+        np.testing.assert_allclose(losses[i], loss, rtol=1e-12)
+        for a, b in zip(jax.tree.leaves(grads[i]), jax.tree.leaves(grad)):
+            np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-12)
 
 
 @pytest.mark.slow
