@@ -82,10 +82,11 @@ def match_spectra(got, want):
     return float(np.max(d[rows, cols]))
 
 
-def youla_spectrum(pol, A, B, K):
-    """Theorem 1: spec(A + g(0) K) together with Lambda_x and Lambda_q (and conj Lambda_q: q is (Re, Im))."""
-    a, w = (np.asarray(v) for v in pol.lambda_q())
-    return np.concatenate([np.linalg.eigvals(A + B @ K), np.asarray(pol.lambda_x()), a + 1j * w, a - 1j * w])
+def youla_spectrum(pol, A, B, K, dt):
+    """Theorem 1: spec(A + g(0) K) together with Lambda_x and Lambda_q (and conj Lambda_q: q is (Re, Im)), the
+    modes as the policy runs them at sample time ``dt`` (``policies.mode_bound``)."""
+    a, w = (np.asarray(v) for v in pol.lambda_q(dt))
+    return np.concatenate([np.linalg.eigvals(A + B @ K), np.asarray(pol.lambda_x(dt)), a + 1j * w, a - 1j * w])
 
 
 @pytest.fixture(scope="module")
@@ -113,15 +114,16 @@ def youla_draws():
     return out
 
 
-def margins(static, ctx, plant, form, batched=True):
+def margins(static, ctx, plant, form, batched=True, simulated=False):
     """``(arrays, params) -> (margin, residual)``: ``jit([vmap](certificate.jacobian_fn))`` on the device, then
-    ``certificate.verdict`` on the host (numpy arrays; 0-d for one draw)."""
+    ``certificate.verdict`` on the host (numpy arrays; 0-d for one draw); ``simulated``: the margin of the
+    simulated map (``map_margin``) instead of the form's."""
     f = certificate.jacobian_fn(static, ctx, plant, form=form)
     f = jax.jit(jax.vmap(f, in_axes=(0, None)) if batched else f)
 
     def g(arrays, params):
-        _, margin, residual = certificate.verdict(static, *f(arrays, params), form, plant.dt)
-        return margin, residual
+        _, margin, map_margin, residual = certificate.verdict(static, *f(arrays, params), form, plant.dt)
+        return (map_margin if simulated else margin), residual
 
     return g
 
@@ -141,6 +143,22 @@ def analytic_margins(cartpole, analytic_margin_fns, youla_draws):
         for how in WILD:
             m, r = f(youla_draws[name, how][0], cartpole.phys)
             out[name, form, how] = (np.asarray(m), np.asarray(r))
+    return out
+
+
+@pytest.fixture(scope="module")
+def analytic_map_margins(cartpole, ctx, analytic_plants, youla_draws):
+    """``{(name, how, bounded): (map_margin, residual)}``: the margin of the RK4 one-step map of the continuous
+    loop over the N_DRAWS draws, with the policy's mode bound at the loop's dt (``bounded``) and loosened 100x
+    (a context of dt / 100: the modes as Proposition 1 alone gives them)."""
+    out = {}
+    for name in YOULA:
+        for bounded, c in ((True, ctx), (False, ctx._replace(dt=ctx.dt / 100))):
+            f = margins(youla_draws[name, WILD[0]][1], c, analytic_plants["continuous"], "continuous",
+                        simulated=True)
+            for how in WILD:
+                m, r = f(youla_draws[name, how][0], cartpole.phys)
+                out[name, how, bounded] = (np.asarray(m), np.asarray(r))
     return out
 
 
@@ -184,6 +202,19 @@ def test_youla_certified_for_every_draw(name, form, analytic_margins, youla_draw
     assert np.max(analytic_margins[name, form, "redrawn"][0]) > -eps - 1e-3
 
 
+@pytest.mark.parametrize("name", YOULA)
+def test_the_simulated_rk4_map_is_certified_for_every_draw(name, analytic_map_margins):
+    """The loop as simulated on the analytic plant, one RK4 step of the neural ODE per sample, is certified for
+    every wild draw too: the policy keeps every mode inside RK4's stability region (``mode_bound``). Without
+    the bound, the extreme draws' fast modes leave the region and their simulated loops are unstable."""
+    for how in WILD:
+        margin, residual = analytic_map_margins[name, how, True]
+        assert np.all(np.isfinite(margin)) and np.all(margin < 0), (how, np.max(margin))
+        assert np.all(residual <= certificate.EQUILIBRIUM_TOL)
+    unbounded, _ = analytic_map_margins[name, "extreme", False]
+    assert np.mean(unbounded < 0) < 0.5, np.mean(unbounded < 0)
+
+
 def test_batched_margins_agree_with_certify(cartpole, ctx, analytic_plants, youla_draws, analytic_margins):
     """The batched Jacobians with ``verdict`` and ``certify`` give one verdict and margin for the same draw."""
     arrays, static = youla_draws["youla_mad", "scaled"]
@@ -213,7 +244,9 @@ def test_youla_certified_on_mjx(name, cartpole, ctx, mjx_plant, mjx_margin_fns, 
         for i in range(N_MJX // 2):
             m, r = f(jax.tree.map(lambda a: a[i], arrays), params)
             assert float(m) < 0 and float(r) <= certificate.EQUILIBRIUM_TOL, (how, i, float(m), float(r))
-            np.testing.assert_allclose(float(m), analytic_margins[name, "sampled", how][0][i], rtol=0, atol=1e-6)
+            # MJX and the model agree to ~1e-12 per step; a wild draw's gains (the MAD gate at its fixed point
+            # among them) amplify that in near-degenerate modes at -eps (seen: 2.1e-6)
+            np.testing.assert_allclose(float(m), analytic_margins[name, "sampled", how][0][i], rtol=0, atol=1e-5)
 
 
 def test_model_mismatch_changes_the_certificate(cartpole, ctx, mjx_plant, mjx_margin_fns, analytic_margin_fns,
@@ -285,7 +318,7 @@ def test_continuous_spectrum_is_theorem_1(name, cartpole, ctx, analytic_plants):
         J, res, _, form = certificate.linearize(pol, ctx, analytic_plants["continuous"], cartpole.phys)
         assert form == "continuous" and J.shape == (4 + pol.n_cont,) * 2
         np.testing.assert_array_equal(res, 0.0)
-        want = youla_spectrum(pol, A, B, K)
+        want = youla_spectrum(pol, A, B, K, ctx.dt)
         assert match_spectra(np.linalg.eigvals(J), want) <= 1e-7 * np.max(np.abs(want))
 
 
@@ -305,7 +338,7 @@ def test_spectrum_does_not_depend_on_the_gate(cartpole, ctx, analytic_plants):
             return jnp.concatenate([pl.vector_field(cartpole.phys, x, u), pol.cont_field(c, disc, x, u, ctx)])
         return jax.jacfwd(field)(z0)
 
-    want = youla_spectrum(pol, A, B, np.asarray(ctx.K))
+    want = youla_spectrum(pol, A, B, np.asarray(ctx.K), ctx.dt)
     rng = np.random.default_rng(0)
     jacs = [np.asarray(jac(jnp.asarray(rng.normal(size=pol.n_disc) * 3))) for _ in range(3)]
     assert np.max(np.abs(jacs[0] - jacs[1])) > 1e-3  # the gate does change the Jacobian ...
@@ -331,14 +364,15 @@ def test_mad_lstm_block_is_exogenous(form, cartpole, ctx, analytic_plants):
 
     cert = certificate.certify(pol, ctx, analytic_plants["sampled"], cartpole.phys, form="sampled")
     J_cert, _, exo_cert, _ = certificate.linearize(pol, ctx, analytic_plants["sampled"], cartpole.phys, form="sampled")
+    disc_star = np.asarray(certificate._fixed_point_disc(pol, jnp.zeros(4), pol.n_disc, jnp.float64))
     rng = np.random.default_rng(2)
-    for disc in [np.zeros(pol.n_disc), rng.normal(size=pol.n_disc)]:
+    for fixed, disc in [(True, disc_star), (False, rng.normal(size=pol.n_disc))]:
         J = np.asarray(full_jacobian(jnp.asarray(disc)))
         assert J.shape == (nz + pol.n_disc,) * 2
         np.testing.assert_array_equal(J[:nz, nz:], 0.0)       # LSTM state does not move (x, x_hat, q)
         assert np.max(np.abs(J[nz:, :4])) > 1e-3              # x drives the LSTM: triangular, not diagonal
         np.testing.assert_array_equal(J[nz:, 4:nz], 0.0)      # the LSTM reads x only
-        if form == "sampled" and not disc.any():
+        if form == "sampled" and fixed:   # the certificate linearizes at the LSTM's fixed point
             np.testing.assert_allclose(J[:nz, :nz], J_cert, rtol=1e-13, atol=1e-15)
             np.testing.assert_allclose(J[nz:, nz:], exo_cert, rtol=1e-13, atol=1e-15)
     assert cert.certified and cert.eigenvalues.shape == (nz,)
@@ -347,6 +381,85 @@ def test_mad_lstm_block_is_exogenous(form, cartpole, ctx, analytic_plants):
     np.testing.assert_allclose(cert.exo_margin, np.log(rho_exo) / cartpole.dt, rtol=1e-12)
     np.testing.assert_allclose(cert.margin, np.log(np.max(np.abs(np.linalg.eigvals(J_cert)))) / cartpole.dt,
                                rtol=1e-12)
+
+
+def _gated_mad(ctx):
+    """A youla_mad policy whose LSTM moves far from zero before it settles: with x = 0 its gate is
+    D = +0.81 one update from zero and D* = -0.99 at the fixed point (forget and output gates open, the cell
+    state accumulates to ~10x its first value and the read-out flips sign)."""
+    pol = make_policy("youla_mad", key=jax.random.PRNGKey(0))
+    H = pol.mad.hidden
+    bias = np.concatenate([np.full(H, 3.0), np.full(H, 3.0), np.full(H, 0.2), np.full(H, 5.0)])  # i, f, g, o
+    pol = eqx.tree_at(lambda p: (p.mad.cell.bias, p.mad.cell.weight_hh, p.mad.readout.weight, p.mad.readout.bias),
+                      pol, (jnp.asarray(bias), jnp.zeros((4 * H, H)), jnp.full((1, H), -0.3), jnp.asarray([2.0])))
+    zero = jnp.zeros(4)
+    one_step = float(pol.gate(pol.update_disc(jnp.zeros(pol.n_disc), zero))[0])
+    star = float(pol.gate(certificate._fixed_point_disc(pol, zero, pol.n_disc, jnp.float64))[0])
+    return pol, one_step, star
+
+
+def _youla_with_gate(mad, D):
+    """The Youla policy of ``mad``'s observer and LRU with the gate frozen at ``D``: h scaled by D."""
+    y = make_policy("youla", key=jax.random.PRNGKey(0))
+    h = eqx.tree_at(lambda m: m.layers[-1].weight, mad.h, mad.h.layers[-1].weight * D)
+    return eqx.tree_at(lambda q: (q.mu_x, q.mu_re, q.mu_im, q.B_q, q.h, q.r), y,
+                       (mad.mu_x, mad.mu_re, mad.mu_im, mad.B_q, h, mad.r))
+
+
+def test_mad_is_linearized_at_the_lstm_fixed_point(cartpole, ctx, analytic_plants):
+    """Under model mismatch the MAD gate's value enters the spectrum (u = K x_hat + D h_q): the certificate
+    of youla_mad is that of the loop with D frozen at its fixed point D*, not at its value one update from
+    zero, and the two verdicts differ on a plant where only one of them holds. The LSTM's own fixed point is
+    reported (exo_margin: log of the spectral radius of the cell's Jacobian there, / dt)."""
+    pol, one_step, star = _gated_mad(ctx)
+    assert one_step > 0.8 and star < -0.9
+    pl = analytic_plants["continuous"]
+    found = []
+    mad = eqx.tree_at(lambda p: p.h.layers[-1].weight, pol, pol.h.layers[-1].weight * 100.0)  # strong residual
+    for name, factor in (("cart_mass", 2.0), ("gear", 0.5), ("pole_length", 2.0), ("cart_mass", 0.5)):
+        params = jax.tree.map(jnp.asarray, cartpole.phys._replace(**{name: getattr(cartpole.phys, name) * factor}))
+        cert = certificate.certify(mad, ctx, pl, params)
+        at_star = certificate.certify(_youla_with_gate(mad, star), ctx, pl, params)
+        at_one = certificate.certify(_youla_with_gate(mad, one_step), ctx, pl, params)
+        np.testing.assert_allclose(cert.margin, at_star.margin, rtol=1e-6, atol=1e-9)
+        np.testing.assert_allclose(cert.map_margin, at_star.map_margin, rtol=1e-6, atol=1e-9)
+        assert cert.certified == at_star.certified
+        assert abs(cert.margin - at_one.margin) > 1e-3, (name, factor)  # D enters the mismatched spectrum
+        if at_star.certified != at_one.certified:
+            found.append((name, factor))
+    assert found == [("cart_mass", 2.0), ("gear", 0.5)], found  # seen: margin +1.0 and +1.2 1/s at D*, < 0 at D
+    cert = certificate.certify(pol, ctx, pl, cartpole.phys)
+    cell = jax.jacfwd(lambda d: pol.update_disc(d, jnp.zeros(4)))(
+        certificate._fixed_point_disc(pol, jnp.zeros(4), pol.n_disc, jnp.float64))
+    np.testing.assert_allclose(cert.exo_margin, np.log(np.max(np.abs(np.linalg.eigvals(cell)))) / cartpole.dt,
+                               rtol=1e-10)
+
+
+def test_the_rk4_map_is_in_the_verdict(cartpole, ctx, analytic_plants):
+    """The analytic loop is simulated by RK4 at dt = 0.025 s. A Youla draw with observer and LRU modes of
+    300-400 1/s (lambda dt ~ -8, outside RK4's stability region) and the policy's mode bound loosened 100x
+    (a context of dt / 100): its ODE is certified, its RK4 map is not, so the loop is not certified -- and
+    simulated, a small perturbation grows. With the bound at the loop's own dt the same parameters run modes
+    of at most ``mode_bound(dt)``: both verdicts hold and the simulated perturbation decays."""
+    pl = analytic_plants["continuous"]
+    pol = make_policy("youla", key=jax.random.PRNGKey(0), rates=(300.0, 400.0), q_rates=(300.0, 400.0))
+    loose = ctx._replace(dt=ctx.dt / 100)
+    cert = certificate.certify(pol, loose, pl, cartpole.phys)
+    assert cert.margin < 0 and cert.map_margin > 0 and not cert.certified
+    # the map margin, from R(lambda dt) of the ODE's spectrum, is that of the RK4 map linearized directly
+    direct = certificate.certify(pol, loose, pl, cartpole.phys, form="sampled")
+    assert direct.form == "sampled" and direct.map_margin == direct.margin
+    np.testing.assert_allclose(cert.map_margin, direct.margin, rtol=1e-9)
+    rate = certificate.empirical_decay_rate(pol, loose, pl, cartpole.phys, key=jax.random.PRNGKey(1), n_steps=10,
+                                            scale=1e-30)  # grows ~300x a step: stays linear
+    assert rate < 0  # it grows, as the map margin says
+    np.testing.assert_allclose(-rate, cert.map_margin, rtol=0.05)
+    bounded = certificate.certify(pol, ctx, pl, cartpole.phys)
+    assert bounded.certified and bounded.margin < 0 and bounded.map_margin < 0
+    np.testing.assert_allclose(bounded.map_margin, certificate.certify(pol, ctx, pl, cartpole.phys,
+                                                                       form="sampled").margin, rtol=1e-9)
+    rate = certificate.empirical_decay_rate(pol, ctx, pl, cartpole.phys, key=jax.random.PRNGKey(1))
+    assert rate == pytest.approx(-bounded.map_margin, rel=0.07)
 
 
 @pytest.mark.parametrize("name", ["residual_lstm", "lstm"])
@@ -432,8 +545,10 @@ def test_certify_app_youla_mad_wild_weights(capsys):
     printed = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert printed == out
     assert set(out) == {"policy", "plant", "form", "n", "scale", "fraction_certified", "worst_margin",
-                        "median_margin", "max_equilibrium_residual", "n_params"}
+                        "median_margin", "worst_map_margin", "median_map_margin", "max_equilibrium_residual",
+                        "n_params"}
     assert out["fraction_certified"] == 1.0
+    assert out["worst_map_margin"] < 0 and out["median_map_margin"] <= out["worst_map_margin"]
     assert out["policy"] == "youla_mad" and out["plant"] == "analytic" and out["form"] == "continuous"
     assert out["n"] == 20 and out["scale"] == 10.0 and out["n_params"] > 7000
     assert out["worst_margin"] < 0 and out["median_margin"] <= out["worst_margin"]
@@ -452,6 +567,8 @@ def test_certify_app_lqr_both_forms(capsys, lqr_margin):
         out = run(CertifyArgs(policy="lqr", random=3, form=form))
         assert out["form"] == form and out["fraction_certified"] == 1.0 and out["n_params"] == 0
         assert out["worst_margin"] == pytest.approx(lqr_margin[form], abs=1e-12)
+        if form == "sampled":   # the sampled-data loop is itself the simulated map
+            assert out["worst_map_margin"] == out["worst_margin"]
 
 
 @pytest.mark.parametrize("kwargs,field", [

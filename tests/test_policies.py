@@ -95,10 +95,15 @@ def test_bias_free_maps_vanish_at_zero(name, ctx):
         assert not np.any(np.asarray(pol.h(jnp.ones_like(zero_in))) == 0)  # not trivially zero
         state = pol.init_state(jnp.zeros(4), ctx)
         np.testing.assert_array_equal(state.cont, np.zeros(pol.n_cont))
-        # Proposition 1: Re(lambda) < -eps for every observer and LRU mode, Gamma = -Re(lambda_q).
-        re, _ = pol.lambda_q()
-        assert np.all(np.asarray(pol.lambda_x()) < -pol.eps) and np.all(np.asarray(re) < -pol.eps)
-        np.testing.assert_allclose(pol.gamma(), -re, rtol=1e-15)
+        # Proposition 1: Re(lambda) < -eps for every observer and LRU mode, Gamma = -Re(lambda_q); at the
+        # sample time every mode inside the bound of RK4's stability region
+        for dt in (None, ctx.dt):
+            re, im = (np.asarray(v) for v in pol.lambda_q(dt))
+            lam_x = np.asarray(pol.lambda_x(dt))
+            assert np.all(lam_x < -pol.eps) and np.all(re < -pol.eps)
+            np.testing.assert_allclose(pol.gamma(dt), -re, rtol=1e-15)
+        b = policies.mode_bound(ctx.dt)
+        assert np.all(lam_x >= -b) and np.all(re >= -b) and np.all(np.abs(im) <= b)
 
 
 @pytest.mark.parametrize("name", YOULA)
@@ -197,7 +202,7 @@ def test_estimation_error_decays_at_lambda_x_continuous(name, ctx, analytic_plan
         pol = make_policy(name, key=jax.random.PRNGKey(i))
         traj = run(pol, ctx, cartpole.phys, jnp.asarray(x0))
         e = np.asarray(traj.x - traj.xhat)
-        lam = np.asarray(pol.lambda_x())
+        lam = np.asarray(pol.lambda_x(ctx.dt))
         assert np.all(np.abs(e[0]) > 1e-4)  # r(x0) != 0: a real transient
         np.testing.assert_allclose(e[1:], e[:-1] * rk4_factor(lam * dt), rtol=0, atol=1e-13)
         k = np.arange(n + 1)[:, None]
@@ -222,7 +227,7 @@ def test_estimation_error_decays_exactly_sampled(name, ctx, analytic_plants, car
         traj = run(pol, ctx, cartpole.phys, jnp.asarray(x0))
         e = np.asarray(traj.x - traj.xhat)
         assert np.all(np.abs(e[0]) > 1e-4) and np.all(np.isfinite(np.asarray(traj.x)))
-        step = np.exp(np.asarray(pol.lambda_x()) * dt)
+        step = np.exp(np.asarray(pol.lambda_x(ctx.dt)) * dt)
         np.testing.assert_allclose(e[1:], e[:-1] * step, rtol=0, atol=1e-12)
 
 
@@ -298,8 +303,37 @@ def _fd_check(values, arrays, grads, rng, label):
         assert not np.any(bad), f"{label}, {what}: autodiff {ad[bad]} vs FD {fd[bad]} (samples {np.flatnonzero(bad)})"
 
 
-VMAP_GRAD_CASES = [(name, "continuous") for name in LEARNABLE] + [
+# residual_lstm_memoryless leaves some of its parameters unused by design (its own test below)
+VMAP_GRAD_CASES = [(name, "continuous") for name in LEARNABLE if name != "residual_lstm_memoryless"] + [
     ("youla_mad", "sampled"), pytest.param("youla", "sampled", marks=pytest.mark.slow)]
+
+
+def test_memoryless_residual_lstm_is_a_static_map_of_x(cartpole, ctx):
+    """residual_lstm_memoryless (the paper's public code's baseline): the cell starts from a zero state at
+    every step, so u depends on x alone -- it is residual_lstm's first step from rest, at any carried state --
+    and the hidden-to-hidden weights and the forget gate get exactly zero gradient: of its parameters, which
+    count as residual_lstm's, 4 H^2 + H (4 + 1) (H = 40, 4 inputs: 6,600) never reach u."""
+    mem = make_policy("residual_lstm_memoryless", key=jax.random.PRNGKey(3))
+    rec = make_policy("residual_lstm", key=jax.random.PRNGKey(3))
+    assert policies.count_params(mem) == policies.count_params(rec)
+    rng = np.random.default_rng(0)
+    x = jnp.asarray(X0S[1])
+    zero = jnp.zeros(mem.n_disc)
+    u_rest = rec.action(jnp.zeros(0), rec.update_disc(zero, x), x, ctx)
+    for disc in (zero, jnp.asarray(rng.normal(size=mem.n_disc))):
+        np.testing.assert_array_equal(mem.action(jnp.zeros(0), mem.update_disc(disc, x), x, ctx), u_rest)
+    grads = jax.jit(jax.vmap(_grad_fns("residual_lstm_memoryless", "continuous", cartpole, ctx)["grad"],
+                             in_axes=(None, 0)))(_arrays("residual_lstm_memoryless", 3), jnp.asarray(X0S))
+    H = mem.net.hidden
+    cell = grads.net.cell  # leading axis: the initial states
+    forget = slice(H, 2 * H)  # equinox's gate rows: input, forget, cell, output
+    np.testing.assert_array_equal(cell.weight_hh, 0.0)
+    np.testing.assert_array_equal(cell.weight_ih[:, forget], 0.0)
+    np.testing.assert_array_equal(cell.bias[:, forget], 0.0)
+    assert cell.weight_hh[0].size + cell.weight_ih[0, forget].size + cell.bias[0, forget].size == 6600
+    others = np.concatenate([np.delete(np.asarray(cell.weight_ih), forget, axis=1).ravel(),
+                             np.delete(np.asarray(cell.bias), forget, axis=1).ravel()])
+    assert np.all(np.abs(others) > 0)  # every other gate weight moves u
 
 
 @pytest.mark.parametrize("name,form", VMAP_GRAD_CASES)
@@ -316,7 +350,8 @@ def test_rollout_gradients_under_vmap(name, form, cartpole, ctx):
     _fd_check(lambda a: vvg(a, x0s)[0], arrays, grads, np.random.default_rng(0), f"{name} ({form})")
 
 
-PLAIN_GRAD_CASES = ["mlp"] + [pytest.param(name, marks=pytest.mark.slow) for name in LEARNABLE if name != "mlp"]
+PLAIN_GRAD_CASES = ["mlp"] + [pytest.param(name, marks=pytest.mark.slow) for name in LEARNABLE
+                              if name not in ("mlp", "residual_lstm_memoryless")]
 
 
 @pytest.mark.parametrize("name", PLAIN_GRAD_CASES)

@@ -6,13 +6,15 @@ S > 1 includes wild weights), linearizes each closed loop at the origin (``youla
 one JSON object to stdout::
 
     {"policy", "plant", "form", "n", "scale", "fraction_certified", "worst_margin", "median_margin",
-     "max_equilibrium_residual", "n_params"}
+     "worst_map_margin", "median_map_margin", "max_equilibrium_residual", "n_params"}
 
 ``margin`` is the continuous-time rate of the certificate [1/s]: max Re(lambda) of the closed-loop Jacobian
 (continuous form) or log(spectral radius)/dt of the one-step map (sampled form); negative is stable, and
-``worst_margin`` is the largest one. A draw is certified when its margin is < 0 and the origin is an
-equilibrium of its loop (``equilibrium_residual <= certificate.EQUILIBRIUM_TOL``). Non-finite numbers are
-written as ``null`` (``worst_margin``/``median_margin`` are ``null`` when some margin is not finite).
+``worst_margin`` is the largest one. ``map_margin`` is the margin of the loop as simulated: in the continuous
+form the RK4 step of the neural ODE (fast modes can leave RK4's stability region), in the sampled form the
+same as ``margin``. A draw is certified when both are < 0 and the origin is an equilibrium of its loop
+(``equilibrium_residual <= certificate.EQUILIBRIUM_TOL``). Non-finite numbers are written as ``null`` (a
+worst or median margin is ``null`` when some margin is not finite).
 
 The observer of the Youla classes always keeps the nominal analytic model of the MJCF; the true plant is
 the analytic model (``--plant analytic``) or MJX (``--plant mjx``) of the same MJCF. ``--form sampled`` on
@@ -140,9 +142,12 @@ def run(args: CertifyArgs) -> dict:
             J, res = jax.jit(jax.vmap(f, in_axes=(0, None)))(arrays, params)
         else:  # no parameters (lqr): every draw is the same loop
             J, res = (jnp.broadcast_to(a, (n,) + a.shape) for a in jax.jit(f)(arrays, params))
-        certified, margin, residual = certificate.verdict(static, J, res, form, true_plant.dt)
+        certified, margin, map_margin, residual = certificate.verdict(static, J, res, form, true_plant.dt)
 
-    finite = bool(np.all(np.isfinite(margin)))
+    def worst_and_median(m):
+        return (_json_number(np.max(m)), _json_number(np.median(m))) if np.all(np.isfinite(m)) else (None, None)
+
+    (worst, median), (worst_map, median_map) = worst_and_median(margin), worst_and_median(map_margin)
     result = {
         "policy": args.policy,
         "plant": args.plant,
@@ -150,8 +155,10 @@ def run(args: CertifyArgs) -> dict:
         "n": n,
         "scale": float(args.scale),
         "fraction_certified": float(np.mean(certified)),
-        "worst_margin": _json_number(np.max(margin)) if finite else None,
-        "median_margin": _json_number(np.median(margin)) if finite else None,
+        "worst_margin": worst,
+        "median_margin": median,
+        "worst_map_margin": worst_map,
+        "median_map_margin": median_map,
         "max_equilibrium_residual": _json_number(np.max(residual)),
         "n_params": count_params(one),
     }

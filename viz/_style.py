@@ -11,24 +11,27 @@ import zlib
 import numpy as np
 
 # Order in which classes are listed in legends (the comparison table's order).
-POLICY_ORDER = ("youla_mad", "youla", "residual_mlp", "residual_lstm", "mlp", "lstm", "lqr")
+POLICY_ORDER = ("youla_mad", "youla", "residual_mlp", "residual_lstm", "residual_lstm_memoryless", "mlp", "lstm",
+                "lqr")
 
 _POLICY_HEX = {
     "youla_mad": "#d62728",  # red: the paper's method
     "youla": "#ff7f0e",
     "residual_mlp": "#1f77b4",
     "residual_lstm": "#17becf",
+    "residual_lstm_memoryless": "#bcbd22",
     "mlp": "#2ca02c",
     "lstm": "#9467bd",
     "lqr": "#7f7f7f",
 }
-_SPARE_HEX = ("#8c564b", "#e377c2", "#bcbd22", "#393b79", "#637939", "#8c6d31", "#843c39", "#7b4173")
+_SPARE_HEX = ("#8c564b", "#e377c2", "#393b79", "#637939", "#8c6d31", "#843c39", "#7b4173")
 
 LABELS = {
     "youla_mad": "Youla + MAD",
     "youla": "Youla",
     "residual_mlp": "residual MLP",
     "residual_lstm": "residual LSTM",
+    "residual_lstm_memoryless": "residual LSTM (memoryless)",
     "mlp": "MLP",
     "lstm": "LSTM",
     "lqr": "LQR",

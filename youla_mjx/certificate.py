@@ -12,11 +12,23 @@ with any parameters, or MJX with any ``mjx.Model``) and the controller's observe
 ``margin`` is a continuous-time rate in both cases (max Re(lambda), or log(rho)/dt), negative when stable,
 and ``decay_rate = -margin`` is the implied exponential decay rate [1/s].
 
+The loop that is simulated is a map in both cases: on the analytic plant one RK4 step of the neural ODE per
+sample (``youla_mjx.rollout``). RK4 is stable only for modes with lambda dt inside its stability region
+(on the real axis lambda > -2.785/dt, about -111 1/s at dt = 0.025 s), and nothing bounds the observer or LRU
+rates of Proposition 1, so an ODE that is certified can still diverge as simulated. The verdict therefore
+needs the simulated map too (``map_margin``): in the continuous form the RK4 step of the ODE, whose spectrum
+is R(lambda dt) of the ODE's (:func:`_map_margins`); in the sampled form the map is the verdict's own. The
+Youla classes keep every mode inside RK4's region by construction (``policies.mode_bound``).
+
 Which state enters the verdict: for the Youla classes (x, x_hat, q). The MAD gate's LSTM is exogenous
 (Theorem 1: D may depend on external signals with ||D|| <= 1); because h_q(0) = 0 its state does not move
 (x, x_hat, q) at the origin, so the Jacobian is block triangular and the LSTM block's spectrum is reported
-apart (``exo_margin``), not in the verdict. For ``residual_lstm`` and ``lstm`` the LSTM state drives u and is
-part of the verdict, linearized at the cell's fixed point for x = 0.
+apart (``exo_margin``, the stability of the LSTM's own fixed point), not in the verdict. The gate's value
+does enter the verdict block -- u = K x_hat + D h_q, so dh_q is scaled by D -- and with a true plant that is
+not the observer's model the spectrum depends on it; the loop is therefore linearized at the equilibrium of
+the whole state, with the LSTM at its fixed point D* = D(disc*) for x = 0, never one update from zero. For
+``residual_lstm`` and ``lstm`` the LSTM state drives u and is part of the verdict, linearized at the same
+fixed point.
 
 The origin must also be an *equilibrium* of the loop: a residual that is not zero there (a biased MLP)
 pushes the plant off the target whatever the Jacobian says, so ``certified`` requires
@@ -47,7 +59,8 @@ class Certificate(NamedTuple):
     equilibrium_residual: float
     form: str                # "continuous" or "sampled"
     eigenvalues: np.ndarray  # spectrum of the verdict block (continuous or one-step map)
-    exo_margin: float        # margin of the exogenous (MAD LSTM) block, nan if none
+    exo_margin: float        # margin of the exogenous (MAD LSTM) block at its fixed point, nan if none
+    map_margin: float        # margin of the simulated one-step map (RK4 of the ODE on the analytic plant)
 
 
 def _fixed_point_disc(policy: Policy, x, n_disc, dtype):
@@ -96,12 +109,12 @@ def _linearize_plant(plant, params, x_star, u_star, form: str):
 
 
 def _equilibrium(policy: Policy, ctx: Context):
-    """``(x*, disc*, u*)``: the origin, the LSTM state there (its fixed point for x = 0 when it drives u, else
-    zero) and the control the policy applies there."""
+    """``(x*, disc*, u*)``: the origin, the LSTM state there (its fixed point for x = 0, whether it drives u or
+    only the MAD gate) and the control the policy applies there."""
     dtype = ctx.K.dtype
     x0 = jnp.zeros((4,), dtype)
     nd = policy.n_disc
-    disc_star = _fixed_point_disc(policy, x0, nd, dtype) if policy.disc_in_loop else jnp.zeros((nd,), dtype)
+    disc_star = _fixed_point_disc(policy, x0, nd, dtype)
     disc = policy.update_disc(disc_star, x0) if nd else disc_star
     return x0, disc_star, policy.action(jnp.zeros((policy.n_cont,), dtype), disc, x0, ctx)
 
@@ -213,35 +226,64 @@ def _margins(eig, form, dt):
         return np.where(rho > 0, np.log(np.where(rho > 0, rho, 1.0)) / dt, -np.inf)
 
 
+def rk4_factor(z):
+    """RK4's stability function R(z) = 1 + z + z^2/2 + z^3/6 + z^4/24: one RK4 step of z' = lambda z
+    multiplies z by R(lambda dt)."""
+    return 1.0 + z * (1.0 + z / 2.0 * (1.0 + z / 3.0 * (1.0 + z / 4.0)))
+
+
+def _map_margins(eig, form, dt):
+    """Margin of the simulated one-step map for spectra ``eig`` (..., n) of the certificate's ``form``.
+
+    Sampled: the spectrum is the map's own. Continuous: the loop is simulated by one RK4 step of the ODE
+    per sample; at an equilibrium z* of z' = F(z) the stages all sit at z*, so the RK4 map's Jacobian is
+    exactly R(dt J) with J = DF(z*), and its spectrum is R(dt lambda) for the eigenvalues lambda of J
+    (spectral mapping). Computed from the ODE's eigenvalues -- accurate in the error coordinates even where
+    ||J|| ~ 1e7 and the entries of R(dt J) reach ~1e20 -- not from a second Jacobian."""
+    if form != "continuous":
+        return _margins(eig, form, dt)
+    with np.errstate(over="ignore", invalid="ignore"):
+        return _margins(rk4_factor(np.asarray(eig) * dt), "sampled", dt)
+
+
 def verdict(policy: Policy, J, residual, form: str, dt: float):
     """The host side of the certificate for Jacobians ``J`` (..., n, n) and equilibrium residuals (..., n),
-    any leading axes (seeds, grid points): ``(certified, margin, residual_norm)``, float64 arrays of shape
-    (...). The eigenvalues come from LAPACK in float64 (``numpy.linalg.eigvals``), in the error coordinates
-    of classes with an observer (:func:`_error_coordinates`); a non-finite Jacobian has margin NaN and is
-    not certified. ``policy``: the class (its static part will do)."""
+    any leading axes (seeds, grid points): ``(certified, margin, map_margin, residual_norm)``, float64 arrays
+    of shape (...). ``margin`` is the ``form``'s and ``map_margin`` that of the loop as simulated
+    (:func:`_map_margins`: the RK4 step of the ODE in the continuous form, the same as ``margin`` in the
+    sampled one); ``certified`` needs both < 0 and the residual <= ``EQUILIBRIUM_TOL``. The eigenvalues come
+    from LAPACK in float64 (``numpy.linalg.eigvals``), in the error coordinates of classes with an observer
+    (:func:`_error_coordinates`); a non-finite Jacobian has margins NaN and is not certified. ``policy``: the
+    class (its static part will do)."""
     J = np.asarray(J, np.float64)
     lead = J.shape[:-2]
     with np.errstate(over="ignore", invalid="ignore"):  # a wild residual's norm is inf: not certified
         residual_norm = np.linalg.norm(np.asarray(residual, np.float64).reshape(lead + (-1,)), axis=-1)
     flat = J.reshape((-1,) + J.shape[-2:])
     margin = np.full(flat.shape[0], np.nan)
+    map_margin = np.full(flat.shape[0], np.nan)
     finite = np.all(np.isfinite(flat), axis=(1, 2))
     if finite.any():
-        margin[finite] = _margins(np.linalg.eigvals(_error_coordinates(policy, flat[finite])), form, dt)
-    margin = margin.reshape(lead)
-    return np.isfinite(margin) & (margin < 0) & (residual_norm <= EQUILIBRIUM_TOL), margin, residual_norm
+        eig = np.linalg.eigvals(_error_coordinates(policy, flat[finite]))
+        margin[finite] = _margins(eig, form, dt)
+        map_margin[finite] = _map_margins(eig, form, dt)
+    margin, map_margin = margin.reshape(lead), map_margin.reshape(lead)
+    certified = (np.isfinite(margin) & (margin < 0) & np.isfinite(map_margin) & (map_margin < 0)
+                 & (residual_norm <= EQUILIBRIUM_TOL))
+    return certified, margin, map_margin, residual_norm
 
 
 def certify(policy: Policy, ctx: Context, plant, params, *, form: str | None = None) -> Certificate:
     """Certificate of local exponential stability of the origin of the closed loop (see module docstring)."""
     J, res, exo, form = linearize(policy, ctx, plant, params, form=form)
     dt = plant.dt
-    ok, margin, residual = (v[()] for v in verdict(policy, J, res, form, dt))
+    ok, margin, map_margin, residual = (v[()] for v in verdict(policy, J, res, form, dt))
     eig = (np.linalg.eigvals(_error_coordinates(policy, J)) if np.all(np.isfinite(J))
            else np.full(J.shape[0], np.nan))
     exo_margin = (float(_margins(np.linalg.eigvals(exo), "sampled", dt)) if exo.size and np.all(np.isfinite(exo))
                   else float("nan"))
-    return Certificate(bool(ok), float(margin), -float(margin), float(residual), form, eig, exo_margin)
+    return Certificate(bool(ok), float(margin), -float(margin), float(residual), form, eig, exo_margin,
+                       float(map_margin))
 
 
 def jacobian_fn(policy_static, ctx: Context, plant, *, form: str):
@@ -271,7 +313,7 @@ def empirical_decay_rate(policy: Policy, ctx: Context, plant, params, *, key, n_
     nc, nd = policy.n_cont, policy.n_disc
     in_loop = policy.disc_in_loop and nd > 0
     x0 = jnp.zeros((4,), dtype)
-    disc_star = _fixed_point_disc(policy, x0, nd, dtype) if policy.disc_in_loop else jnp.zeros((nd,), dtype)
+    disc_star = _fixed_point_disc(policy, x0, nd, dtype)
     n_z = 4 + nc + (nd if in_loop else 0)
 
     def simulate(delta):

@@ -48,14 +48,26 @@ TARGET_PARAMS = 7300
 # rather than tenths of a newton per epoch. Measured (youla_mad, reference preset, analytic, 5 seeds): loss
 # at epoch 40 went from 10.6-15.1 (gain 1) to 3.0-7.1 (gain 10).
 U_SCALE = 10.0
+# RK4's stability region {z : |1 + z + z^2/2 + z^3/6 + z^4/24| <= 1} contains the closed left half-disk of
+# radius 2.6156 (computed on a polar grid of 20001 angles); the Youla modes are kept in the square
+# {-R/sqrt(2) <= Re(lambda) dt < 0, |Im(lambda)| dt <= R/sqrt(2)} with R = RK4_RADIUS inside it.
+RK4_RADIUS = 2.5
+
+
+def mode_bound(dt: float) -> float:
+    """The largest |Re lambda| and |Im lambda| [1/s] of a controller mode whose RK4 step over ``dt`` is
+    stable (:data:`RK4_RADIUS`): 70.7 1/s at dt = 0.025 s."""
+    return RK4_RADIUS / (math.sqrt(2.0) * dt)
 
 
 class Context(NamedTuple):
     """What a policy needs besides its parameters: ``K`` shape ``(1, 4)`` (u = K x stabilizes the
-    linearization) and ``phys``, the observer's *nominal* analytic model (never the true plant's)."""
+    linearization), ``phys``, the observer's *nominal* analytic model (never the true plant's), and ``dt``,
+    the control sample time [s] of the simulated loop."""
 
     K: jnp.ndarray
     phys: PhysParams
+    dt: float
 
 
 def make_context(cartpole, dtype=None) -> Context:
@@ -63,7 +75,7 @@ def make_context(cartpole, dtype=None) -> Context:
     dtype = dtype or jnp.zeros(()).dtype
     K = jnp.asarray(dynamics.lqr_gain(cartpole.phys), dtype)
     phys = PhysParams(*(jnp.asarray(v, dtype) for v in cartpole.phys))
-    return Context(K=K, phys=phys)
+    return Context(K=K, phys=phys, dt=float(cartpole.dt))
 
 
 class PolicyState(NamedTuple):
@@ -210,16 +222,28 @@ class Youla(Policy):
         return N_X + 2 * self.n_q
 
     # Proposition 1 matrices -----------------------------------------------------------------------------
-    def lambda_x(self):
-        """Diagonal of Lambda_x_hat, shape (4,): -eps - softplus(mu_x) < -eps."""
-        return -self.eps - softplus(self.mu_x)
+    # With a sample time dt, every mode is also kept inside RK4's stability region (mode_bound(dt): Re lambda
+    # no lower and |Im lambda| no larger), so that the simulated RK4 step of the neural ODE is as stable as the
+    # ODE that Proposition 1 certifies. The bound is the identity inside it: a mode slower than 70 1/s at
+    # dt = 0.025 s is exactly the paper's.
+    def lambda_x(self, dt: float | None = None):
+        """Diagonal of Lambda_x_hat, shape (4,): -eps - softplus(mu_x) < -eps (eq. (LRU_a)), and no lower
+        than -mode_bound(dt) when ``dt`` is given."""
+        lam = -self.eps - softplus(self.mu_x)
+        return lam if dt is None else jnp.maximum(lam, -mode_bound(dt))
 
-    def lambda_q(self):
-        """(Re, Im) of the LRU eigenvalues, each shape (n_q,): Re = -eps - softplus(mu_re), Im = mu_im."""
-        return -self.eps - softplus(self.mu_re), self.mu_im
+    def lambda_q(self, dt: float | None = None):
+        """(Re, Im) of the LRU eigenvalues, each shape (n_q,): Re = -eps - softplus(mu_re), Im = mu_im
+        (eq. (LRU_b)), each bounded by mode_bound(dt) when ``dt`` is given."""
+        re, im = -self.eps - softplus(self.mu_re), self.mu_im
+        if dt is None:
+            return re, im
+        b = mode_bound(dt)
+        return jnp.maximum(re, -b), jnp.clip(im, -b, b)
 
-    def gamma(self):
-        return self.eps + softplus(self.mu_re)
+    def gamma(self, dt: float | None = None):
+        """Gamma = -Re(Lambda_q) (eq. (LRU_b))."""
+        return -self.lambda_q(dt)[0]
 
     def split(self, cont):
         n = self.n_q
@@ -243,10 +267,10 @@ class Youla(Policy):
         xh, qr, qi = self.split(cont)
         e = x - xh
         # eq. (LRU_a) on the nominal analytic model: x_hat_dot = f(x) - Lambda_x (x - x_hat) + g(x) u.
-        xh_dot = dynamics.vector_field(x, u, ctx.phys) - self.lambda_x() * e
+        xh_dot = dynamics.vector_field(x, u, ctx.phys) - self.lambda_x(ctx.dt) * e
         # eq. (LRU_b): q_dot = Lambda_q q + Gamma B_q (x - x_hat), complex q as (Re, Im).
-        a, w = self.lambda_q()
-        drive = self.gamma() * (self.B_q @ e)
+        a, w = self.lambda_q(ctx.dt)
+        drive = -a * (self.B_q @ e)
         qr_dot = a * qr - w * qi + drive
         qi_dot = w * qr + a * qi
         return jnp.concatenate([xh_dot, qr_dot, qi_dot])
@@ -254,12 +278,12 @@ class Youla(Policy):
     def cont_step(self, cont, disc, x, u, dt, ctx):
         xh, qr, qi = self.split(cont)
         e = x - xh
-        xh_next = dynamics.rk4_step(x, u, dt, ctx.phys) - jnp.exp(self.lambda_x() * dt) * e
-        a, w = self.lambda_q()
+        xh_next = dynamics.rk4_step(x, u, dt, ctx.phys) - jnp.exp(self.lambda_x(ctx.dt) * dt) * e
+        a, w = self.lambda_q(ctx.dt)
         lam = a + 1j * w
         ed = jnp.exp(lam * dt)
         q = qr + 1j * qi
-        q_next = ed * q + (ed - 1.0) / lam * (self.gamma() * (self.B_q @ e))
+        q_next = ed * q + (ed - 1.0) / lam * (-a * (self.B_q @ e))
         return jnp.concatenate([xh_next, jnp.real(q_next), jnp.imag(q_next)]).astype(cont.dtype)
 
 
@@ -360,8 +384,23 @@ class ResidualLSTM(LSTMPolicy):
     residual_k: ClassVar[bool] = True
 
 
+class ResidualLSTMMemoryless(ResidualLSTM):
+    """u = K x + LSTM(x) with the cell's state reset at every control step: the residual LSTM of the paper's
+    public code, which calls the cell on each input from a zero state, so the policy is a static map of x
+    (an LSTM cell used as a gated feed-forward layer). Its parameters are ``residual_lstm``'s (7,241 by
+    default), but with a zero state the hidden-to-hidden weights and the forget gate never reach u: 6,600 of
+    them (4 H^2 + H (4 + 1), H = 40) have zero gradient, so 641 do the work. Opt-in (not in the default
+    compare), for reproducing the paper's comparison as published."""
+
+    name: ClassVar[str] = "residual_lstm_memoryless"
+
+    def update_disc(self, disc, x):
+        return self.net.step(jnp.zeros_like(disc), x)
+
+
 POLICIES: dict[str, type[Policy]] = {
-    cls.name: cls for cls in (YoulaMAD, Youla, ResidualMLP, ResidualLSTM, MLPPolicy, LSTMPolicy, LQR)
+    cls.name: cls for cls in (YoulaMAD, Youla, ResidualMLP, ResidualLSTM, MLPPolicy, LSTMPolicy, LQR,
+                              ResidualLSTMMemoryless)
 }
 LEARNABLE = tuple(n for n in POLICIES if n != "lqr")
 
