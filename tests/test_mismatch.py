@@ -141,7 +141,7 @@ def test_rows_follow_the_schema(setup):
     *_, scales, rows = setup
     assert len(rows) == (4 + 1) * 2  # (grid points + rigid pole) x seeds
     keys = {"policy", "seed", "params", "plant_model", "certified", "stability_margin", "eval_cost",
-            "collision_rate", "goal_rate", "diverged"}
+            "collision_rate", "time_inside", "max_penetration", "goal_rate", "diverged"}
     for r in rows:
         assert keys <= set(r) and r["policy"] == "youla"
         assert set(r["params"]) == {"pole_mass", "gear"}
@@ -198,7 +198,8 @@ def test_heavier_pole_moves_the_margin_as_physics_predicts(setup, cartpole):
     e = summary["youla"]["params"]["pole_mass"]
     assert e["hi"]["worst_margin"] < e["nominal"]["worst_margin"]
     result = {"config": {"runs": "x", "params": [list(s) for s in SPECS], "eval_batch": 8,
-                         "collision_slack": 0.05, "matmul_precision": "highest", "run_config": {}},
+                         "time_inside_slack": {"rtol": 0.1, "atol_s": 0.01}, "matmul_precision": "highest",
+                         "run_config": {}},
               "summary": summary, "swept": ["pole_mass", "gear"], "grid_points": 4, "wall_s": 0.0,
               "nominal": list(mismatch.nominal_rows(rows).values()), "versions": {}}
     md = mismatch_app.report(result)
@@ -251,10 +252,11 @@ def test_classes_swept_together_equal_each_swept_alone(setup, cartpole, rigid_ca
 # -------------------------------------------------------------------------------------------- verdicts
 
 
-def _fake(policy, seed, scale, *, cert=True, coll=0.5, div=False, model_name="cartpole.xml"):
+def _fake(policy, seed, scale, *, cert=True, inside=0.5, div=False, model_name="cartpole.xml"):
     return {"policy": policy, "seed": seed, "params": {"gear": scale}, "plant_model": model_name,
             "certified": cert, "stability_margin": -1.0 if cert else 0.5, "eval_cost": 1.0,
-            "collision_rate": coll, "goal_rate": 1.0, "diverged": div}
+            "collision_rate": 1.0, "time_inside": inside, "max_penetration": 0.05, "goal_rate": 1.0,
+            "diverged": div}
 
 
 def test_a_second_sweep_reads_its_traced_program_from_the_store(setup, rigid_cartpole):
@@ -269,20 +271,22 @@ def test_a_second_sweep_reads_its_traced_program_from_the_store(setup, rigid_car
     assert again == rows
 
 
-def test_summary_range_is_relative_to_nominal_collisions():
-    rows = [_fake("a", s, g, cert=g > 0.4, coll=0.5 + (0.2 if g > 1.6 else 0.04 if g > 1.2 else 0.0),
+def test_summary_range_is_relative_to_nominal_time_inside():
+    """Criterion 3 compares the time inside obstacles with the same seed's nominal one (the collision rate,
+    1.0 in every row here, would hold everywhere): 10 % + 0.01 s more is within it, 40 % more is not."""
+    rows = [_fake("a", s, g, cert=g > 0.4, inside=0.5 + (0.2 if g > 1.6 else 0.05 if g > 1.2 else 0.0),
                   div=(g > 1.9 and s == 1))
             for g in (0.25, 0.5, 1.0, 1.5, 2.0) for s in (0, 1)]
-    rows += [_fake("a", s, 1.0, coll=0.9, model_name="cartpole_rigid_pole.xml") for s in (0, 1)]
+    rows += [_fake("a", s, 1.0, inside=0.9, model_name="cartpole_rigid_pole.xml") for s in (0, 1)]
     rows += [_fake("b", 0, g, cert=False) for g in (0.25, 0.5, 1.0, 1.5, 2.0)]
     out = mismatch.summarize(rows, ["gear"])
     e = out["a"]["params"]["gear"]
-    assert e["range"] == [0.5, 1.5]                    # 0.54 collision rate at 1.5 is within nominal + 0.05
+    assert e["range"] == [0.5, 1.5]                    # 0.55 s inside at 1.5 is within 0.5 s x 1.1 + 0.01 s
     assert e["below"] == {"scale": 0.25, "reason": "not certified"}
-    assert e["above"] == {"scale": 2.0, "reason": "diverged, collisions"}  # seed 1 diverged, seed 0 collided
+    assert e["above"] == {"scale": 2.0, "reason": "diverged, inside obstacles"}  # seed 1 diverged, seed 0 inside
     assert e["safe_range"] == [0.25, 1.5]
     rigid = out["a"]["other_models"]["cartpole_rigid_pole.xml"]
-    assert not rigid["holds"] and rigid["reason"] == "collisions"
+    assert not rigid["holds"] and rigid["reason"] == "inside obstacles"
     b = out["b"]["params"]["gear"]
     assert b["range"] is None and b["at_nominal"] == "not certified" and b["safe_range"] == [0.25, 2.0]
 

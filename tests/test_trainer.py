@@ -117,6 +117,34 @@ def test_obstacle_penalty_gradients_are_finite_and_right(cartpole):
     np.testing.assert_allclose(g, fd, rtol=1e-6, atol=1e-9)
 
 
+def test_collision_metrics_count_after_t0_time_inside_and_depth(cartpole):
+    """cost.collision_metrics: the sample at t = 0 only says whether the rollout started inside; collided,
+    time inside and penetration depth count the samples after it."""
+    task, L, dt = cartpole.task, cartpole.task.tip_length, cartpole.dt
+    c1, R = np.asarray(task.obstacles[0]), task.radius
+    assert c1[1] == L  # an upright tip at cart position p is at (p, L): its distance to c1 is |p - c1_x|
+    at = lambda offsets: jnp.asarray([[c1[0] + o, 0.0, 0.0, 0.0] for o in offsets])
+    m = cost.collision_metrics(at([0.0, 1.0, 1.0, R - 0.03, R - 0.01, 1.0]), task, L, dt)
+    assert bool(m["started_inside"]) and bool(m["collided"])
+    np.testing.assert_allclose(m["time_inside"], 2 * dt, rtol=1e-12)
+    np.testing.assert_allclose(m["max_penetration"], 0.03, rtol=1e-9)
+    m = cost.collision_metrics(at([0.0, 1.0, 1.0]), task, L, dt)  # starts inside, never again
+    assert bool(m["started_inside"]) and not bool(m["collided"])
+    assert float(m["time_inside"]) == 0.0 and float(m["max_penetration"]) == 0.0
+
+
+def test_held_out_states_start_at_the_rim_of_obstacle_2(cartpole):
+    """What the mismatch verdict's docstring and docs/results.md state about the held-out initial states:
+    11 % (28 of 256) start with the tip inside obstacle 2 and 98 % inside its safety ring, none near
+    obstacle 1."""
+    problem = trainer.Problem(dataclasses.replace(BASE, eval_batch=256), cartpole)
+    task, L = cartpole.task, cartpole.task.tip_length
+    d = np.asarray(cost.obstacle_distances(problem.eval_x0, task, L))
+    assert d.shape == (256, 2) and not np.any(d[:, 0] < task.radius + task.eps_safe)
+    assert int(np.sum(d[:, 1] < task.radius)) == 28
+    assert np.mean(d[:, 1] < task.radius + task.eps_safe) == pytest.approx(0.98, abs=0.005)
+
+
 def test_stage_cost_gradient_is_finite_with_the_tip_at_an_obstacle_centre(cartpole):
     task, L = cartpole.task, cartpole.task.tip_length
     c1 = task.obstacles[0]
@@ -566,7 +594,7 @@ def test_summary_schema(base_run):
     assert len(s["seeds"]) == 3
     required = {"seed": int, "final_loss": float, "loss_curve": list, "eval_cost": float,
                 "collision_rate": float, "goal_rate": float, "failed": bool, "certified": bool,
-                "stability_margin": float}
+                "stability_margin": float, "map_margin": float}
     for i, seed in enumerate(s["seeds"]):
         for key, typ in required.items():
             assert isinstance(seed[key], typ), (key, seed[key])
@@ -576,7 +604,7 @@ def test_summary_schema(base_run):
         assert seed["epochs_to_3"] is None or isinstance(seed["epochs_to_3"], int)
         below = [e + 1 for e, v in enumerate(seed["loss_curve"]) if v < 3.0]
         assert seed["epochs_to_3"] == (below[0] if below else None)
-        assert seed["certified"] == (seed["stability_margin"] < 0
+        assert seed["certified"] == (seed["stability_margin"] < 0 and seed["map_margin"] < 0
                                      and seed["equilibrium_residual"] <= certificate.EQUILIBRIUM_TOL)
 
 

@@ -173,7 +173,8 @@ def plan(args: Args) -> Plan:
     config = {
         "kind": SWEEP_KIND, "runs": str(runs.resolve()), "params": [list(s) for s in specs],
         "design": "star" if args.star else "grid", "rigid_pole": bool(args.rigid_pole), "policies": policies, "eval_batch": eval_batch,
-        "collision_slack": mismatch.COLLISION_SLACK, "matmul_precision": args.matmul_precision,
+        "time_inside_slack": {"rtol": mismatch.TIME_INSIDE_RTOL, "atol_s": mismatch.TIME_INSIDE_ATOL},
+        "matmul_precision": args.matmul_precision,
         "model": str(model_path), "run_config": run_cfg}
     return Plan(specs, policies, run_cfg, base, model_path, eval_batch, config)
 
@@ -383,16 +384,18 @@ def report(result: dict) -> str:
         "*Margin*: log(spectral radius)/dt of the true closed loop's one-step map at the origin [1/s], "
         "negative = certified decay; it rises toward 0 as the guarantee weakens (worst seed shown). "
         "*Holds*: every seed certified (margin < 0 and the origin an equilibrium), no diverged rollout, and a "
-        f"collision rate at most {cfg['collision_slack']:g} above that seed's nominal one (about half the "
-        "initial states start with the tip touching obstacle 2, so collision rates are judged against "
-        "nominal). *Collision-free range*: the same without the certificate (for classes that are not "
-        "certified by construction).", ""]
+        f"mean time with the tip inside an obstacle at most {100 * cfg['time_inside_slack']['rtol']:g} % "
+        f"(+ {cfg['time_inside_slack']['atol_s']:g} s) above that seed's nominal one (the held-out initial "
+        "states start at the rim of obstacle 2 and nominal collision rates are near 1, so time inside is "
+        "judged against nominal). *Collision rate*: rollouts whose tip is inside an obstacle after t = 0; "
+        "*time inside*: its mean [s]. *Collision-free range*: the same without the certificate (for "
+        "classes that are not certified by construction).", ""]
     if len(swept) > 1 and cfg.get("design") != "star":
         lines += ["With several parameters, each range is the slice through the grid point nearest nominal "
                   "(the others at their value nearest 1).", ""]
     lines += ["## Nominal point (all scales 1)", "",
-              "| policy | seeds certified | worst margin [1/s] | eval cost | collision rate | goal rate | diverged seeds |",
-              "|---|---|---|---|---|---|---|"]
+              "| policy | seeds certified | worst margin [1/s] | eval cost | collision rate | time inside [s] | "
+              "goal rate | diverged seeds |", "|---|---|---|---|---|---|---|---|"]
     nominal = result["nominal"]
     for pol in summary:
         rs = [r for r in nominal if r["policy"] == pol]
@@ -400,7 +403,8 @@ def report(result: dict) -> str:
         worst = None if any(m is None for m in ms) else max(ms)
         mean = lambda k: sum(r[k] for r in rs) / len(rs)
         lines.append(f"| {pol} | {sum(r['certified'] for r in rs)}/{len(rs)} | {_f(worst, '.3f')} | "
-                     f"{mean('eval_cost'):.3f} | {mean('collision_rate'):.2f} | {mean('goal_rate'):.2f} | "
+                     f"{mean('eval_cost'):.3f} | {mean('collision_rate'):.2f} | {mean('time_inside'):.3f} | "
+                     f"{mean('goal_rate'):.2f} | "
                      f"{sum(r['diverged'] for r in rs)} |")
     if swept:
         lines += ["", "## Range of each parameter over which the class holds", "",
@@ -414,7 +418,8 @@ def report(result: dict) -> str:
                              f"{_break(e['above']) if e['range'] else '—'} | {_range(e, 'safe_range', v)} |")
         lines += ["", "## What happens at the ends of each sweep", "",
                   "| policy | parameter | scale | seeds certified | worst margin [1/s] (change vs nominal) | "
-                  "eval cost | collision rate | goal rate | diverged seeds |", "|---|---|---|---|---|---|---|---|---|"]
+                  "eval cost | collision rate | time inside [s] | goal rate | diverged seeds |",
+                  "|---|---|---|---|---|---|---|---|---|---|"]
         for pol, s in summary.items():
             for name, e in s["params"].items():
                 nm = e["nominal"]["worst_margin"]
@@ -427,12 +432,14 @@ def report(result: dict) -> str:
                     lines.append(f"| {pol} | {name} | {_f(scale)} | {st['certified']}/{st['n_seeds']} | "
                                  f"{_f(st['worst_margin'], '.3f')} ({'—' if dm is None else format(dm, '+.3f')}{trend}) | "
                                  f"{_f(st['eval_cost'], '.3f')} | {_f(st['collision_rate'], '.2f')} | "
-                                 f"{_f(st['goal_rate'], '.2f')} | {st['diverged']} |")
+                                 f"{_f(st['time_inside'], '.3f')} | {_f(st['goal_rate'], '.2f')} | "
+                                 f"{st['diverged']} |")
     others = {m for s in summary.values() for m in s["other_models"]}
     for m in sorted(others):
         lines += ["", f"## Structural variant: `{m}`", "",
                   "| policy | holds | collision-free | seeds certified | worst margin [1/s] | eval cost | "
-                  "collision rate | goal rate | diverged seeds |", "|---|---|---|---|---|---|---|---|---|"]
+                  "collision rate | time inside [s] | goal rate | diverged seeds |",
+                  "|---|---|---|---|---|---|---|---|---|---|"]
         for pol, s in summary.items():
             st = s["other_models"].get(m)
             if st is None:
@@ -441,7 +448,7 @@ def report(result: dict) -> str:
                          f"{'yes' if st['safe'] else 'no (' + str(st['safe_reason']) + ')'} | "
                          f"{st['certified']}/{st['n_seeds']} | {_f(st['worst_margin'], '.3f')} | "
                          f"{_f(st['eval_cost'], '.3f')} | {_f(st['collision_rate'], '.2f')} | "
-                         f"{_f(st['goal_rate'], '.2f')} | {st['diverged']} |")
+                         f"{_f(st['time_inside'], '.3f')} | {_f(st['goal_rate'], '.2f')} | {st['diverged']} |")
     rep = result.get("reproduces_run") or {}
     if rep.get("ok") is not None:
         lines += ["", ("The nominal point reproduces the run's held-out figures (summary.json): " + rep["note"] + "."

@@ -1,5 +1,5 @@
 """Task cost of Section 4: obstacle penalty phi(d), stage cost (eq. (stage_experiment)), terminal cost,
-and the held-out metrics (collision, goal). Geometry comes from the MJCF (``youla_mjx.model.Task``)."""
+and the held-out metrics (collision figures, goal). Geometry comes from the MJCF (``youla_mjx.model.Task``)."""
 
 from __future__ import annotations
 
@@ -65,9 +65,16 @@ def trajectory_cost(xs, us, dt, task: Task, tip_length, w: CostWeights):
     return jnp.sum(stage_cost(xs[:-1], us, task, tip_length, w)) * dt + w.terminal * jnp.sum(xs[-1] ** 2)
 
 
-def collided(xs, task: Task, tip_length):
-    """Whether the tip is inside an obstacle (d < R) at any sample of ``xs`` (N+1, 4)."""
-    return jnp.any(obstacle_distances(xs, task, tip_length) < task.radius)
+def collision_metrics(xs, task: Task, tip_length, dt):
+    """Collision figures of one rollout ``xs`` (N+1, 4), with d the tip's distance to the nearest obstacle
+    centre and R its radius: ``collided`` (d < R at some sample after t = 0: the initial state is the task's,
+    not the policy's), ``started_inside`` (d < R at t = 0), ``time_inside`` [s] (the samples after t = 0
+    with d < R, times ``dt``) and ``max_penetration`` [m] (the largest R - d after t = 0; 0 when never
+    inside)."""
+    depth = jnp.max(task.radius - obstacle_distances(xs, task, tip_length), axis=-1)  # (N+1,)
+    inside = depth[1:] > 0
+    return {"collided": jnp.any(inside), "started_inside": depth[0] > 0,
+            "time_inside": jnp.sum(inside) * dt, "max_penetration": jnp.maximum(jnp.max(depth[1:]), 0.0)}
 
 
 def reached_goal(xs, dt):

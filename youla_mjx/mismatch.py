@@ -13,9 +13,11 @@ For every (variant, seed) one compiled program computes, on the held-out initial
   variant model as plant parameters; eigenvalues on the host, :func:`youla_mjx.certificate.verdict`): ``stability_margin`` = log(spectral radius of the one-step map)/dt
   [1/s], negative is stable; ``certified`` = margin < 0 and the origin is an equilibrium of the loop
   (residual <= ``certificate.EQUILIBRIUM_TOL``);
-* ``eval_cost`` (mean training-horizon cost), ``collision_rate`` (tip inside an obstacle at any sample),
-  ``goal_rate``, and ``diverged`` (any rollout that left |x| <= ``rollout.DIVERGENCE_BOUND``: the divergence
-  guard of :func:`youla_mjx.rollout.rollout` froze it there).
+* ``eval_cost`` (mean training-horizon cost), the collision figures of
+  :func:`youla_mjx.cost.collision_metrics` (``collision_rate``: tip inside an obstacle after t = 0;
+  ``time_inside``: mean time inside [s]; ``max_penetration``: deepest R - d [m]), ``goal_rate``, and
+  ``diverged`` (any rollout that left |x| <= ``rollout.DIVERGENCE_BOUND``: the divergence guard of
+  :func:`youla_mjx.rollout.rollout` froze it there).
 
 The program is ``jit(vmap_G(vmap_S(evaluate)))`` for all classes of a run at once: vmap over the grid points
 with the ``in_axes`` tree of ``mjx_variants`` (only the changed model fields are batched), over the seeds'
@@ -28,15 +30,18 @@ Verdict of a sweep (:func:`holds`, :func:`summarize`). A (class, grid point) *ho
 
 1. is certified on that true plant,
 2. has no diverged rollout, and
-3. has ``collision_rate <= nominal + COLLISION_SLACK`` where ``nominal`` is the same seed's collision rate
-   on the nominal plant (all scales 1, ``cartpole.xml``).
+3. keeps its tip inside obstacles no longer than on the nominal plant: ``time_inside <= nominal *
+   (1 + TIME_INSIDE_RTOL) + TIME_INSIDE_ATOL``, with ``nominal`` the same seed's mean time inside on the
+   nominal plant (all scales 1, ``cartpole.xml``).
 
-Criterion 3 is relative because the collision rate counts the tip inside an obstacle at *any* sample, and
-the initial states x0 ~ N((-2, 0, 0, 0), 0.05^2 I) start with the tip near (-2, 0.5), on the rim of
-obstacle 2 (centre (-2, 0.4), R = 0.1): about half of them start touching it whatever the policy does (and
-short-trained policies graze it on nearly all), so an absolute "collision-free" would hold nowhere. The
-held-out states are the same at every grid point, so the comparison is paired; ``COLLISION_SLACK = 0.05``
-lets 5 % of them (13 of 256) go from a near miss to a touch before the point counts as colliding.
+Criterion 3 is relative and measures time, not a rate, because the collision rate saturates: the held-out
+initial states x0 ~ N((-2, 0, 0, 0), 0.05^2 I) put the tip near (-2, 0.5), at the rim of obstacle 2 (centre
+(-2, 0.4), R = 0.1) -- 11 % of the 256 start inside it and 98 % inside its safety ring -- and the soft
+penalty lets trained paths pass through it, so nominal collision rates are already 0.8-1.0 and "no more
+collisions than nominal" would say almost nothing. The held-out states are the same at every grid point,
+so the comparison is paired; ``TIME_INSIDE_RTOL = 0.1`` lets a point spend 10 % more time inside, and
+``TIME_INSIDE_ATOL = 0.01`` s (under half a sample of 0.025 s per rollout) keeps a policy that is almost
+never inside from failing on a graze.
 """
 
 from __future__ import annotations
@@ -59,10 +64,11 @@ from youla_mjx.model import CartPole
 from youla_mjx.plant import PARAM_NAMES, MjxPlant
 from youla_mjx.trainer import Problem, TrainConfig
 
-COLLISION_SLACK = 0.05
+TIME_INSIDE_RTOL = 0.1
+TIME_INSIDE_ATOL = 0.01
 MAX_ROLLOUTS_PER_CALL = 32768  # grid points x seeds x initial states per compiled call (memory bound)
-METRICS = ("stability_margin", "equilibrium_residual", "eval_cost", "collision_rate", "goal_rate",
-           "diverged_rate")
+METRICS = ("stability_margin", "equilibrium_residual", "eval_cost", "collision_rate", "time_inside",
+           "max_penetration", "goal_rate", "diverged_rate")
 
 
 # --------------------------------------------------------------------------------------------- the grid
@@ -230,8 +236,9 @@ class Sweep:
             jacs = certificate.jacobians_many(policies, self.problem.ctx, self.plant, pp,
                                               [self.forms[n] for n in names])
             evals = self.problem.evaluate(policies, pparams=pp, n_show=0)
-            return {n: {"jacobian": J, "residual": res, "eval_cost": m["cost"], "collision_rate": m["collision_rate"],
-                        "goal_rate": m["goal_rate"], "diverged_rate": m["diverged_rate"]}
+            return {n: {"jacobian": J, "residual": res, "eval_cost": m["cost"],
+                        **{k: m[k] for k in ("collision_rate", "time_inside", "max_penetration", "goal_rate",
+                                             "diverged_rate")}}
                     for n, (m, _), (J, res, _) in zip(names, evals, jacs)}
 
         in_axes = ({n: 0 if jax.tree.leaves(params[n]) else None for n in names}, 0)
@@ -269,7 +276,7 @@ class Sweep:
         res = {}
         for n in self.statics:  # the classes' order (a program's dict output comes back sorted by key)
             o = out[n]
-            _, margin, residual = certificate.verdict(self.statics[n], o["jacobian"], o["residual"], self.forms[n],
+            _, margin, _, residual = certificate.verdict(self.statics[n], o["jacobian"], o["residual"], self.forms[n],
                                                       self.plant.dt)
             res[n] = {"stability_margin": margin, "equilibrium_residual": residual,
                       **{k: np.asarray(o[k], np.float64) for k in METRICS[2:]}}
@@ -395,6 +402,8 @@ def to_rows(policy: str, scales: Mapping[str, np.ndarray], metrics: Mapping[str,
                 "equilibrium_residual": float(metrics["equilibrium_residual"][g, s]),
                 "eval_cost": float(metrics["eval_cost"][g, s]),
                 "collision_rate": float(metrics["collision_rate"][g, s]),
+                "time_inside": float(metrics["time_inside"][g, s]),
+                "max_penetration": float(metrics["max_penetration"][g, s]),
                 "goal_rate": float(metrics["goal_rate"][g, s]),
                 "diverged": bool(metrics["diverged_rate"][g, s] > 0),
                 "diverged_rate": float(metrics["diverged_rate"][g, s]), **extra})
@@ -453,21 +462,25 @@ def sweep(problem: Problem, statics: Mapping[str, object], params: Mapping, scal
 # ---------------------------------------------------------------------------------------------- verdicts
 
 
-def holds(row: dict, nominal: dict, slack: float = COLLISION_SLACK) -> tuple[bool, str | None]:
+def holds(row: dict, nominal: dict, slack: tuple[float, float] = (TIME_INSIDE_RTOL, TIME_INSIDE_ATOL)
+          ) -> tuple[bool, str | None]:
     """Whether one (grid point, seed) row holds up against that seed's ``nominal`` row (module docstring);
-    returns ``(ok, reason)`` with ``reason`` one of ``"not certified"``, ``"diverged"``, ``"collisions"``."""
+    returns ``(ok, reason)`` with ``reason`` one of ``"not certified"``, ``"diverged"``, ``"inside
+    obstacles"``. ``slack``: ``(rtol, atol)`` of criterion 3."""
     if not row["certified"]:
         return False, "not certified"
     return safe(row, nominal, slack)
 
 
-def safe(row: dict, nominal: dict, slack: float = COLLISION_SLACK) -> tuple[bool, str | None]:
-    """Criteria 2-3 only (no divergence, collision rate within ``slack`` of nominal): the verdict used for
-    classes that are not certified by construction (a biased residual moves the equilibrium)."""
+def safe(row: dict, nominal: dict, slack: tuple[float, float] = (TIME_INSIDE_RTOL, TIME_INSIDE_ATOL)
+         ) -> tuple[bool, str | None]:
+    """Criteria 2-3 only (no divergence, time inside obstacles within ``slack`` of nominal): the verdict used
+    for classes that are not certified by construction (a biased residual moves the equilibrium)."""
     if row["diverged"]:
         return False, "diverged"
-    if not row["collision_rate"] <= nominal["collision_rate"] + slack + 1e-12:
-        return False, "collisions"
+    rtol, atol = slack
+    if not row["time_inside"] <= nominal["time_inside"] * (1.0 + rtol) + atol + 1e-12:
+        return False, "inside obstacles"
     return True, None
 
 
@@ -488,10 +501,12 @@ def _stats(rs: Sequence[dict]) -> dict:
             "diverged": sum(r["diverged"] for r in rs),
             "worst_margin": max(finite) if len(finite) == len(margins) else float("nan"),
             "mean_margin": float(np.mean(finite)) if len(finite) == len(margins) else float("nan"),
-            "eval_cost": mean("eval_cost"), "collision_rate": mean("collision_rate"), "goal_rate": mean("goal_rate")}
+            "eval_cost": mean("eval_cost"), "collision_rate": mean("collision_rate"),
+            "time_inside": mean("time_inside"), "max_penetration": max(r["max_penetration"] for r in rs),
+            "goal_rate": mean("goal_rate")}
 
 
-_REASONS = ("not certified", "diverged", "collisions")
+_REASONS = ("not certified", "diverged", "inside obstacles")
 
 
 def _verdict(rs, nominal, check, slack):
@@ -512,7 +527,8 @@ def _interval(values, verdicts, anchor):
     return lo, hi
 
 
-def summarize(rows: Sequence[dict], swept: Sequence[str], *, slack: float = COLLISION_SLACK,
+def summarize(rows: Sequence[dict], swept: Sequence[str], *,
+              slack: tuple[float, float] = (TIME_INSIDE_RTOL, TIME_INSIDE_ATOL),
               plant_model: str = "cartpole.xml") -> dict:
     """Per class and swept parameter, the range of scales over which the class holds up.
 
@@ -521,7 +537,7 @@ def summarize(rows: Sequence[dict], swept: Sequence[str], *, slack: float = COLL
     {name: info}, "other_models": {plant_model: stats}}}`` with ``info``: ``values`` (the slice's scales,
     the nominal point included when it lies on the slice), ``swept`` [lo, hi, n] of its grid values, ``at``
     (the other parameters' values), ``range`` [lo, hi] over which every seed is certified,
-    not diverged and within ``slack`` of its nominal collision rate (None when that fails at nominal),
+    not diverged and within ``slack`` of its nominal time inside obstacles (None when that fails at nominal),
     ``safe_range`` the same without the certificate, ``below``/``above`` the first failing scale beyond
     ``range`` and why (None when the range reaches the end of the sweep), ``lo``/``hi``/``nominal``
     (:func:`_stats` at the ends of the swept values and at nominal: seeds certified, worst and mean margin, mean
@@ -583,5 +599,5 @@ def summarize(rows: Sequence[dict], swept: Sequence[str], *, slack: float = COLL
     return out
 
 
-__all__ = ["COLLISION_SLACK", "Sweep", "check_specs", "grid", "star", "with_nominal", "mjx_problem", "sweep",
+__all__ = ["TIME_INSIDE_RTOL", "TIME_INSIDE_ATOL", "Sweep", "check_specs", "grid", "star", "with_nominal", "mjx_problem", "sweep",
            "stack_models", "as_variant_of", "to_rows", "certified", "holds", "safe", "nominal_rows", "summarize"]

@@ -154,12 +154,16 @@ class SeedResult:
     loss_curve: list
     grad_norm_curve: list
     eval_cost: float
-    collision_rate: float
+    collision_rate: float        # of held-out rollouts with the tip inside an obstacle after t = 0
+    start_inside_rate: float     # of held-out rollouts that start inside one
+    time_inside: float           # mean time inside after t = 0 [s]
+    max_penetration: float       # deepest R - d of any held-out rollout [m]
     goal_rate: float
     failed: bool
     failure: str | None
     certified: bool
-    stability_margin: float
+    stability_margin: float      # of the certificate's form (the ODE on the analytic plant)
+    map_margin: float            # of the loop as simulated (the ODE's RK4 step on the analytic plant)
     equilibrium_residual: float
     skipped_updates: int
     epochs_to_3: int | None
@@ -275,23 +279,30 @@ class Problem:
         horizon, all rollouts in one loop.
 
         Returns one ``(metrics, show)`` per policy: metrics ``cost`` (mean training-horizon cost),
-        ``collision_rate``, ``goal_rate``, ``diverged_rate``; ``show``: the first ``n_show`` trajectories
-        (x, u, xhat).
+        ``collision_rate`` (the fraction of rollouts whose tip is inside an obstacle after t = 0),
+        ``start_inside_rate`` (the fraction that start inside one), ``time_inside`` (mean time inside after
+        t = 0 [s]), ``max_penetration`` (the deepest R - d of any rollout [m]), ``goal_rate``,
+        ``diverged_rate`` (:func:`youla_mjx.cost.collision_metrics`); ``show``: the first ``n_show``
+        trajectories (x, u, xhat).
         """
         x0s = self.eval_x0 if x0s is None else x0s
         pparams = self.nominal_params if pparams is None else pparams
         N = self.n_steps
         trs, L = self._joint(policies, x0s, pparams, p_axes, self.n_eval_steps)
         l_ax = None if p_axes is None else 0
+        dt = self.plant.dt
 
         def one(x, u, tip):
-            c = cost.trajectory_cost(x[:N + 1], u[:N], self.plant.dt, self.task, tip, self.weights)
-            return c, cost.collided(x, self.task, tip), cost.reached_goal(x, self.plant.dt)
+            c = cost.trajectory_cost(x[:N + 1], u[:N], dt, self.task, tip, self.weights)
+            return c, cost.collision_metrics(x, self.task, tip, dt), cost.reached_goal(x, dt)
 
         out = []
         for tr in trs:
             c, col, goal = jax.vmap(one, in_axes=(0, 0, l_ax))(tr.x, tr.u, L)
-            metrics = {"cost": jnp.mean(c), "collision_rate": jnp.mean(col), "goal_rate": jnp.mean(goal),
+            metrics = {"cost": jnp.mean(c), "collision_rate": jnp.mean(col["collided"]),
+                       "start_inside_rate": jnp.mean(col["started_inside"]),
+                       "time_inside": jnp.mean(col["time_inside"]),
+                       "max_penetration": jnp.max(col["max_penetration"]), "goal_rate": jnp.mean(goal),
                        "diverged_rate": jnp.mean(diverged(tr, self.config.divergence_bound))}
             out.append((metrics, {"x": tr.x[:n_show], "u": tr.u[:n_show], "xhat": tr.xhat[:n_show]}))
         return out
@@ -687,12 +698,13 @@ def train_classes(configs: Sequence[TrainConfig], cartpole: CartPole, *, progres
         out = jax.block_until_ready(prepared.evaluate(prepared.params(states)))
         recs = {}
         for n, o in out.items():
-            certified, margin, residual = certificate.verdict(prepared.statics[n], o["jacobian"], o["residual"],
-                                                              prepared.forms[n], dt)
+            certified, margin, map_margin, residual = certificate.verdict(
+                prepared.statics[n], o["jacobian"], o["residual"], prepared.forms[n], dt)
             recs[n] = {"cost": np.asarray(o["metrics"]["cost"]),
-                       "collision_rate": np.asarray(o["metrics"]["collision_rate"]),
+                       **{k: np.asarray(o["metrics"][k]) for k in ("collision_rate", "start_inside_rate",
+                                                                   "time_inside", "max_penetration")},
                        "goal_rate": np.asarray(o["metrics"]["goal_rate"]), "certified": certified,
-                       "stability_margin": margin, "equilibrium_residual": residual,
+                       "stability_margin": margin, "map_margin": map_margin, "equilibrium_residual": residual,
                        "show": {k: np.asarray(v) for k, v in o["show"].items()}}
         for n in record:
             e, h = int(states[n].epoch), histories[n]
@@ -783,8 +795,11 @@ def train_classes(configs: Sequence[TrainConfig], cartpole: CartPole, *, progres
             seeds.append(SeedResult(
                 seed=s, final_loss=final, loss_curve=loss[:, s].tolist(), grad_norm_curve=gnorm[:, s].tolist(),
                 eval_cost=float(rec["cost"][s]), collision_rate=float(rec["collision_rate"][s]),
+                start_inside_rate=float(rec["start_inside_rate"][s]), time_inside=float(rec["time_inside"][s]),
+                max_penetration=float(rec["max_penetration"][s]),
                 goal_rate=float(rec["goal_rate"][s]), failed=failure is not None, failure=failure,
                 certified=bool(rec["certified"][s]), stability_margin=float(rec["stability_margin"][s]),
+                map_margin=float(rec["map_margin"][s]),
                 equilibrium_residual=float(rec["equilibrium_residual"][s]),
                 skipped_updates=int(skipped[:, s].sum()), epochs_to_3=_first_below(loss[:, s], LOSS_THRESHOLD),
                 lqr_loss=float(bar[s])))
