@@ -21,6 +21,7 @@ import pytest
 from _util import CompileLog, session_compilation_cache, restore_jax_config, snapshot  # noqa: F401  (restore_jax_config is an autouse fixture)
 
 from train import app, cli, runio
+from youla_mjx import stats
 
 
 session_compilation_cache()
@@ -28,7 +29,7 @@ session_compilation_cache()
 TINY = ["--preset", "reference", "--seeds", "2", "--epochs", "4", "--eval-every", "2", "--eval-batch", "8",
         "--batch", "4", "--chunk", "2", "--horizon-s", "0.5", "--no-cache", "--quiet"]
 SEED_KEYS = {"seed", "final_loss", "loss_curve", "eval_cost", "collision_rate", "goal_rate", "failed", "certified",
-             "stability_margin", "epochs_to_3"}
+             "stability_margin", "map_margin", "epochs_to_3"}
 
 
 def run_main(capsys, argv):
@@ -54,6 +55,14 @@ def check_summary_schema(summary: dict, policies: list[str], seeds: int, epochs:
         finals = [s["final_loss"] for s in p["seeds"]]
         assert p["final_loss"]["min"] == min(finals) and p["final_loss"]["max"] == max(finals)
         assert p["final_loss"]["mean"] == pytest.approx(np.mean(finals), rel=1e-12)
+        # the statistics, recomputable from the per-seed numbers of the file
+        assert p["stats"] == stats.class_stats(finals, [s["epochs_to_3"] for s in p["seeds"]],
+                                               [s["goal_rate"] for s in p["seeds"]])
+    comparisons = summary["comparisons"]
+    assert len(comparisons) == 2 * len(policies) * (len(policies) - 1)  # ordered pairs x 2 metrics
+    for c in comparisons:
+        assert set(c) == {"a", "b", "metric", "alternative", "u", "p_value", "effect_size"}
+        assert c["alternative"] == "less" and c["metric"] in ("final_loss", "epochs_to_3")
 
 
 @pytest.fixture(scope="module")

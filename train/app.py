@@ -20,7 +20,7 @@ import numpy as np
 from train import runio
 from youla_mjx import aot
 from youla_mjx import model as model_lib
-from youla_mjx import sharding
+from youla_mjx import sharding, stats
 from youla_mjx.trainer import TrainConfig, TrainResult, prepare, train_classes
 
 DEFAULT_COMPARE = ("youla_mad", "youla", "residual_mlp", "residual_lstm", "mlp", "lstm", "lqr")
@@ -214,6 +214,7 @@ def _run_classes(configs, cartpole, out: Path, lock, *, run_config, recording_op
         if recording is not None and not getattr(recording, "closed", False):
             recording.close()
     summary["wall_s"] = time.perf_counter() - t0
+    add_statistics(summary)
     if not lead:
         return summary
     runio.write_json(out / "summary.json", summary)
@@ -454,6 +455,7 @@ def make_figures(out: Path, summary: dict, rollouts: dict, cartpole):
         return
     (out / "figures").mkdir(exist_ok=True)
     figures.training_curves(summary, out / "figures" / "training_curves.png")
+    figures.seed_distributions(summary, out / "figures" / "seed_distributions.png")
     if rollouts:
         figures.tip_paths(rollouts, cartpole, out / "figures" / "tip_paths.png")
 
@@ -487,27 +489,77 @@ def _fmt(v, spec=".3g"):
     return "—" if v is None or (isinstance(v, float) and not np.isfinite(v)) else format(v, spec)
 
 
+def add_statistics(summary: dict) -> dict:
+    """``summary["policies"][NAME]["stats"]`` and ``summary["comparisons"]`` (``youla_mjx.stats``), from the
+    per-seed numbers that ``summary.json`` holds, so that a reader can recompute them from the file."""
+    per_class = {}
+    for name, p in summary["policies"].items():
+        seeds = p["seeds"]
+        finals, e3 = [s["final_loss"] for s in seeds], [s["epochs_to_3"] for s in seeds]
+        p["stats"] = stats.class_stats(finals, e3, [s["goal_rate"] for s in seeds])
+        per_class[name] = {"final_loss": finals, "epochs_to_3": e3}
+    summary["comparisons"] = stats.comparisons(per_class)
+    return summary
+
+
+def statistics_table(summary: dict) -> list[str]:
+    """Markdown lines: per class the mean final loss with its 95 % bootstrap interval, the median and IQR of
+    epochs to < 3 (seeds that never get there rank last) and the goal rate; then the one-sided Mann-Whitney
+    tests of the first class against every other (``summary["comparisons"]``)."""
+    num = lambda v, spec: "never" if v is None else format(v, spec)
+    lines = ["", "Statistics over seeds (`stats` and `comparisons` in summary.json):", "",
+             "| policy | final loss mean [95 % CI] | epochs to < 3 median (IQR) | seeds below 3 | goal rate |",
+             "|---|---|---|---|---|"]
+    for name, p in summary["policies"].items():
+        st = p.get("stats")
+        if st is None:
+            continue
+        ci = st["final_loss_ci95"]
+        lo, hi = st["epochs_to_3_iqr"]
+        lines.append(f"| {name} | {_fmt(st['final_loss_mean'], '.3f')} "
+                     f"[{'—' if ci is None else f'{ci[0]:.3f}, {ci[1]:.3f}'}] | "
+                     f"{num(st['epochs_to_3_median'], '.0f')} ({num(lo, '.0f')}-{num(hi, '.0f')}) | "
+                     f"{st['epochs_to_3_reached']}/{st['n_seeds']} | {_fmt(st['goal_rate_mean'], '.2f')} |")
+    first = next(iter(summary["policies"]), None)
+    tests = [c for c in summary.get("comparisons", []) if c["a"] == first]
+    if tests:
+        lines += ["", f"Does `{first}` end below each other class? One-sided Mann-Whitney U over seeds: p-value "
+                  "(effect size P(a < b)).", "", "| b | final loss | epochs to < 3 |", "|---|---|---|"]
+        for b in dict.fromkeys(c["b"] for c in tests):
+            cell = lambda m: next((f"{c['p_value']:.3g} ({c['effect_size']:.2f})" for c in tests
+                                   if c["b"] == b and c["metric"] == m), "—")
+            lines.append(f"| {b} | {cell('final_loss')} | {cell('epochs_to_3')} |")
+    return lines
+
+
 def table(summary: dict) -> str:
     """The comparison table (markdown): one row per class."""
     cfg = summary["config"]
     lines = [f"# youla compare: plant `{cfg.get('plant')}`, preset `{cfg.get('preset')}`, "
              f"{cfg.get('seeds')} seeds x {cfg.get('epochs')} epochs", "",
              "| policy | params | final loss mean (min-max) | failed | epochs to < 3 (per seed) | eval cost | "
-             "collision rate | goal rate | certified | worst margin [1/s] |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+             "collision rate | start inside | time inside [s] | max depth [m] | goal rate | certified | "
+             "worst margin [1/s] | worst map margin [1/s] |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for name, p in summary["policies"].items():
         seeds = p["seeds"]
         fl = p["final_loss"]
         e3 = [s["epochs_to_3"] for s in seeds]
         e3s = "—" if name == "lqr" else ", ".join("—" if e is None else str(e) for e in e3)
-        mean = lambda k: _nanmean([np.nan if s[k] is None else s[k] for s in seeds])
+        mean = lambda k: _nanmean([np.nan if s.get(k) is None else s[k] for s in seeds])
+        worst = lambda k: max((s[k] for s in seeds if s.get(k) is not None), default=None)
         margins = [s["stability_margin"] for s in seeds if s["stability_margin"] is not None]
+        map_margins = [s["map_margin"] for s in seeds if s.get("map_margin") is not None]
         lines.append(
             f"| {name} | {p['n_params']} | {_fmt(fl['mean'], '.3f')} ({_fmt(fl['min'], '.3f')}-{_fmt(fl['max'], '.3f')}) "
             f"| {sum(s['failed'] for s in seeds)}/{len(seeds)} | {e3s} | {_fmt(mean('eval_cost'), '.3f')} | "
-            f"{_fmt(mean('collision_rate'), '.2f')} | {_fmt(mean('goal_rate'), '.2f')} | "
+            f"{_fmt(mean('collision_rate'), '.2f')} | {_fmt(mean('start_inside_rate'), '.2f')} | "
+            f"{_fmt(mean('time_inside'), '.3f')} | {_fmt(worst('max_penetration'), '.3f')} | "
+            f"{_fmt(mean('goal_rate'), '.2f')} | "
             f"{sum(bool(s['certified']) for s in seeds)}/{len(seeds)} | "
-            f"{_fmt(max(margins) if margins else None, '.3f')} |")
+            f"{_fmt(max(margins) if margins else None, '.3f')} | "
+            f"{_fmt(max(map_margins) if map_margins else None, '.3f')} |")
+    lines += statistics_table(summary)
     lines += ["", f"wall time {summary.get('wall_s', float('nan')):.1f} s; "
               f"precision {cfg.get('matmul_precision')}, devices {summary.get('versions', {}).get('devices')}", ""]
     return "\n".join(lines)

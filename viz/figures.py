@@ -2,6 +2,8 @@
 
 - :func:`tip_paths`: Figure 1a, tip trajectories of every class around the obstacles.
 - :func:`training_curves`: Figure 1b, training loss per class (mean over seeds, min-max envelope).
+- :func:`seed_distributions`: the per-seed final losses and epochs to < 3 of every class (the numbers the
+  statistics of ``summary.json`` are computed from).
 - :func:`mismatch_figures`: certificate margin and cost over a model-mismatch sweep.
 
 Inputs are plain numpy arrays and the dicts of ``summary.json`` / ``mismatch.json``; nothing here imports
@@ -10,6 +12,7 @@ rerun or jax.
 
 from __future__ import annotations
 
+import inspect
 import math
 import warnings
 from pathlib import Path
@@ -226,6 +229,64 @@ def training_curves(summary: dict, out_png, threshold: float | None = LOSS_THRES
     ax.set_title("Training loss: mean over seeds, min-max envelope" + (f" ({extra})" if extra else ""))
     ax.grid(alpha=0.3, which="both")
     ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8, frameon=False)
+    return _save(fig, out_png)
+
+
+# matplotlib 3.10 replaced boxplot's vert=False by orientation="horizontal" (3.11 warns on vert)
+_HORIZONTAL = ({"orientation": "horizontal"} if "orientation" in inspect.signature(plt.Axes.boxplot).parameters
+               else {"vert": False})
+
+
+def seed_distributions(summary: dict, out_png) -> Path:
+    """Per-seed distributions behind the comparison's statistics: left, the final loss of every seed (box
+    over seeds, each seed a dot, a diverged seed a cross at the top); right, epochs to < 3, with the seeds
+    that never got there as crosses in a "never" row above the last epoch. ``summary``: as in
+    ``summary.json``. Returns the PNG path."""
+    policies = summary.get("policies", {})
+    names = ordered(policies)
+    epochs = (summary.get("config", {}) or {}).get("epochs")
+    fig, (ax_l, ax_e) = plt.subplots(1, 2, figsize=(11, 0.5 + 0.55 * max(len(names), 1)), sharey=True)
+    rng = np.random.default_rng(0)  # vertical jitter of the dots, fixed so that the file is reproducible
+    finite_losses = [s["final_loss"] for n in names for s in policies[n].get("seeds", [])
+                     if s.get("final_loss") is not None and np.isfinite(s["final_loss"]) and s["final_loss"] > 0]
+    top_loss = max(finite_losses, default=1.0) * 1.5
+    reached = [s.get("epochs_to_3") or 0 for n in names for s in policies[n].get("seeds", [])]
+    never = max([epochs or 0] + reached) * 1.08 + 1
+    for row, name in enumerate(names):
+        seeds = policies[name].get("seeds", []) or []
+        color = policy_hex(name)
+        jitter = rng.uniform(-0.15, 0.15, len(seeds))
+        loss = np.array([np.nan if s.get("final_loss") is None else s["final_loss"] for s in seeds], float)
+        ok = np.isfinite(loss) & (loss > 0)
+        if ok.sum() > 1:
+            ax_l.boxplot(loss[ok], positions=[row], widths=0.5, showfliers=False, **_HORIZONTAL,
+                         medianprops={"color": color}, boxprops={"color": color}, whiskerprops={"color": color},
+                         capprops={"color": color})
+        ax_l.plot(loss[ok], row + jitter[ok], "o", color=color, ms=4, alpha=0.8)
+        ax_l.plot(np.full((~ok).sum(), top_loss), row + jitter[~ok], "x", color=color, ms=6)
+        e3 = np.array([np.nan if s.get("epochs_to_3") is None else s["epochs_to_3"] for s in seeds], float)
+        got = np.isfinite(e3)
+        if got.sum() > 1:
+            ax_e.boxplot(e3[got], positions=[row], widths=0.5, showfliers=False, **_HORIZONTAL,
+                         medianprops={"color": color}, boxprops={"color": color}, whiskerprops={"color": color},
+                         capprops={"color": color})
+        ax_e.plot(e3[got], row + jitter[got], "o", color=color, ms=4, alpha=0.8)
+        ax_e.plot(np.full((~got).sum(), never), row + jitter[~got], "x", color=color, ms=6)
+    ax_l.set_xscale("log")
+    ax_l.xaxis.set_major_formatter(ticker.FuncFormatter(lambda v, _: f"{v:g}"))
+    ax_l.xaxis.set_minor_formatter(ticker.NullFormatter())
+    ax_l.set_yticks(range(len(names)), [policy_label(n) for n in names])
+    ax_l.invert_yaxis()
+    ax_l.axvline(LOSS_THRESHOLD, color="0.4", lw=0.8, ls="-.")
+    ax_l.set_xlabel("final training loss per seed (x: non-finite)")
+    ax_e.axvline(never, color="0.6", lw=0.8, ls=":")
+    ax_e.set_xlabel(f"epochs to loss < {LOSS_THRESHOLD:g} per seed (x at the dotted line: never)")
+    for ax in (ax_l, ax_e):
+        ax.grid(alpha=0.3, axis="x", which="both")
+    cfg = summary.get("config", {}) or {}
+    fig.suptitle(f"Per-seed results ({cfg.get('seeds', '?')} seeds x {cfg.get('epochs', '?')} epochs"
+                 + "".join(f", {k} {cfg[k]}" for k in ("plant", "preset") if k in cfg) + ")")
+    fig.tight_layout()
     return _save(fig, out_png)
 
 

@@ -1,0 +1,119 @@
+"""Statistics of a comparison over seeds: per class a bootstrap confidence interval of the mean final loss and
+the median and IQR of epochs to a loss threshold; per pair of classes a one-sided Mann-Whitney U test.
+
+Everything is computed from the per-seed numbers alone (scipy.stats: ``bootstrap``, ``mannwhitneyu``), so a
+reader can recompute it from ``summary.json``. Two conventions make diverged and slow seeds count as what they
+are, rather than drop out:
+
+* a non-finite final loss (a diverged seed) ranks as +inf: worse than every finite loss in the U test, and
+  it makes the mean and its interval non-finite (reported as missing);
+* a seed that never gets below the threshold has epochs-to-threshold +inf: it ranks after every seed that
+  does, and a median or quartile that falls on such seeds is +inf (reported as missing, with the count of
+  seeds that got there beside it).
+"""
+
+from __future__ import annotations
+
+import inspect
+import itertools
+import math
+from typing import Mapping, Sequence
+
+import numpy as np
+from scipy import stats as sps
+
+CONFIDENCE = 0.95
+N_RESAMPLES = 9999
+BOOTSTRAP_SEED = 0
+METRICS = ("final_loss", "epochs_to_3")
+
+# scipy 1.15 named the bootstrap's generator `rng`; older releases call it `random_state`
+_RNG_ARG = "rng" if "rng" in inspect.signature(sps.bootstrap).parameters else "random_state"
+
+
+def _finite_or_none(v) -> float | None:
+    return float(v) if v is not None and math.isfinite(v) else None
+
+
+def as_ranked(values: Sequence) -> np.ndarray:
+    """Float array with None and non-finite entries as +inf (diverged or never reached: the worst rank)."""
+    return np.array([np.inf if v is None or not math.isfinite(v) else float(v) for v in values], float)
+
+
+def mean_ci(values: Sequence[float], confidence: float = CONFIDENCE) -> tuple[float | None, list | None]:
+    """``(mean, [lo, hi])``: the mean and its BCa bootstrap interval (``N_RESAMPLES`` resamples, a fixed
+    seed). Seeds that all agree give [mean, mean]; one seed, or a non-finite value, gives no interval."""
+    x = as_ranked(values)
+    if x.size == 0 or not np.all(np.isfinite(x)):
+        return None, None
+    mean = float(np.mean(x))
+    if x.size < 2:
+        return mean, None
+    if np.all(x == x[0]):
+        return mean, [mean, mean]
+    res = sps.bootstrap((x,), np.mean, confidence_level=confidence, n_resamples=N_RESAMPLES, method="BCa",
+                        **{_RNG_ARG: np.random.default_rng(BOOTSTRAP_SEED)})
+    lo, hi = float(res.confidence_interval.low), float(res.confidence_interval.high)
+    if not (math.isfinite(lo) and math.isfinite(hi)):  # BCa undefined (e.g. two distinct values): percentile
+        res = sps.bootstrap((x,), np.mean, confidence_level=confidence, n_resamples=N_RESAMPLES,
+                            method="percentile", **{_RNG_ARG: np.random.default_rng(BOOTSTRAP_SEED)})
+        lo, hi = float(res.confidence_interval.low), float(res.confidence_interval.high)
+    return mean, [lo, hi]
+
+
+def _quantile(x: np.ndarray, q: float) -> float:
+    """numpy's linear quantile, +inf where it interpolates toward a +inf entry. Where the linear rule is NaN
+    (inf times a zero weight, or inf - inf) the quantile sits on its lower neighbour exactly."""
+    if x.size == 0:
+        return float("nan")
+    with np.errstate(invalid="ignore"):
+        v = float(np.quantile(x, q))
+    return float(np.quantile(x, q, method="lower")) if math.isnan(v) else v
+
+
+def class_stats(final_losses: Sequence[float], epochs_to_3: Sequence[int | None],
+                goal_rates: Sequence[float]) -> dict:
+    """Per-class statistics over its seeds: ``final_loss_mean``, ``final_loss_ci95`` ([lo, hi]),
+    ``epochs_to_3_median``, ``epochs_to_3_iqr`` ([q25, q75]; an entry is None where it falls on seeds that
+    never got below 3), ``epochs_to_3_reached`` (how many did), ``goal_rate_mean`` and ``n_seeds``."""
+    mean, ci = mean_ci(final_losses)
+    e3 = as_ranked(epochs_to_3)
+    q25, med, q75 = (_quantile(e3, q) for q in (0.25, 0.5, 0.75))
+    return {"n_seeds": len(final_losses), "final_loss_mean": mean, "final_loss_ci95": ci,
+            "epochs_to_3_median": _finite_or_none(med),
+            "epochs_to_3_iqr": [_finite_or_none(q25), _finite_or_none(q75)],
+            "epochs_to_3_reached": int(np.sum(np.isfinite(e3))),
+            "goal_rate_mean": _finite_or_none(float(np.mean(goal_rates))) if len(goal_rates) else None}
+
+
+def below(a: Sequence, b: Sequence) -> dict | None:
+    """One-sided Mann-Whitney U test of "a ends below b" (``alternative="less"``) on the ranked values
+    (:func:`as_ranked`): ``{u, p_value, effect_size}`` with ``u`` scipy's U statistic of ``a`` and
+    ``effect_size`` = P(a < b) + P(a = b) / 2 = 1 - u / (n_a n_b), the probability that a seed of ``a`` ends
+    below one of ``b``. None when either side has no seed."""
+    x, y = as_ranked(a), as_ranked(b)
+    if x.size == 0 or y.size == 0:
+        return None
+    if np.all(np.concatenate([x, y]) == x[0]):  # no information: every value tied
+        return {"u": float(x.size * y.size) / 2.0, "p_value": 1.0, "effect_size": 0.5}
+    with np.errstate(invalid="ignore"):  # inf - inf in scipy's tie handling of never-reached seeds
+        res = sps.mannwhitneyu(x, y, alternative="less")
+    u = float(res.statistic)
+    return {"u": u, "p_value": float(res.pvalue), "effect_size": 1.0 - u / (x.size * y.size)}
+
+
+def comparisons(per_class: Mapping[str, Mapping[str, Sequence]]) -> list[dict]:
+    """Every ordered pair (a, b) of classes and every metric of :data:`METRICS` that both have:
+    ``[{a, b, metric, alternative: "less", u, p_value, effect_size}]`` (:func:`below`). ``per_class``:
+    ``{class: {metric: per-seed values}}``."""
+    out = []
+    for a, b in itertools.permutations(per_class, 2):
+        for metric in METRICS:
+            if metric in per_class[a] and metric in per_class[b]:
+                test = below(per_class[a][metric], per_class[b][metric])
+                if test is not None:
+                    out.append({"a": a, "b": b, "metric": metric, "alternative": "less", **test})
+    return out
+
+
+__all__ = ["class_stats", "comparisons", "below", "mean_ci", "as_ranked", "CONFIDENCE"]
