@@ -74,7 +74,7 @@ def trained(tmp_path_factory):
 def test_train_writes_the_run_folder(trained):
     argv, out, _ = trained
     for name in ("summary.json", "table.md", "config.json", "checkpoints/mlp.ckpt", "rollouts.npz",
-                 "recording.rrd"):
+                 "recording.rrd", "recording_rollouts.rrd"):
         assert (out / name).is_file(), name
     summary = json.loads((out / "summary.json").read_text())
     check_summary_schema(summary, ["mlp"], seeds=2, epochs=4)

@@ -109,14 +109,14 @@ def wait_for_file(path: Path, proc: subprocess.Popen, timeout=300.0):
 
 
 def loss_rows(rrd: Path, policy="mlp", seed=0) -> int:
-    """Epochs of train/loss logged for one seed in a recording (one without a footer is read too)."""
+    """Epochs of train/loss (logged as log10) for one seed in a recording (one without a footer is read too)."""
     from rerun.chunk import RrdReader
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         reader = RrdReader(rrd)
         return sum(ch.num_rows for ch in reader.stream()
-                   if not ch.is_static and ch.entity_path == f"/train/loss/{policy}/seed{seed}")
+                   if not ch.is_static and ch.entity_path == f"/train/log10_loss/{policy}/each_seed/seed{seed}")
 
 
 @pytest.fixture(scope="module")

@@ -93,22 +93,12 @@ def temporal_rows(path):
     return rows, static
 
 
-def latest_blueprint(reader):
-    """The blueprint store sent last (the one the viewer ends up using); ``blueprints()`` is not in file order."""
-    import pyarrow as pa
-
-    def sent_at(store):
-        return max(max(ch.to_record_batch().column("log_time").cast(pa.int64()).to_pylist())
-                   for ch in reader.stream(store=store))
-
-    return max(reader.blueprints(), key=sent_at)
-
-
 def blueprint_fields(path):
-    """View origins, contents queries, container names and the time panel's timeline of the last blueprint."""
+    """View origins, contents queries, container names and the time panel's timeline of the file's blueprint."""
     reader = RrdReader(path)
+    (store,) = reader.blueprints()
     out = {"origins": set(), "queries": set(), "names": set(), "timeline": None}
-    for ch in reader.stream(store=latest_blueprint(reader)):
+    for ch in reader.stream(store=store):
         batch = ch.to_record_batch()
         for col in batch.schema.names:
             if not col.endswith(("space_origin", "ViewContents:query", "display_name", "TimePanelBlueprint:timeline")):
@@ -138,8 +128,7 @@ def test_recording_round_trip(tmp_path, cartpole):
                                                      "eval/goal_rate": np.ones((3, S))})
     t, x, u = synthetic_rollouts()
     rec.log_rollouts("youla_mad", t, x, u, xhat=x + 0.01)
-    rec.log_rollouts("residual_lstm", t, x, u)  # a class the blueprint did not know: the blueprint is re-sent
-    rec.log_mismatch(mismatch_rows(), ["pole_mass"])
+    rec.log_rollouts("residual_lstm", t, x, u)  # no observer: no x_hat curves
     rec.close()
     rec.close()  # idempotent
 
@@ -151,9 +140,19 @@ def test_recording_round_trip(tmp_path, cartpole):
 
     for seed in range(S):
         for policy in ("youla_mad", "mlp"):
-            assert rows[f"/train/loss/{policy}/seed{seed}"] == E  # one row per epoch
-            assert rows[f"/train/grad_norm/{policy}/seed{seed}"] == E
-        assert rows[f"/eval/cost/youla_mad/seed{seed}"] == 3
+            assert rows[f"/train/log10_loss/{policy}/each_seed/seed{seed}"] == E  # one row per epoch
+            assert rows[f"/train/log10_grad_norm/{policy}/each_seed/seed{seed}"] == E
+        assert rows[f"/eval/log10_cost/youla_mad/each_seed/seed{seed}"] == 3
+    assert rows["/train/log10_loss/mlp/mean"] == E
+    for p in ("/run/config", "/run/versions", "/run/mjcf"):
+        assert p in static, p
+    assert not any(p.startswith(("/world", "/signals")) for p in rows), "rollouts live in their own recording"
+
+    rollouts = rec.rollouts_path
+    assert rollouts == path.with_name("recording_rollouts.rrd")
+    assert [r.application_id for r in RrdReader(rollouts).recordings()] == ["youla_mjx_rollouts"]
+    rows, static = temporal_rows(rollouts)
+    for seed in range(S):
         base = f"/world/rollouts/youla_mad/seed{seed}"
         for b in range(4):
             assert rows[f"{base}/b{b}/cart"] == N + 1  # one row per sample
@@ -166,19 +165,15 @@ def test_recording_round_trip(tmp_path, cartpole):
         assert f"{base}/b4/cart" not in rows  # max_rollouts = 4 per seed
         assert f"/signals/theta/residual_lstm/seed{seed}/b0" in rows
         assert f"/signals/theta/residual_lstm/seed{seed}/b0/xhat" not in rows
-    for seed in range(2):
-        assert rows[f"/mismatch/stability_margin/pole_mass/youla_mad/seed{seed}"] == 5
-        assert rows[f"/mismatch/eval_cost/pole_mass/mlp/seed{seed}"] == 5
     for p in ("/world/scene/geoms/rail", "/world/scene/sites/obstacle1", "/world/scene/sites/obstacle2",
               "/world/scene/sites/goal", "/world/scene/safety/obstacle1", "/world/scene/safety/obstacle2",
               "/world/rollouts/youla_mad/seed0/b0/cart/geom_cart",
-              "/world/rollouts/youla_mad/seed0/b0/cart/pole/geom_rod",
-              "/run/config", "/run/versions", "/run/mjcf"):
+              "/world/rollouts/youla_mad/seed0/b0/cart/pole/geom_rod", "/world/class_key"):
         assert p in static, p
 
     epochs = []
     for ch in RrdReader(path).stream():
-        if ch.entity_path == "/train/loss/youla_mad/seed1" and not ch.is_static:
+        if ch.entity_path == "/train/log10_loss/youla_mad/each_seed/seed1" and not ch.is_static:
             epochs += ch.to_record_batch().column("epoch").to_pylist()
     assert sorted(epochs) == list(range(E))
     texts = {}
@@ -192,12 +187,16 @@ def test_recording_round_trip(tmp_path, cartpole):
 
     bp = blueprint_fields(path)
     assert bp["timeline"] == "epoch"
-    for origin in ("/train/loss", "/train/grad_norm", "/eval/cost", "/eval/collision_rate", "/eval/goal_rate",
-                   "/signals/theta", "/signals/u/youla_mad", "/signals/p/residual_lstm", "/world",
-                   "/mismatch/stability_margin/pole_mass", "/run/config"):
+    for origin in ("/train/log10_loss", "/train/log10_grad_norm", "/eval/log10_cost", "/eval/collision_rate",
+                   "/eval/goal_rate", "/eval/stability_margin", "/run/config"):
+        assert origin in bp["origins"], origin
+    assert {"Training", "Run"} <= bp["names"]
+    bp = blueprint_fields(rollouts)
+    assert bp["timeline"] == "sim_time"
+    for origin in ("/signals/theta", "/signals/u/youla_mad", "/signals/p/residual_lstm", "/world"):
         assert origin in bp["origins"], origin
     assert "+ /world/rollouts/residual_lstm/**" in bp["queries"]
-    assert {"Training (timeline: epoch)", "Rollouts (timeline: sim_time)"} <= bp["names"]
+    assert {"all classes", "Youla + MAD", "residual LSTM"} <= bp["names"]
 
 
 def test_scene_follows_the_mjcf(tmp_path, cartpole):
@@ -240,9 +239,10 @@ def test_a_changed_mjcf_changes_the_picture(tmp_path):
             rec.log_rollouts("youla_mad", t, x, u)
     for name, centre, half in (("default.rrd", [-1.5, 0, 0.5], [0.1, 0.05, 0.05]),
                                ("moved.rrd", [-1.2, 0, 0.45], [0.2, 0.05, 0.08])):
-        got = _static_value(tmp_path / name, "/world/scene/sites/obstacle1", "Ellipsoids3D:centers")
+        rollouts = (tmp_path / name).with_name(f"{Path(name).stem}_rollouts.rrd")
+        got = _static_value(rollouts, "/world/scene/sites/obstacle1", "Ellipsoids3D:centers")
         np.testing.assert_allclose(got.reshape(-1), centre, atol=1e-6)
-        got = _static_value(tmp_path / name, "/world/rollouts/youla_mad/seed0/b0/cart/geom_cart", "Boxes3D:half_sizes")
+        got = _static_value(rollouts, "/world/rollouts/youla_mad/seed0/b0/cart/geom_cart", "Boxes3D:half_sizes")
         np.testing.assert_allclose(got.reshape(-1), half, atol=1e-6)
 
 
@@ -252,13 +252,15 @@ def test_mismatch_recording(tmp_path, cartpole):
         rec.log_mismatch(mismatch_rows(two_d=True), ["pole_mass", "damping"])
     rows, _ = temporal_rows(path)
     # a curve over pole_mass at each damping value, and the other way round
-    assert rows["/mismatch/stability_margin/pole_mass/youla_mad/seed0/at_damping_150pct"] == 5
-    assert rows["/mismatch/eval_cost/damping/mlp/seed1/at_pole_mass_50pct"] == 5
+    assert rows["/mismatch/stability_margin/pole_mass/youla_mad/at_damping_150pct/each_seed/seed0"] == 5
+    assert rows["/mismatch/log10_eval_cost/damping/mlp/at_pole_mass_50pct/each_seed/seed1"] == 5
+    assert rows["/mismatch/certified/damping/mlp/at_pole_mass_50pct/mean"] == 5
     assert not any(p.startswith("/train/") for p in rows)
     bp = blueprint_fields(path)
     assert bp["timeline"] == "scale_pct"
     assert "/mismatch/stability_margin/damping" in bp["origins"]
-    assert "/train/loss" not in bp["origins"]  # no empty training views in a mismatch-only recording
+    assert "/train/log10_loss" not in bp["origins"]  # no empty training views in a mismatch-only recording
+    assert not (tmp_path / "recording_rollouts.rrd").exists()  # nor an empty rollouts recording
 
     fine = [dict(r, params={"pole_mass": 1.0 + 0.001 * i}) for i, r in enumerate(mismatch_rows()[:5])]
     with RunRecording(tmp_path / "fine.rrd", config={}, cartpole=cartpole, kind="mismatch") as rec:
@@ -288,8 +290,8 @@ def test_killed_run_leaves_a_readable_recording(tmp_path):
     for ch in reader.stream():
         if not ch.is_static:
             rows[ch.entity_path] = rows.get(ch.entity_path, 0) + ch.num_rows
-    assert rows["/train/loss/youla_mad/seed0"] == 15
-    assert rows["/train/grad_norm/youla_mad/seed1"] == 15
+    assert rows["/train/log10_loss/youla_mad/each_seed/seed0"] == 15
+    assert rows["/train/log10_grad_norm/youla_mad/each_seed/seed1"] == 15
     assert reader.blueprints(), "the default blueprint is written at the start"
 
 
@@ -318,7 +320,7 @@ def test_streams_to_a_loopback_server_and_still_writes_the_file(tmp_path, cartpo
     rec.close()
     server.disconnect()
     rows, _ = temporal_rows(tmp_path / "r.rrd")
-    assert rows["/train/loss/youla/seed1"] == 5
+    assert rows["/train/log10_loss/youla/each_seed/seed1"] == 5
 
 
 def _check_png(path, min_kb=20):
@@ -357,3 +359,190 @@ def test_library_and_figures_do_not_import_rerun():
     proc = subprocess.run([sys.executable, "-c", code], cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO)},
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr
+
+
+# -- what a person sees at first open: read back from the files and their one blueprint -----------------------
+
+def compare_like_recording(path, cartpole, policies=("youla_mad", "lstm", "lqr")):
+    """A compare run's calls, as train/app.py makes them: training chunks, evaluations, then the rollouts."""
+    rng = np.random.default_rng(1)
+    rec = RunRecording(path, config={"policies": list(policies)}, cartpole=cartpole)
+    t, x, u = synthetic_rollouts(n=20, s=2, b=2)
+    for k, policy in enumerate(policies):
+        for start in range(1, 13, 4):
+            ep = np.arange(start, start + 4)
+            loss = 2.0 + k + rng.random((4, 2))
+            if policy == "lstm" and start == 5:
+                loss[1, 0] = 130.0  # one seed's spike
+            rec.log_training(policy, ep, {"train/loss": loss, "train/grad_norm": rng.random((4, 2))})
+        rec.log_eval(policy, np.array([12]), {"eval/cost": rng.random((1, 2)), "eval/collision_rate": np.zeros((1, 2)),
+                                              "eval/goal_rate": np.ones((1, 2)),
+                                              "eval/stability_margin": -rng.random((1, 2))})
+    for policy in policies:
+        rec.log_rollouts(policy, t, x, u, xhat=x + 0.01 if policy.startswith("youla") else None)
+    rec.close()
+    return rec
+
+
+def entity_data(path):
+    """Entity path -> {"timelines": timelines of its temporal rows, "static": bool, "names": SeriesLines names}."""
+    out = {}
+    for ch in RrdReader(path).stream():
+        e = out.setdefault(ch.entity_path, {"timelines": set(), "static": False, "names": set()})
+        if ch.is_static:
+            e["static"] = True
+            batch = ch.to_record_batch()
+            if "SeriesLines:names" in batch.schema.names:
+                e["names"].update(v for cell in batch.column("SeriesLines:names").to_pylist() if cell for v in cell)
+        else:
+            e["timelines"].update(ch.timeline_names)
+    return out
+
+
+def blueprint_views(path):
+    """The one blueprint of the file: ``(timeline it opens on, [view dicts])``; each view has its class,
+    origin, contents queries and whether its legend is shown."""
+    reader = RrdReader(path)
+    (store,) = reader.blueprints()
+    views, timeline = {}, None
+    for ch in reader.stream(store=store):
+        batch = ch.to_record_batch()
+        cols = batch.schema.names
+
+        def last(col, whole=False):  # the last row's value (components are lists)
+            value = [v for v in batch.column(col).to_pylist() if v is not None][-1]
+            return value if whole else value[0]
+
+        parts = ch.entity_path.strip("/").split("/")
+        if parts[0] == "time_panel" and "TimePanelBlueprint:timeline" in cols:
+            timeline = last("TimePanelBlueprint:timeline")
+        if parts[0] != "view":
+            continue
+        v = views.setdefault(parts[1], {"legend": True, "queries": ["$origin/**"]})
+        if "ViewBlueprint:class_identifier" in cols:
+            v["class"] = last("ViewBlueprint:class_identifier")
+            v["origin"] = last("ViewBlueprint:space_origin")
+        if "ViewContents:query" in cols:
+            v["queries"] = last("ViewContents:query", whole=True)
+        if "PlotLegend:visible" in cols:
+            v["legend"] = last("PlotLegend:visible")
+    return timeline, list(views.values())
+
+
+def _matches(path, rule):
+    return path == rule[:-3] or path.startswith(rule[:-2]) if rule.endswith("/**") else path == rule
+
+
+def in_view(view, entities):
+    """The entities a view's contents select (``+``/``-`` rules, ``$origin`` expanded, exclusions win)."""
+    rules = [q.replace("$origin", view["origin"]).strip() for q in view["queries"]]
+    plus = [r.lstrip("+ ") for r in rules if not r.startswith("-")]
+    minus = [r[1:].strip() for r in rules if r.startswith("-")]
+    return [e for e in entities if any(_matches(e, r) for r in plus) and not any(_matches(e, r) for r in minus)]
+
+
+def test_every_view_has_data_on_the_timeline_it_opens_with(tmp_path, cartpole):
+    rec = compare_like_recording(tmp_path / "run" / "recording.rrd", cartpole)
+    with RunRecording(tmp_path / "sweep" / "recording.rrd", config={}, cartpole=cartpole, kind="mismatch") as sweep:
+        sweep.log_mismatch(mismatch_rows(two_d=True), ["pole_mass", "damping"])
+    files = [rec.path, rec.rollouts_path, sweep.path]
+    opens = {}
+    for path in files:
+        timeline, views = blueprint_views(path)
+        opens[path.name if path.parent.name == "run" else "sweep"] = timeline
+        data = entity_data(path)
+        assert views
+        for view in views:
+            selected = in_view(view, data)
+            if view["class"] == "TextDocument":
+                assert any(data[e]["static"] for e in selected), view
+            else:  # time series and the animated 3D scene
+                assert any(timeline in data[e]["timelines"] for e in selected), (path.name, view["origin"], timeline)
+    assert opens == {"recording.rrd": "epoch", "recording_rollouts.rrd": "sim_time", "sweep": "scale_pct"}
+
+
+def test_legend_entries_per_plot_are_at_most_the_classes(tmp_path, cartpole):
+    policies = ("youla_mad", "lstm", "lqr")
+    rec = compare_like_recording(tmp_path / "recording.rrd", cartpole, policies)
+    with RunRecording(tmp_path / "sweep.rrd", config={}, cartpole=cartpole, kind="mismatch") as sweep:
+        sweep.log_mismatch(mismatch_rows(two_d=True), ["pole_mass", "damping"])
+    shown = 0
+    for path, n_classes in ((rec.path, 3), (rec.rollouts_path, 3), (sweep.path, 2)):
+        _, views = blueprint_views(path)
+        data = entity_data(path)
+        for view in views:
+            if view["class"] != "TimeSeries" or not view["legend"]:
+                continue
+            names = set().union(*(data[e]["names"] for e in in_view(view, data)))
+            assert 0 < len(names) <= n_classes, (path.name, view["origin"], sorted(names))
+            shown += 1
+    assert shown == 6 + 6 * 2  # training metrics and sweep quantities x parameters; not the short rollout plots
+
+
+def test_each_file_holds_one_default_blueprint(tmp_path, cartpole):
+    rec = compare_like_recording(tmp_path / "recording.rrd", cartpole)
+    with RunRecording(tmp_path / "sweep.rrd", config={}, cartpole=cartpole, kind="mismatch") as sweep:
+        for rows, names in ((mismatch_rows(), ["pole_mass"]), (mismatch_rows(two_d=True), ["pole_mass", "damping"])):
+            sweep.log_mismatch(rows, names)  # several sweeps, one layout
+    for path in (rec.path, rec.rollouts_path, sweep.path):
+        reader = RrdReader(path)
+        assert len(reader.recordings()) == 1, path
+        assert len(reader.blueprints()) == 1, path
+
+
+def _series(path, entity):
+    for ch in RrdReader(path).stream():
+        if ch.entity_path == entity and not ch.is_static:
+            batch = ch.to_record_batch()
+            return np.concatenate([np.ravel(v) for v in batch.column("Scalars:scalars").to_pylist()])
+    raise KeyError(entity)
+
+
+def _style(path, entity):
+    data = {}
+    for ch in RrdReader(path).stream():
+        if ch.entity_path == entity and ch.is_static:
+            batch = ch.to_record_batch()
+            for col in ("SeriesLines:colors", "SeriesLines:widths"):
+                if col in batch.schema.names:
+                    data[col] = batch.column(col).to_pylist()[0][0]
+    return data
+
+
+def test_loss_is_log10_and_the_seed_mean_is_drawn_over_faint_seeds(tmp_path, cartpole):
+    path = tmp_path / "recording.rrd"
+    loss = np.array([[1.0, 100.0], [10.0, 10.0], [np.inf, 1000.0], [np.nan, np.nan]])
+    with RunRecording(path, config={}, cartpole=cartpole, kind="train") as rec:
+        rec.log_training("youla", np.arange(4), {"train/loss": loss, "train/grad_norm": np.zeros((4, 2))})
+    np.testing.assert_allclose(_series(path, "/train/log10_loss/youla/each_seed/seed1"), [2, 1, 3, np.nan])
+    # log10 of the mean over the seeds with a finite value; NaN (a gap) where none has one
+    np.testing.assert_allclose(_series(path, "/train/log10_loss/youla/mean"), np.log10([50.5, 10, 1000, np.nan]))
+    mean, seed = _style(path, "/train/log10_loss/youla/mean"), _style(path, "/train/log10_loss/youla/each_seed/seed0")
+    assert mean["SeriesLines:widths"] > seed["SeriesLines:widths"]
+    assert mean["SeriesLines:colors"] & 0xFF == 255 and seed["SeriesLines:colors"] & 0xFF < 128  # RGBA: alpha
+    assert not any(e.startswith("/train/log10_grad_norm") for e in entity_data(path)), "no finite value: no curve"
+
+
+def test_scene_view_frames_the_task_region(tmp_path, cartpole):
+    """The eye stored in the blueprint sees the rail, obstacles, goal and the tip's swing at both rail ends,
+    for the view's field of view and shape that the eye is placed for."""
+    rec = compare_like_recording(tmp_path / "recording.rrd", cartpole, ("youla_mad",))
+    lo, hi = rec.task_region()
+    L = cartpole.task.tip_length
+    np.testing.assert_allclose([lo[0], hi[0]], [-3.51 - L, 1.51 + L], atol=1e-9)  # models/cartpole.xml's rail
+    assert lo[1] <= -L and hi[1] >= max(L, *(cartpole.task.obstacles[:, 1] + cartpole.task.radius))
+    reader = RrdReader(rec.rollouts_path)
+    eyes = []
+    for ch in reader.stream(store=reader.blueprints()[0]):
+        if ch.entity_path.endswith("/EyeControls3D"):
+            batch = ch.to_record_batch()
+            eyes.append((np.ravel(batch.column("EyeControls3D:position").to_pylist()[0]),
+                         np.ravel(batch.column("EyeControls3D:look_target").to_pylist()[0])))
+    assert len(eyes) == 2  # all classes, youla_mad
+    tan_y = np.tan(rec._FOV_Y / 2)
+    corners = np.array([[x, 0.0, z] for x in (lo[0], hi[0]) for z in (lo[1], hi[1])])
+    for eye, target in eyes:
+        depth = target[1] - eye[1]  # looking along +y at the x-z plane
+        assert depth > 0 and np.allclose(eye[[0, 2]], target[[0, 2]])
+        assert np.all(np.abs(corners[:, 0] - eye[0]) <= depth * tan_y * rec._ASPECT)
+        assert np.all(np.abs(corners[:, 2] - eye[2]) <= depth * tan_y)

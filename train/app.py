@@ -198,7 +198,7 @@ def _run_classes(configs, cartpole, out: Path, lock, *, run_config, recording_op
                 print("youla: stopped with the other processes; process 0 saved the checkpoints", file=sys.stderr)
                 raise SystemExit(intr.exit_code)
             print(f"youla: interrupted; checkpoint saved in {out}/checkpoints for every class"
-                  f"{' and recording in ' + str(out / 'recording.rrd') if recording is not None else ''}. "
+                  f"{' and recording in ' + str(recording.path) if recording is not None else ''}. "
                   "Re-run the same command (same --out) to resume.", file=sys.stderr)
             raise SystemExit(intr.exit_code)
         rollouts = {}

@@ -225,7 +225,7 @@ def run_training(a: RunArgs, policies: list[str], kind: str) -> None:
     from youla_mjx.sharding import is_lead
 
     if is_lead():
-        rec = "" if a.no_recording else ", recording.rrd"
+        rec = "" if a.no_recording else ", recording.rrd, recording_rollouts.rrd"
         print(f"youla: results in {a.out}/ (summary.json, table.md, checkpoints/, figures/{rec})")
     else:
         print(f"youla: results written by process 0 in its {a.out}/")

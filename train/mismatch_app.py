@@ -321,7 +321,7 @@ def write_viz(out: Path, result: dict, grid_rows: list, swept: list, cartpole, a
         print(f"youla mismatch: no Rerun recording ({err}); install the 'viz' extra", file=sys.stderr)
         return
     rec = RunRecording(out / "recording.rrd", config=result["config"], cartpole=cartpole, kind=SWEEP_KIND,
-                       connect=args.rerun_connect, policies=result["config"]["policies"])
+                       connect=args.rerun_connect)
     try:
         for rows, names in _views(grid_rows, swept, result["config"].get("design")):
             rec.log_mismatch(rows, names)

@@ -6,7 +6,7 @@ Layout of ``DIR``::
     checkpoints/{policy}.ckpt   one file per class: header JSON + equinox-serialised TrainState
     summary.json, table.md      results (written at the end)
     rollouts.npz                held-out rollouts shown in figures/recordings
-    recording.rrd, figures/     (viz)
+    recording*.rrd, figures/    (viz)
 
 Every file is written to a temporary file in the same folder, fsynced and renamed over the old one, so a
 crash or a full disk leaves the last good file intact.

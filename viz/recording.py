@@ -1,42 +1,49 @@
-"""Rerun recordings of a run: the MJCF scene, training curves, animated rollouts, mismatch sweeps.
+"""Rerun recordings of a run: training curves, animated rollouts in the MJCF scene, mismatch sweeps.
 
-One :class:`RunRecording` per ``youla train`` / ``compare`` / ``mismatch`` run writes ``DIR/recording.rrd``
-(rerun-sdk 0.41) with a default blueprint stored in the file, and optionally streams the same recording to a
-viewer on this machine. All policy classes and seeds of a run share one recording, so their curves overlay in
-one time-series view per metric. Only ``viz/`` imports rerun; the trainer reaches this class through the
-progress callback that the CLI wires up.
+One :class:`RunRecording` per ``youla train`` / ``compare`` / ``mismatch`` run writes up to two ``.rrd`` files
+(rerun-sdk 0.41), each one recording with one stored default blueprint, and optionally streams both to a viewer
+on this machine. All policy classes and seeds of a run share a recording, so their curves overlay in one
+time-series view per metric. Only ``viz/`` imports rerun; the trainer reaches this class through the progress
+callback that the CLI wires up.
 
-Entity paths (the grouping each blueprint view selects is the first path components, because view contents
-accept only a trailing ``/**``)::
+Why two recordings: the viewer's time panel picks one timeline for every view of a recording, and a view shows
+nothing on a timeline its data is not logged on. Training curves live on ``epoch``, rollouts on ``sim_time``,
+so each gets its own recording (application id), whose blueprint opens on the timeline all its views use:
 
-    world                                      view coordinates (right-handed, z up), static
-    world/scene/geoms/{geom}                   world geoms of the MJCF (the rail), static
-    world/scene/sites/{site}                   world sites of the MJCF (obstacles, goal), static
-    world/scene/safety/{obstacle}              safety ring, radius R + eps_safe in the x-z plane, static
-    world/scene/goal_marker                    labelled point at the task's goal, static
-    world/rollouts/{policy}/seed{s}/b{b}/cart            Transform3D on sim_time + the cart's geoms (static)
-    world/rollouts/{policy}/seed{s}/b{b}/cart/pole       Transform3D on sim_time + the pole's geoms and tip
-    world/rollouts/{policy}/seed{s}/b{b}/tip_path        LineStrips3D of the tip, static
-    world/rollouts/{policy}/seed{s}/b{b}/estimate/...    the same for the observer estimate x_hat (Youla)
-    signals/{u|p|p_dot|theta|theta_dot}/{policy}/seed{s}/b{b}[/xhat]   Scalars on sim_time (x_hat beside x)
-    {metric}/{policy}/seed{s}                  e.g. train/loss/youla/seed0, eval/cost/...: Scalars on epoch
-    mismatch/{quantity}/{param}/{policy}/seed{s}[/at_{other}_{pct}pct]  Scalars on scale_pct
+    DIR/recording.rrd           application "youla_mjx": tabs "Training" (opens on ``epoch``) or "Mismatch"
+                                (``scale_pct``), and "Run" (config, versions, MJCF)
+    DIR/recording_rollouts.rrd  application "youla_mjx_rollouts": tabs "all classes" and one per class, a 3D
+                                view of the scene beside u and the four states (opens on ``sim_time``,
+                                playing in a loop)
+
+``rerun DIR/recording*.rrd`` opens both; the viewer's Sources panel switches between them.
+
+Entity paths (each blueprint view selects the first path components, because view contents accept only a
+trailing ``/**``)::
+
+    {metric}/{policy}/mean                     mean over the seeds with a finite value, drawn thick
+    {metric}/{policy}/each_seed/seed{s}        one curve per seed, faint; {metric} e.g. train/log10_loss
+    mismatch/{quantity}/{param}/{policy}/...   the same over a sweep ([/at_{other}_{pct}pct] slices)
     run/config, run/versions, run/mjcf         TextDocuments, static
+  and in the rollouts recording:
+    world                                      view coordinates (right-handed, z up), static
+    world/scene/geoms|sites/{name}             world geoms and sites of the MJCF (rail, obstacles, goal)
+    world/scene/safety/{obstacle}, goal_marker safety ring R + eps_safe, goal point, static
+    world/rollouts/{policy}/seed{s}/b{b}/cart[/pole]   Transform3D on sim_time + the bodies' geoms (static)
+    world/rollouts/{policy}/seed{s}/b{b}/tip_path      LineStrips3D of the tip, static
+    world/rollouts/{policy}/seed{s}/b{b}/estimate/...  the same for the observer estimate x_hat (Youla)
+    signals/{u|p|p_dot|theta|theta_dot}/{policy}/seed{s}/b{b}[/xhat]   Scalars on sim_time
 
-Timelines: ``epoch`` (sequence) for training and evaluation metrics; ``sim_time`` (duration, seconds) for
-rollouts; ``scale_pct`` (sequence: the swept parameter's scale in percent of its MJCF value, 100 = nominal)
-for mismatch sweeps, or ``grid_index`` (position in the sorted grid) when the scales are not distinct at 1 %
-resolution. The time panel selects one timeline for every view, so the blueprint starts on ``epoch`` (train,
-compare) or ``scale_pct`` (mismatch) and the rollout tabs say that they animate on ``sim_time``.
+Scales (:data:`PLOT_SCALE`): metrics that span decades (loss, gradient norm, cost) are logged as log10, so that
+one diverging seed does not flatten every converged class; rates in [0, 1] get a fixed y range. The mean is
+taken over the raw values, then transformed (log10 of the arithmetic mean). Non-finite values (a diverged loss)
+are NaN, i.e. a gap. Every curve of a class carries the class's name and colour, so that a plot's legend lists
+each class once.
 
-Default blueprint (stored in the file): tabs "Training (timeline: epoch)" (one time-series view per metric,
-all classes and seeds overlaid, coloured by class), "Rollouts (timeline: sim_time)" (a tab with every class,
-then one per class: a 3D view of the scene seen from -y beside u and the four states, x_hat overlaid), a
-"Mismatch" grid once a sweep is logged, and "Run" (config, versions, MJCF). When a class, metric or swept
-parameter appears that the blueprint lacks, the blueprint is sent again; the last one sent is the default.
-
-Non-finite metric values (a diverged loss) are logged as NaN, i.e. a gap in the curve, so that one inf does
-not flatten the y axis of every other curve.
+Blueprints are sent once: the training recording's at the start (a run killed mid-training keeps its layout),
+the mismatch and rollouts recordings' at :meth:`RunRecording.close`, when every sweep, class and observer
+estimate is known. A metric outside :data:`DEFAULT_METRICS`, or a sweep logged into a training recording,
+makes close() send the training blueprint a second time, as the last and default one.
 """
 
 from __future__ import annotations
@@ -60,7 +67,14 @@ import rerun.blueprint as rrb
 from viz._style import STATE_NAMES, STATE_UNITS, ordered, policy_label, policy_rgba8
 from youla_mjx import aot
 
-DEFAULT_METRICS = ("train/loss", "train/grad_norm", "eval/cost", "eval/collision_rate", "eval/goal_rate")
+DEFAULT_METRICS = ("train/loss", "train/grad_norm", "eval/cost", "eval/collision_rate", "eval/goal_rate",
+                   "eval/stability_margin")
+# How a metric (or a mismatch quantity) is plotted: "log10" where values span decades, so that one diverging
+# seed does not set the y axis of every class; "rate" for values in [0, 1], drawn on a fixed y range.
+PLOT_SCALE = {"train/loss": "log10", "train/grad_norm": "log10", "eval/cost": "log10",
+              "eval/collision_rate": "rate", "eval/goal_rate": "rate",
+              "eval_cost": "log10", "collision_rate": "rate", "goal_rate": "rate", "certified": "rate",
+              "diverged": "rate"}
 MISMATCH_QUANTITIES = ("stability_margin", "eval_cost", "collision_rate", "goal_rate", "certified", "diverged")
 SIGNALS = ("u",) + STATE_NAMES
 VERSIONED_PACKAGES = aot.LIBRARIES + ("rerun-sdk",)
@@ -136,17 +150,6 @@ def software_versions() -> dict[str, str]:
     return {"python": sys.version.split()[0], **{k: v or "absent" for k, v in found.items()}}
 
 
-def _policies_from_config(config: dict) -> list[str]:
-    p = config.get("policies") if isinstance(config, dict) else None
-    if isinstance(p, str):
-        return [s for s in (x.strip() for x in p.split(",")) if s]
-    if isinstance(p, (list, tuple)):
-        return [str(x) for x in p]
-    if isinstance(config, dict) and isinstance(config.get("policy"), str):
-        return [config["policy"]]
-    return []
-
-
 # Quaternions (w, x, y, z) as MuJoCo stores them, batched over leading axes.
 def _qmul(a, b):
     aw, ax, ay, az = np.moveaxis(a, -1, 0)
@@ -208,35 +211,113 @@ def _circle_xz(centre_xz, radius, n=64) -> np.ndarray:
 
 # ----------------------------------------------------------------------------------------------- recording
 
-class RunRecording:
-    """A run's Rerun recording: headless ``.rrd`` file, optionally also streamed to a loopback viewer.
+class _Recording:
+    """One recording (application id) written to its own ``.rrd`` file and, optionally, to a viewer."""
 
-    ``path``: the ``.rrd`` file to write (parent folders are created); ``config``: the resolved configuration
-    (logged as JSON text); ``cartpole``: a :class:`youla_mjx.model.CartPole` whose MJCF the scene is built from;
-    ``kind``: ``"train"``, ``"compare"`` or ``"mismatch"`` (picks the timeline the blueprint opens on);
+    def __init__(self, application_id: str, path: Path, url: str | None, name: str, blueprint=None):
+        recording_id = str(uuid.uuid4())
+        self.file = rr.RecordingStream(application_id, recording_id=recording_id)
+        self.file.save(path, default_blueprint=blueprint)
+        self.viewer = None
+        if url is not None:
+            # A second stream with the same recording id: the file never waits on (or fails with) the viewer.
+            self.viewer = rr.RecordingStream(application_id, recording_id=recording_id)
+            self.viewer.connect_grpc(url, default_blueprint=blueprint)
+        self.layout = None  # the key of the blueprint sent (None: none yet)
+        for rec in self.streams:
+            rec.send_recording_name(name)
+
+    @property
+    def streams(self):
+        return [self.file] if self.viewer is None else [self.file, self.viewer]
+
+    def log(self, path, *archetypes, static=False):
+        for rec in self.streams:
+            rec.log(path, *archetypes, static=static)
+
+    def send(self, path, indexes, columns):
+        for rec in self.streams:
+            rec.send_columns(path, indexes=indexes, columns=columns)
+
+    def send_blueprint(self, blueprint, layout) -> None:
+        for rec in self.streams:
+            rec.send_blueprint(blueprint, make_active=True, make_default=True)
+        self.layout = layout
+
+    def close(self) -> None:
+        self.file.flush()
+        self.file.disconnect()
+        if self.viewer is not None:
+            try:
+                self.viewer.flush(timeout_sec=5.0)
+            except Exception as err:  # a viewer that went away must not fail the run
+                warnings.warn(f"Rerun viewer stream: {err}", stacklevel=3)
+            self.viewer.disconnect()
+
+
+def _plotted(name: str) -> str:
+    """The entity name a metric is logged under: ``train/loss`` -> ``train/log10_loss`` where it is log10."""
+    if PLOT_SCALE.get(name) != "log10":
+        return name
+    head, _, leaf = name.rpartition("/")
+    return f"{head}/log10_{leaf}" if head else f"log10_{leaf}"
+
+
+def _scale(name: str) -> str | None:
+    return PLOT_SCALE.get(name)
+
+
+def _transform(values: np.ndarray, scale: str | None) -> np.ndarray:
+    v = _nan_if_not_finite(values)
+    if scale == "log10":
+        with np.errstate(divide="ignore", invalid="ignore"):
+            v = np.where(v > 0, np.log10(np.where(v > 0, v, 1.0)), np.nan)
+    return v
+
+
+def _seed_mean(v: np.ndarray) -> np.ndarray:
+    """Mean over axis 1 of the finite entries; NaN where a row has none. ``v``: shape ``(n, S)``."""
+    ok = np.isfinite(v)
+    n = ok.sum(axis=1)
+    total = np.where(ok, v, 0.0).sum(axis=1)
+    return np.where(n > 0, total / np.maximum(n, 1), np.nan)
+
+
+class RunRecording:
+    """A run's Rerun recordings: headless ``.rrd`` files, optionally also streamed to a loopback viewer.
+
+    ``path``: the training (or mismatch) recording to write (parent folders are created); the rollouts go to
+    ``rollouts_path`` (default: ``{path stem}_rollouts.rrd`` beside it), created by the first
+    :meth:`log_rollouts`. ``config``: the resolved configuration (logged as JSON text); ``cartpole``: a
+    :class:`youla_mjx.model.CartPole` whose MJCF the scene is built from; ``kind``: ``"train"``,
+    ``"compare"`` or ``"mismatch"`` (the last has no training views and opens on the sweep's timeline);
     ``connect``: a loopback viewer address (``rerun+http://127.0.0.1:9876/proxy``) to stream to as well;
     ``spawn``: start a native viewer (bound to 127.0.0.1:``spawn_port``) and stream to it. Neither happens
-    unless asked. ``policies``: classes expected in the run (default: ``config["policies"]``), so that the
-    blueprint has their views from the start; classes first seen later are added by re-sending the blueprint.
-    ``max_rollouts``: rollouts per seed that :meth:`log_rollouts` keeps.
+    unless asked. ``max_rollouts``: rollouts per seed that :meth:`log_rollouts` keeps.
 
     Every ``log_*`` call flushes the file, so a run killed between calls leaves a readable recording (without
     the footer that :meth:`close` writes: read it with ``RrdReader(path).stream()``).
     """
 
+    APPLICATION_ID = "youla_mjx"
+    ROLLOUTS_APPLICATION_ID = "youla_mjx_rollouts"
+
     def __init__(self, path, *, config: dict, cartpole, kind: str = "compare", connect: str | None = None,
-                 spawn: bool = False, application_id="youla_mjx", policies=None, spawn_port: int = 9876,
-                 max_rollouts: int = 4):
+                 spawn: bool = False, spawn_port: int = 9876, max_rollouts: int = 4,
+                 rollouts_path=None):
         if connect and spawn:
             raise ValueError("pass either connect (an existing viewer) or spawn (a new one), not both")
         self.path = Path(path)
+        self.rollouts_path = Path(rollouts_path) if rollouts_path else self.path.with_name(
+            f"{self.path.stem}_rollouts{self.path.suffix}")
         self.kind = kind
         self.max_rollouts = int(max_rollouts)
         self._cp = cartpole
-        self._policies = ordered(dict.fromkeys(list(policies or _policies_from_config(config))))
         self._metrics = list(DEFAULT_METRICS) if kind != "mismatch" else []
         self._mismatch_views: list[tuple[str, str]] = []
         self._mismatch_timeline = "scale_pct"
+        self._rollout_policies: list[str] = []
+        self._with_estimate: set[str] = set()
         self._styled: set[str] = set()
         self._closed = False
         self._body_paths = self._kinematic_paths(cartpole.mj)
@@ -245,43 +326,31 @@ class RunRecording:
         url = _spawn_viewer(spawn_port) if spawn else (loopback_url(connect) if connect else None)
         if url is not None:
             probe(url, timeout=5.0 if spawn else 1.0, spawned=spawn)
+        self._url = url
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        recording_id = str(uuid.uuid4())
-        self._file = rr.RecordingStream(application_id, recording_id=recording_id)
-        blueprint = self._blueprint()
-        self._file.save(self.path, default_blueprint=blueprint)
-        self._viewer = None
-        if url is not None:
-            # A second stream with the same recording id: the file never waits on (or fails with) the viewer.
-            self._viewer = rr.RecordingStream(application_id, recording_id=recording_id)
-            self._viewer.connect_grpc(url, default_blueprint=blueprint)
-        for rec in self._streams:
-            rec.send_recording_name(f"youla {kind}: {self.path.parent.name}")
-        self._log_static(config)
+        title = f"youla {kind}: {self.path.parent.name}"
+        # The training layout is known now; a mismatch sweep's views are known at close().
+        early = kind != "mismatch"
+        self._main = _Recording(self.APPLICATION_ID, self.path, url, title,
+                                self._main_blueprint() if early else None)
+        if early:
+            self._main.layout = self._main_layout()
+        self._rollouts: _Recording | None = None
+        self._log_run_texts(config)
         self.flush()
 
     # -- plumbing ----------------------------------------------------------------------------------------
 
-    @property
-    def _streams(self):
-        return [self._file] if self._viewer is None else [self._file, self._viewer]
-
-    def _log(self, path, *archetypes, static=False):
-        for rec in self._streams:
-            rec.log(path, *archetypes, static=static)
-
-    def _send(self, path, indexes, columns):
-        for rec in self._streams:
-            rec.send_columns(path, indexes=indexes, columns=columns)
-
-    def _style_once(self, path, **series_lines):
+    def _style_once(self, rec: _Recording, path, **series_lines):
         if path not in self._styled:
             self._styled.add(path)
-            self._log(path, rr.SeriesLines(**series_lines), static=True)
+            rec.log(path, rr.SeriesLines(**series_lines), static=True)
 
     def flush(self) -> None:
-        """Write everything logged so far to the file (the viewer stream is not waited on)."""
-        self._file.flush()
+        """Write everything logged so far to the files (the viewer stream is not waited on)."""
+        self._main.file.flush()
+        if self._rollouts is not None:
+            self._rollouts.file.flush()
 
     def __enter__(self):
         return self
@@ -289,92 +358,141 @@ class RunRecording:
     def __exit__(self, *exc):
         self.close()
 
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
     def close(self) -> None:
-        """Flush, write the file footer and disconnect the viewer; later calls do nothing."""
+        """Send each blueprint not yet sent (or out of date), write the file footers, disconnect the viewer;
+        later calls do nothing."""
         if self._closed:
             return
         self._closed = True
-        self._file.flush()
-        self._file.disconnect()
-        if self._viewer is not None:
-            try:
-                self._viewer.flush(timeout_sec=5.0)
-            except Exception as err:  # a viewer that went away must not fail the run
-                warnings.warn(f"Rerun viewer stream: {err}", stacklevel=2)
-            self._viewer.disconnect()
+        if self._main.layout != self._main_layout():
+            self._main.send_blueprint(self._main_blueprint(), self._main_layout())
+        self._main.close()
+        if self._rollouts is not None:
+            self._log_class_key(self._rollouts)
+            self._rollouts.send_blueprint(self._rollouts_blueprint(), None)
+            self._rollouts.close()
 
-    # -- blueprint ---------------------------------------------------------------------------------------
+    # -- blueprints --------------------------------------------------------------------------------------
 
-    def _blueprint(self) -> rrb.Blueprint:
-        """Tabs: training metrics, rollouts (all classes, then one tab per class), mismatch, run info."""
+    def _main_layout(self):
+        return tuple(self._metrics), tuple(self._mismatch_views), self._mismatch_timeline
+
+    def _main_blueprint(self, active_tab: int = 0) -> rrb.Blueprint:
+        """Training curves (train, compare) or the sweep (mismatch), then the run's texts."""
         tabs = []
         if self._metrics:
-            metric_views = [rrb.TimeSeriesView(name=m, origin=f"/{_path(m)}") for m in self._metrics]
-            tabs.append(rrb.Grid(*metric_views, name="Training (timeline: epoch)"))
-        rollout_tabs = [rrb.Horizontal(self._scene_view(None), rrb.Vertical(*self._signal_views(None)),
-                                       column_shares=[3, 2], name="all classes")]
-        for p in self._policies:
-            rollout_tabs.append(rrb.Horizontal(self._scene_view(p), rrb.Vertical(*self._signal_views(p)),
-                                               column_shares=[3, 2], name=policy_label(p)))
-        tabs.append(rrb.Tabs(*rollout_tabs, name="Rollouts (timeline: sim_time)"))
-        active = 0
+            tabs.append(rrb.Grid(*[self._curve_view(m, f"/{_path(_plotted(m))}") for m in self._metrics],
+                                 name="Training"))
         if self._mismatch_views:
             tl = self._mismatch_timeline
-            if self.kind == "mismatch":
-                active = len(tabs)
-            tabs.append(rrb.Grid(*[rrb.TimeSeriesView(name=f"{q} vs {param} ({tl})",
-                                                      origin=f"/mismatch/{_part(q)}/{_part(param)}")
-                                   for q, param in self._mismatch_views], name=f"Mismatch (timeline: {tl})"))
+            tabs.append(rrb.Grid(*[self._curve_view(q, f"/mismatch/{_part(_plotted(q))}/{_part(param)}",
+                                                    title=f"{_plotted(q)} vs {param} ({tl})")
+                                   for q, param in self._mismatch_views], name="Mismatch"))
         tabs.append(rrb.Horizontal(rrb.TextDocumentView(name="config", origin="/run/config"),
                                    rrb.Vertical(rrb.TextDocumentView(name="versions", origin="/run/versions"),
                                                 rrb.TextDocumentView(name="MJCF", origin="/run/mjcf")),
                                    name="Run"))
-        first = self._mismatch_timeline if self.kind == "mismatch" else "epoch"
-        return rrb.Blueprint(rrb.Tabs(*tabs, active_tab=active), rrb.TimePanel(timeline=first),
+        timeline = self._mismatch_timeline if self.kind == "mismatch" else "epoch"
+        return rrb.Blueprint(rrb.Tabs(*tabs, active_tab=active_tab), rrb.TimePanel(timeline=timeline),
                              rrb.SelectionPanel(state="collapsed"), auto_views=False)
 
     @staticmethod
-    def _signal_views(policy):
-        """u and the four states over sim_time, for one class (legend on) or all classes (policy None)."""
-        return [rrb.TimeSeriesView(name=f"{s} [{unit}]" + (f" ({policy_label(policy)})" if policy else ""),
-                                   origin=f"/signals/{s}" + (f"/{_part(policy)}" if policy else ""),
-                                   plot_legend=rrb.PlotLegend(visible=policy is not None))
-                for s, unit in zip(SIGNALS, ("N",) + STATE_UNITS)]
+    def _curve_view(name: str, origin: str, title: str | None = None) -> rrb.TimeSeriesView:
+        """One metric's curves of every class: legend in a corner the curves usually leave free."""
+        scale = _scale(name)
+        corner = rrb.Corner2D.RightBottom if name.endswith(("goal_rate", "certified")) else rrb.Corner2D.RightTop
+        return rrb.TimeSeriesView(
+            name=title or (f"{name} (log10)" if scale == "log10" else name), origin=origin,
+            plot_legend=rrb.PlotLegend(corner=corner, visible=True),
+            axis_y=rrb.ScalarAxis(range=(-0.05, 1.05)) if scale == "rate" else None)
+
+    def _rollouts_blueprint(self, active_tab: int = 0) -> rrb.Blueprint:
+        """A tab with every class, then one per class: the 3D scene beside u and the four states."""
+        # The task region is wide and low (the rail), so the scene spans the width above a row of signals.
+        tabs = [rrb.Vertical(self._scene_view(p), rrb.Horizontal(*self._signal_views(p)), row_shares=[1, 1],
+                             name=policy_label(p) if p else "all classes")
+                for p in [None] + self._rollout_policies]
+        return rrb.Blueprint(rrb.Tabs(*tabs, active_tab=active_tab),
+                             rrb.TimePanel(timeline="sim_time", play_state="playing", loop_mode="all"),
+                             rrb.SelectionPanel(state="collapsed"), auto_views=False)
+
+    def _signal_views(self, policy):
+        """u and the four states over sim_time, of every class (x_hat left out) or of one (x_hat faint where the
+        class has an observer). No legends: the tab names the class, and the all-classes scene holds a colour
+        key (``world/class_key``), which fits where a legend of every class in these short plots would not."""
+        views = []
+        for s, unit in zip(SIGNALS, ("N",) + STATE_UNITS):
+            origin = f"/signals/{s}" + (f"/{_part(policy)}" if policy else "")
+            note = " (faint: x_hat)" if policy in self._with_estimate and s != "u" else ""
+            contents = ["+ $origin/**"] + (["- $origin/**/xhat"] if policy is None else [])
+            views.append(rrb.TimeSeriesView(name=f"{s} [{unit}]{note}", origin=origin, contents=contents,
+                                            plot_legend=rrb.PlotLegend(visible=False)))
+        return views
+
+    def task_region(self) -> tuple[np.ndarray, np.ndarray]:
+        """The x-z box [m] ``(lo, hi)``, each shape ``(2,)``, that holds the world geoms (the rail), the
+        obstacles with their safety rings, the goal, and every tip position with the cart on the rail."""
+        mj, task = self._cp.mj, self._cp.task
+        pts = [task.goal]
+        ring = task.radius + task.eps_safe
+        for c in task.obstacles:
+            pts += [c - ring, c + ring]
+        rail = []
+        for g in range(mj.ngeom):
+            G, kind = mujoco.mjtGeom, int(mj.geom_type[g])
+            if mj.geom_bodyid[g] != 0 or kind == G.mjGEOM_PLANE:
+                continue
+            axis = _qrot(np.asarray(mj.geom_quat[g]), np.eye(3))  # the geom's axes in the world frame
+            size = np.asarray(mj.geom_size[g])
+            if kind in (G.mjGEOM_CAPSULE, G.mjGEOM_CYLINDER):
+                half = np.abs(axis[2]) * size[1] + size[0]
+            elif kind == G.mjGEOM_SPHERE:
+                half = np.full(3, size[0])
+            else:
+                half = np.abs(axis.T) @ size
+            centre = np.asarray(mj.geom_pos[g])
+            pts += [(centre - half)[[0, 2]], (centre + half)[[0, 2]]]
+            rail += [centre[0] - half[0], centre[0] + half[0]]
+        ends = [min(rail), max(rail)] if rail else [0.0]
+        swing = np.array([[p, 0.0, th, 0.0] for p in ends for th in np.linspace(-np.pi, np.pi, 17)])
+        tip = self.forward_kinematics(swing)[2][:, [0, 2]]
+        pts = np.vstack([np.reshape(pts, (-1, 2)), tip])
+        return pts.min(axis=0), pts.max(axis=0)
+
+    # The view's vertical field of view (Rerun's default eye) and the width / height of the 3D view in the
+    # default layout on a 16:10 window, used to place the eye so that the task region fills the view.
+    _FOV_Y = np.deg2rad(55.0)
+    _ASPECT = 3.5
+
+    def scene_eye(self) -> tuple[np.ndarray, np.ndarray]:
+        """Eye position and look target [m] of the 3D views: on -y, far enough that the task region fits."""
+        lo, hi = self.task_region()
+        centre, half = 0.5 * (lo + hi), 0.5 * (hi - lo)
+        t = np.tan(self._FOV_Y / 2)
+        dist = 1.08 * max(half[0] / (t * self._ASPECT), half[1] / t)
+        return np.array([centre[0], -dist, centre[1]]), np.array([centre[0], 0.0, centre[1]])
 
     def _scene_view(self, policy):
         """The 3D scene seen from -y (the x-z plane of the task), with one class's rollouts or all of them."""
-        name = policy_label(policy) if policy else "all classes"
-        task = self._cp.task
-        xs = np.concatenate([task.obstacles[:, 0], [task.goal[0]]])
-        zs = np.concatenate([task.obstacles[:, 1], [task.goal[1]]])
-        cx, cz = 0.5 * (xs.min() + xs.max()), 0.5 * (zs.min() + zs.max())
-        span = max(xs.max() - xs.min(), 1.0) + 1.0
-        eye = rrb.EyeControls3D(kind=rrb.Eye3DKind.Orbital, position=[cx, -1.6 * span, cz + 0.2],
-                                look_target=[cx, 0.0, cz], eye_up=[0.0, 0.0, 1.0])
-        contents = [f"+ /{_SCENE_ROOT}/**", f"+ /{_ROLLOUT_ROOT}/{_part(policy)}/**"] if policy else ["+ /world/**"]
-        return rrb.Spatial3DView(name=name, origin="/world", contents=contents, eye_controls=eye,
-                                 line_grid=rrb.LineGrid3D(visible=False))
+        eye, target = self.scene_eye()
+        controls = rrb.EyeControls3D(kind=rrb.Eye3DKind.Orbital, position=eye, look_target=target,
+                                     eye_up=[0.0, 0.0, 1.0])
+        contents = ([f"+ /{_SCENE_ROOT}/**", f"+ /{_ROLLOUT_ROOT}/{_part(policy)}/**"] if policy else
+                    ["+ /world/**"])
+        return rrb.Spatial3DView(name=policy_label(policy) if policy else "all classes", origin="/world",
+                                 contents=contents, eye_controls=controls, line_grid=rrb.LineGrid3D(visible=False))
 
-    def _refresh_blueprint(self) -> None:
-        """Re-send the default blueprint after new classes/metrics appeared (the last one in the file wins)."""
-        bp = self._blueprint()
-        for rec in self._streams:
-            rec.send_blueprint(bp, make_active=True, make_default=True)
-
-    def _note(self, *, policy=None, metric=None, mismatch=None) -> bool:
-        changed = False
-        if policy is not None and policy not in self._policies:
-            self._policies = ordered(self._policies + [policy])
-            changed = True
+    def _note(self, *, metric=None, mismatch=None) -> None:
         if metric is not None and metric not in self._metrics:
             self._metrics.append(metric)
             self._metrics = sorted(self._metrics, key=lambda m: (not m.startswith("train/"), not m.startswith("eval/"),
                                                                  self._metric_rank(m)))
-            changed = True
         if mismatch is not None and mismatch not in self._mismatch_views:
             self._mismatch_views.append(mismatch)
-            changed = True
-        return changed
 
     @staticmethod
     def _metric_rank(m):
@@ -394,17 +512,32 @@ class RunRecording:
             paths[b] = "/".join(reversed(chain))
         return paths
 
-    def _log_static(self, config: dict) -> None:
-        cp = self._cp
-        mj = cp.mj
-        self._log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+    def _log_run_texts(self, config: dict) -> None:
+        cp, log = self._cp, self._main.log
+        text = json.dumps(config, indent=2, default=str)
+        log("run/config", rr.TextDocument(f"# {self.kind} run: resolved configuration\n\n```json\n{text}\n```",
+                                          media_type=rr.MediaType.MARKDOWN), static=True)
+        versions = software_versions()
+        table = "\n".join(f"| {k} | {v} |" for k, v in versions.items())
+        log("run/versions", rr.TextDocument(f"# Software\n\n| package | version |\n|---|---|\n{table}\n\n"
+                                            f"MJCF: `{cp.path}`", media_type=rr.MediaType.MARKDOWN), static=True)
+        try:
+            xml = Path(cp.path).read_text()
+        except OSError:
+            xml = f"(MJCF source {cp.path} not readable)"
+        log("run/mjcf", rr.TextDocument(xml, media_type=rr.MediaType.TEXT), static=True)
+
+    def _log_scene(self, rec: _Recording) -> None:
+        """The world geoms and sites of the MJCF, the safety rings and the goal, static."""
+        mj, task = self._cp.mj, self._cp.task
+        rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
         for g in range(mj.ngeom):
             if mj.geom_bodyid[g] != 0:
                 continue
             arch = _shape_archetype(mj.geom_type[g], mj.geom_size[g], mj.geom_pos[g], mj.geom_quat[g],
                                     _rgba8(mj.geom_rgba[g]), mj.geom(g).name)
             if arch is not None:
-                self._log(f"{_SCENE_ROOT}/geoms/{_part(mj.geom(g).name or f'geom{g}')}", arch, static=True)
+                rec.log(f"{_SCENE_ROOT}/geoms/{_part(mj.geom(g).name or f'geom{g}')}", arch, static=True)
         for s in range(mj.nsite):
             if mj.site_bodyid[s] != 0:
                 continue
@@ -412,33 +545,29 @@ class RunRecording:
             arch = _shape_archetype(mj.site_type[s], mj.site_size[s], mj.site_pos[s], mj.site_quat[s],
                                     _rgba8(mj.site_rgba[s]), name)
             if arch is not None:
-                self._log(f"{_SCENE_ROOT}/sites/{_part(name)}", arch, static=True)
-        task = cp.task
-        rings = [_circle_xz(c, task.radius + task.eps_safe) for c in task.obstacles]
-        for i, ring in enumerate(rings):
-            self._log(f"{_SCENE_ROOT}/safety/obstacle{i + 1}",
-                      rr.LineStrips3D([ring], radii=0.004, colors=[[217, 51, 51, 160]],
-                                      labels=[f"R + eps_safe = {task.radius + task.eps_safe:g} m"], show_labels=False),
-                      static=True)
-        self._log(f"{_SCENE_ROOT}/goal_marker",
-                  rr.Points3D([[task.goal[0], 0.0, task.goal[1]]], radii=0.012, colors=[[40, 170, 40]],
-                              labels=["goal"], show_labels=True), static=True)
+                rec.log(f"{_SCENE_ROOT}/sites/{_part(name)}", arch, static=True)
+        for i, c in enumerate(task.obstacles):
+            rec.log(f"{_SCENE_ROOT}/safety/obstacle{i + 1}",
+                    rr.LineStrips3D([_circle_xz(c, task.radius + task.eps_safe)], radii=0.004,
+                                    colors=[[217, 51, 51, 160]],
+                                    labels=[f"R + eps_safe = {task.radius + task.eps_safe:g} m"], show_labels=False),
+                    static=True)
+        rec.log(f"{_SCENE_ROOT}/goal_marker",
+                rr.Points3D([[task.goal[0], 0.0, task.goal[1]]], radii=0.012, colors=[[40, 170, 40]],
+                            labels=["goal"], show_labels=True), static=True)
 
-        text = json.dumps(config, indent=2, default=str)
-        self._log("run/config", rr.TextDocument(f"# {self.kind} run: resolved configuration\n\n```json\n{text}\n```",
-                                                media_type=rr.MediaType.MARKDOWN), static=True)
-        versions = software_versions()
-        table = "\n".join(f"| {k} | {v} |" for k, v in versions.items())
-        self._log("run/versions", rr.TextDocument(f"# Software\n\n| package | version |\n|---|---|\n{table}\n\n"
-                                                  f"MJCF: `{cp.path}`", media_type=rr.MediaType.MARKDOWN),
-                  static=True)
-        try:
-            xml = Path(cp.path).read_text()
-        except OSError:
-            xml = f"(MJCF source {cp.path} not readable)"
-        self._log("run/mjcf", rr.TextDocument(xml, media_type=rr.MediaType.TEXT), static=True)
+    def _log_class_key(self, rec: _Recording) -> None:
+        """One labelled point per class with rollouts, in the class colour, along the bottom of the task region:
+        the colour key of the all-classes tab."""
+        lo, hi = self.task_region()
+        n = len(self._rollout_policies)
+        xs = lo[0] + (hi[0] - lo[0]) * (np.arange(n) + 0.5) / max(n, 1)
+        rec.log("world/class_key", rr.Points3D([[x, 0.0, lo[1] + 0.05] for x in xs], radii=0.03,
+                                               colors=[policy_rgba8(p) for p in self._rollout_policies],
+                                               labels=[policy_label(p) for p in self._rollout_policies],
+                                               show_labels=True), static=True)
 
-    def _log_body_shapes(self, base: str, policy: str, *, ghost: bool) -> None:
+    def _log_body_shapes(self, rec: _Recording, base: str, policy: str, *, ghost: bool) -> None:
         """Static geoms and sites of every moving body under ``base`` (ghost: translucent, class colour)."""
         mj = self._cp.mj
         tip = self._cp.body_ids["tip_site"]
@@ -449,7 +578,7 @@ class RunRecording:
             color = policy_rgba8(policy, 0.35) if ghost else _rgba8(mj.geom_rgba[g])
             arch = _shape_archetype(mj.geom_type[g], mj.geom_size[g], mj.geom_pos[g], mj.geom_quat[g], color)
             if arch is not None:
-                self._log(f"{base}/{self._body_paths[b]}/geom_{_part(mj.geom(g).name or g)}", arch, static=True)
+                rec.log(f"{base}/{self._body_paths[b]}/geom_{_part(mj.geom(g).name or g)}", arch, static=True)
         for s in range(mj.nsite):
             b = int(mj.site_bodyid[s])
             if b == 0:
@@ -457,7 +586,7 @@ class RunRecording:
             color = policy_rgba8(policy, 0.35 if ghost else 1.0) if s == tip else _rgba8(mj.site_rgba[s])
             arch = _shape_archetype(mj.site_type[s], mj.site_size[s], mj.site_pos[s], mj.site_quat[s], color)
             if arch is not None:
-                self._log(f"{base}/{self._body_paths[b]}/site_{_part(mj.site(s).name or s)}", arch, static=True)
+                rec.log(f"{base}/{self._body_paths[b]}/site_{_part(mj.site(s).name or s)}", arch, static=True)
 
     # -- kinematics --------------------------------------------------------------------------------------
 
@@ -490,34 +619,46 @@ class RunRecording:
             rel_quat[b] = _qmul(qp_inv, xquat[:, b]).reshape(lead + (4,))
         return rel_pos, rel_quat, tip.reshape(lead + (3,))
 
+
     # -- public logging API ------------------------------------------------------------------------------
+
+    def _log_curves(self, base: str, policy: str, index, values: np.ndarray, seeds, scale: str | None) -> None:
+        """The mean over seeds (thick) and each seed (faint) of ``values`` (n, S) under ``base``; every curve
+        is named after the class. A curve that has never had a finite value is not logged."""
+        v = _nan_if_not_finite(values)
+        label = policy_label(policy)
+        curves = [(f"{base}/mean", _transform(_seed_mean(v), scale), dict(colors=[policy_rgba8(policy)], widths=2.5))]
+        if v.shape[1] > 1:
+            faint = dict(colors=[policy_rgba8(policy, 0.3)], widths=1.0)
+            curves += [(f"{base}/each_seed/seed{_part(seeds[s])}", _transform(v[:, s], scale), faint)
+                       for s in range(v.shape[1])]
+        for path, y, style in curves:
+            if path not in self._styled and not np.isfinite(y).any():
+                continue
+            self._style_once(self._main, path, names=label, **style)
+            self._main.send(path, index, rr.Scalars.columns(scalars=y))
 
     def _log_metrics(self, policy: str, epochs, metrics: dict, seeds) -> None:
         epochs = np.asarray(epochs, dtype=np.int64).reshape(-1)
-        changed = self._note(policy=policy)
         index = [rr.TimeColumn("epoch", sequence=epochs)]
         for name, values in metrics.items():
             v = np.asarray(values, dtype=np.float64)
             v = v[:, None] if v.ndim == 1 else v
             if v.ndim != 2 or v.shape[0] != len(epochs):
                 raise ValueError(f"metric {name!r}: expected shape ({len(epochs)}, n_seeds), got {np.shape(values)}")
-            changed |= self._note(metric=name)
+            self._note(metric=name)
             ids = list(seeds) if seeds is not None else list(range(v.shape[1]))
-            for s in range(v.shape[1]):
-                path = f"{_path(name)}/{_part(policy)}/seed{ids[s]}"
-                self._style_once(path, colors=[policy_rgba8(policy)], names=f"{policy_label(policy)} seed {ids[s]}",
-                                 widths=1.5)
-                self._send(path, index, rr.Scalars.columns(scalars=_nan_if_not_finite(v[:, s])))
-        if changed:
-            self._refresh_blueprint()
+            self._log_curves(f"{_path(_plotted(name))}/{_part(policy)}", policy, index, v, ids, _scale(name))
         self.flush()
 
     def log_training(self, policy: str, epochs: np.ndarray, metrics: dict[str, np.ndarray], seeds=None) -> None:
         """Log a chunk of consecutive epochs of training metrics for every seed of one class.
 
         ``epochs``: shape ``(E,)``, int; ``metrics``: name -> shape ``(E, S)`` (e.g. ``train/loss``,
-        ``train/grad_norm``); ``seeds``: the S seed ids for the entity paths (default ``0..S-1``). One entity
-        ``{metric}/{policy}/seed{s}`` per curve on the ``epoch`` timeline; flushed before returning.
+        ``train/grad_norm``); ``seeds``: the S seed ids for the entity paths (default ``0..S-1``). Per metric
+        and class, the mean over seeds and one curve per seed on the ``epoch`` timeline, log10 where
+        :data:`PLOT_SCALE` says so (``train/log10_loss/{policy}/mean``, ``.../each_seed/seed{s}``); flushed
+        before returning.
         """
         self._log_metrics(policy, epochs, metrics, seeds)
 
@@ -525,9 +666,17 @@ class RunRecording:
         """Like :meth:`log_training`, for held-out metrics (``eval/cost``, ``eval/collision_rate``, ...)."""
         self._log_metrics(policy, epochs, metrics, seeds)
 
+    def _rollouts_recording(self) -> _Recording:
+        if self._rollouts is None:
+            self.rollouts_path.parent.mkdir(parents=True, exist_ok=True)
+            self._rollouts = _Recording(self.ROLLOUTS_APPLICATION_ID, self.rollouts_path, self._url,
+                                        f"youla {self.kind} rollouts: {self.path.parent.name}")
+            self._log_scene(self._rollouts)
+        return self._rollouts
+
     def log_rollouts(self, policy: str, t: np.ndarray, x: np.ndarray, u: np.ndarray, xhat: np.ndarray | None = None,
                      seeds=None) -> None:
-        """Log held-out rollouts of one class, animated on the ``sim_time`` timeline.
+        """Log held-out rollouts of one class into the rollouts recording, animated on ``sim_time``.
 
         ``t``: shape ``(N+1,)`` [s]; ``x``: ``(S, B, N+1, 4)`` states (p [m], p_dot [m/s], theta [rad],
         theta_dot [rad/s]); ``u``: ``(S, B, N)`` [N], held over each sample interval; ``xhat``: like ``x``, the
@@ -547,10 +696,14 @@ class RunRecording:
             xhat = np.asarray(xhat, dtype=np.float64)
             if xhat.shape != x.shape:
                 raise ValueError(f"xhat: expected shape {x.shape}, got {xhat.shape}")
+        rec = self._rollouts_recording()
         B = min(x.shape[1], self.max_rollouts)
         ids = list(seeds) if seeds is not None else list(range(x.shape[0]))
-        changed = self._note(policy=policy)
-        pol = _part(policy)
+        if policy not in self._rollout_policies:
+            self._rollout_policies = ordered(self._rollout_policies + [policy])
+        if xhat is not None:
+            self._with_estimate.add(policy)
+        pol, label = _part(policy), policy_label(policy)
         t_x = [rr.TimeColumn("sim_time", duration=t)]
         t_u = [rr.TimeColumn("sim_time", duration=t[:n_u])]
         estimates = [(x[:, :B], "", False)] + ([(xhat[:, :B], "/estimate", True)] if xhat is not None else [])
@@ -559,33 +712,30 @@ class RunRecording:
             for s in range(x.shape[0]):
                 for b in range(B):
                     base = f"{_ROLLOUT_ROOT}/{pol}/seed{ids[s]}/b{b}{sub}"
-                    self._log_body_shapes(base, policy, ghost=ghost)
+                    self._log_body_shapes(rec, base, policy, ghost=ghost)
                     for body, bpath in self._body_paths.items():
-                        self._send(f"{base}/{bpath}", t_x,
-                                   rr.Transform3D.columns(translation=rel_pos[body][s, b],
-                                                          quaternion=_xyzw(rel_quat[body][s, b])))
-                    label = f"{policy_label(policy)} seed {ids[s]} #{b}" + (" x_hat" if ghost else "")
-                    self._log(f"{base}/tip_path",
-                              rr.LineStrips3D([tip[s, b]], radii=0.003 if not ghost else 0.002,
-                                              colors=[policy_rgba8(policy, 0.9 if not ghost else 0.4)],
-                                              labels=[label], show_labels=False), static=True)
+                        rec.send(f"{base}/{bpath}", t_x,
+                                 rr.Transform3D.columns(translation=rel_pos[body][s, b],
+                                                        quaternion=_xyzw(rel_quat[body][s, b])))
+                    rec.log(f"{base}/tip_path",
+                            rr.LineStrips3D([tip[s, b]], radii=0.003 if not ghost else 0.002,
+                                            colors=[policy_rgba8(policy, 0.9 if not ghost else 0.4)],
+                                            labels=[f"{label} seed {ids[s]} #{b}" + (" x_hat" if ghost else "")],
+                                            show_labels=False), static=True)
+        line = dict(names=label, colors=[policy_rgba8(policy, 0.8)], widths=1.5)
         for s in range(x.shape[0]):
             for b in range(B):
-                tag = f"{policy_label(policy)} seed {ids[s]} #{b}"
                 path = f"signals/u/{pol}/seed{ids[s]}/b{b}"
-                self._style_once(path, colors=[policy_rgba8(policy)], names=tag, widths=1.5)
-                self._send(path, t_u, rr.Scalars.columns(scalars=_nan_if_not_finite(u[s, b])))
+                self._style_once(rec, path, **line)
+                rec.send(path, t_u, rr.Scalars.columns(scalars=_nan_if_not_finite(u[s, b])))
                 for k, name in enumerate(STATE_NAMES):
                     path = f"signals/{name}/{pol}/seed{ids[s]}/b{b}"
-                    self._style_once(path, colors=[policy_rgba8(policy)], names=tag, widths=1.5)
-                    self._send(path, t_x, rr.Scalars.columns(scalars=_nan_if_not_finite(x[s, b, :, k])))
+                    self._style_once(rec, path, **line)
+                    rec.send(path, t_x, rr.Scalars.columns(scalars=_nan_if_not_finite(x[s, b, :, k])))
                     if xhat is not None:
-                        self._style_once(path + "/xhat", colors=[policy_rgba8(policy, 0.55)], names=tag + " x_hat",
+                        self._style_once(rec, path + "/xhat", names=label, colors=[policy_rgba8(policy, 0.3)],
                                          widths=1.0)
-                        self._send(path + "/xhat", t_x,
-                                   rr.Scalars.columns(scalars=_nan_if_not_finite(xhat[s, b, :, k])))
-        if changed:
-            self._refresh_blueprint()
+                        rec.send(path + "/xhat", t_x, rr.Scalars.columns(scalars=_nan_if_not_finite(xhat[s, b, :, k])))
         self.flush()
 
     def log_mismatch(self, rows: list[dict], swept: list[str]) -> None:
@@ -593,10 +743,11 @@ class RunRecording:
 
         ``rows``: as in ``mismatch.json`` (``policy``, ``seed``, ``params`` {NAME: scale}, ``certified``,
         ``stability_margin``, ``eval_cost``, ``collision_rate``, ``goal_rate``, ``diverged``); ``swept``: the
-        swept parameter names. For each swept parameter, one curve per (quantity, policy, seed) on the
-        ``scale_pct`` timeline (scale x 100, 100 = the MJCF value; ``grid_index`` when scales are not distinct
-        at 1 %). With several swept parameters, each curve is a slice at fixed values of the others
-        (entity suffix ``at_{other}_{pct}pct``).
+        swept parameter names. For each swept parameter and class, the mean over seeds and one curve per seed
+        per quantity (log10 or a fixed range as :data:`PLOT_SCALE` says) on the ``scale_pct`` timeline
+        (scale x 100, 100 = the MJCF value; ``grid_index`` when scales are not distinct at 1 %). With several
+        swept parameters, each curve is a slice at fixed values of the others (entity suffix
+        ``at_{other}_{pct}pct``).
         """
         swept = list(swept)
         if not rows or not swept:
@@ -607,28 +758,26 @@ class RunRecording:
             self._mismatch_timeline = "grid_index"
             pct = {s: i for i, s in enumerate(scales)}
         tl = self._mismatch_timeline
-        changed = False
         for param in swept:
             others = [o for o in swept if o != param]
             groups: dict[tuple, list] = {}
             for r in rows:
-                key = (str(r["policy"]), r.get("seed", 0), tuple(float(r["params"][o]) for o in others))
+                key = (str(r["policy"]), tuple(float(r["params"][o]) for o in others))
                 groups.setdefault(key, []).append(r)
-            for (policy, seed, other_vals), grp in groups.items():
-                changed |= self._note(policy=policy)
-                grp = sorted(grp, key=lambda r: float(r["params"][param]))
-                index = [rr.TimeColumn(tl, sequence=[pct[float(r["params"][param])] for r in grp])]
+            for (policy, other_vals), grp in groups.items():
+                xs = sorted({float(r["params"][param]) for r in grp})
+                seeds = list(dict.fromkeys(r.get("seed", 0) for r in grp))
+                index = [rr.TimeColumn(tl, sequence=[pct[v] for v in xs])]
                 suffix = "".join(f"/at_{_part(o)}_{pct[v]}{'pct' if tl == 'scale_pct' else ''}"
                                  for o, v in zip(others, other_vals))
                 for q in MISMATCH_QUANTITIES:
                     if not any(q in r for r in grp):
                         continue
-                    changed |= self._note(mismatch=(q, param))
-                    vals = [np.nan if r.get(q) is None else float(r.get(q)) for r in grp]
-                    path = f"mismatch/{_part(q)}/{_part(param)}/{_part(policy)}/seed{_part(seed)}{suffix}"
-                    self._style_once(path, colors=[policy_rgba8(policy)], names=f"{policy_label(policy)} seed {seed}",
-                                     widths=1.5)
-                    self._send(path, index, rr.Scalars.columns(scalars=_nan_if_not_finite(vals)))
-        if changed:
-            self._refresh_blueprint()
+                    self._note(mismatch=(q, param))
+                    table = np.full((len(xs), len(seeds)), np.nan)
+                    for r in grp:
+                        if r.get(q) is not None:
+                            table[xs.index(float(r["params"][param])), seeds.index(r.get("seed", 0))] = float(r[q])
+                    base = f"mismatch/{_part(_plotted(q))}/{_part(param)}/{_part(policy)}{suffix}"
+                    self._log_curves(base, policy, index, table, seeds, _scale(q))
         self.flush()
