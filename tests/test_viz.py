@@ -523,14 +523,22 @@ def test_loss_is_log10_and_the_seed_mean_is_drawn_over_faint_seeds(tmp_path, car
     assert not any(e.startswith("/train/log10_grad_norm") for e in entity_data(path)), "no finite value: no curve"
 
 
-def test_scene_view_frames_the_task_region(tmp_path, cartpole):
-    """The eye stored in the blueprint sees the rail, obstacles, goal and the tip's swing at both rail ends,
-    for the view's field of view and shape that the eye is placed for."""
-    rec = compare_like_recording(tmp_path / "recording.rrd", cartpole, ("youla_mad",))
+def test_scene_view_frames_the_task_region_and_the_tip_paths(tmp_path, cartpole):
+    """The eye stored in the blueprint sees the rail, obstacles, goal, the tip's swing at both rail ends and
+    every logged tip path (one runs past the rail's end), for the view's field of view and shape that the eye
+    is placed for."""
+    rec = RunRecording(tmp_path / "recording.rrd", config={}, cartpole=cartpole)
+    t, x, u = synthetic_rollouts(n=20, s=2, b=2)
+    rec.log_rollouts("youla_mad", t, x, u)
+    far = x.copy()
+    far[..., 0] += np.linspace(0.0, 3.5, len(t))  # ends at p = 3.5 m, 2 m past the rail
+    rec.log_rollouts("lstm", t, far, u)
+    rec.close()
     lo, hi = rec.task_region()
     L = cartpole.task.tip_length
     np.testing.assert_allclose([lo[0], hi[0]], [-3.51 - L, 1.51 + L], atol=1e-9)  # models/cartpole.xml's rail
     assert lo[1] <= -L and hi[1] >= max(L, *(cartpole.task.obstacles[:, 1] + cartpole.task.radius))
+    tips = np.concatenate([rec.forward_kinematics(s)[2].reshape(-1, 3) for s in (x, far)])
     reader = RrdReader(rec.rollouts_path)
     eyes = []
     for ch in reader.stream(store=reader.blueprints()[0]):
@@ -538,11 +546,12 @@ def test_scene_view_frames_the_task_region(tmp_path, cartpole):
             batch = ch.to_record_batch()
             eyes.append((np.ravel(batch.column("EyeControls3D:position").to_pylist()[0]),
                          np.ravel(batch.column("EyeControls3D:look_target").to_pylist()[0])))
-    assert len(eyes) == 2  # all classes, youla_mad
+    assert len(eyes) == 3  # all classes, youla_mad, lstm
     tan_y = np.tan(rec._FOV_Y / 2)
     corners = np.array([[x, 0.0, z] for x in (lo[0], hi[0]) for z in (lo[1], hi[1])])
     for eye, target in eyes:
         depth = target[1] - eye[1]  # looking along +y at the x-z plane
         assert depth > 0 and np.allclose(eye[[0, 2]], target[[0, 2]])
-        assert np.all(np.abs(corners[:, 0] - eye[0]) <= depth * tan_y * rec._ASPECT)
-        assert np.all(np.abs(corners[:, 2] - eye[2]) <= depth * tan_y)
+        for pts in (corners, tips):
+            assert np.all(np.abs(pts[:, 0] - eye[0]) <= depth * tan_y * rec._ASPECT)
+            assert np.all(np.abs(pts[:, 2] - eye[2]) <= depth * tan_y)

@@ -318,6 +318,7 @@ class RunRecording:
         self._mismatch_timeline = "scale_pct"
         self._rollout_policies: list[str] = []
         self._with_estimate: set[str] = set()
+        self._tips: list[np.ndarray] = []  # x-z extent (lo, hi) of the tip paths logged, for the 3D framing
         self._styled: set[str] = set()
         self._closed = False
         self._body_paths = self._kinematic_paths(cartpole.mj)
@@ -469,8 +470,15 @@ class RunRecording:
     _ASPECT = 3.5
 
     def scene_eye(self) -> tuple[np.ndarray, np.ndarray]:
-        """Eye position and look target [m] of the 3D views: on -y, far enough that the task region fits."""
+        """Eye position and look target [m] of the 3D views: on -y, far enough that the task region and the
+        logged tip paths fit (a path is followed at most one region width beyond it: a diverged rollout must
+        not shrink the scene to a dot)."""
         lo, hi = self.task_region()
+        if self._tips:
+            span = hi - lo
+            tips = np.array(self._tips)
+            lo = np.minimum(lo, np.maximum(tips[:, 0].min(axis=0), lo - span))
+            hi = np.maximum(hi, np.minimum(tips[:, 1].max(axis=0), hi + span))
         centre, half = 0.5 * (lo + hi), 0.5 * (hi - lo)
         t = np.tan(self._FOV_Y / 2)
         dist = 1.08 * max(half[0] / (t * self._ASPECT), half[1] / t)
@@ -709,6 +717,10 @@ class RunRecording:
         estimates = [(x[:, :B], "", False)] + ([(xhat[:, :B], "/estimate", True)] if xhat is not None else [])
         for states, sub, ghost in estimates:
             rel_pos, rel_quat, tip = self.forward_kinematics(states)
+            xz = tip[..., [0, 2]].reshape(-1, 2)
+            xz = xz[np.isfinite(xz).all(axis=1)]
+            if len(xz):
+                self._tips.append(np.stack([xz.min(axis=0), xz.max(axis=0)]))
             for s in range(x.shape[0]):
                 for b in range(B):
                     base = f"{_ROLLOUT_ROOT}/{pol}/seed{ids[s]}/b{b}{sub}"
