@@ -182,18 +182,19 @@ def test_kill_9_at_a_random_moment_loses_at_most_one_checkpoint_interval(uninter
     assert ckpt_body(ckpt) == ckpt_body(uninterrupted / "checkpoints" / "mlp.ckpt"), note
 
 
-def test_signals_set_a_flag_then_abort(monkeypatch, tmp_path):
-    """SIGINT/SIGTERM: the first sets the flag polled between chunks (exit code 128 + signal), a second
-    aborts at once; `main` turns that abort into exit code 130 and a message instead of a traceback."""
-    before = signal.getsignal(signal.SIGINT)
-    with pytest.raises(KeyboardInterrupt):
-        with app.Interrupt() as intr:
-            os.kill(os.getpid(), signal.SIGTERM)
-            time.sleep(0.05)
-            assert intr.flag and intr.exit_code == 128 + signal.SIGTERM
-            os.kill(os.getpid(), signal.SIGINT)
-            time.sleep(0.05)
-    assert signal.getsignal(signal.SIGINT) is before
+def test_a_first_signal_sets_the_flag_and_leaving_restores_the_handlers(monkeypatch, tmp_path):
+    """In a run that has trained, SIGINT/SIGTERM only set the flag polled between chunks (exit code 128 +
+    signal); leaving gives the previous handlers and wakeup fd back. A KeyboardInterrupt that reaches `main`
+    (Ctrl-C before the run has installed its handler) becomes exit code 130 and a message."""
+    before = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
+    with app.Interrupt() as intr:
+        os.kill(os.getpid(), signal.SIGTERM)
+        t0 = time.monotonic()
+        while not intr.flag and time.monotonic() - t0 < 5:
+            time.sleep(0.01)
+        assert intr.flag and intr.exit_code == 128 + signal.SIGTERM
+    assert (signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)) == before
+    assert signal.set_wakeup_fd(-1) == -1  # none left set
 
     def aborted(*args, **kwargs):
         raise KeyboardInterrupt
@@ -202,6 +203,116 @@ def test_signals_set_a_flag_then_abort(monkeypatch, tmp_path):
     code, err = main_quiet([*TINY, "--out", str(tmp_path / "run")])
     assert code == 130 and "Traceback" not in err
     assert youla_lines(err) and "aborted" in youla_lines(err)[-1] and "resume" in youla_lines(err)[-1]
+
+
+# A process inside one long call into C++ (a compiled loop, as a training chunk or XLA's compile is): a
+# handler that runs between bytecodes would wait it out. It prints "ready" once inside the handler's scope.
+SPIN = """
+import sys, time
+import jax, jax.numpy as jnp
+from train import app
+
+spin = jax.jit(lambda x, n: jax.lax.fori_loop(0, n, lambda i, y: jnp.sin(y) * 0.5 + y * 0.5, x))
+x = jnp.ones(256)
+t0 = time.perf_counter()
+jax.block_until_ready(spin(x, 100_000))  # compiles, then about as long as the timed run below
+n = int(100_000 * 10.0 / max(time.perf_counter() - t0, 1e-3))  # about 10 s
+with app.Interrupt(idle=sys.argv[1] == "idle"):
+    print("ready", flush=True)
+    jax.block_until_ready(spin(x, n))
+print("spun", flush=True)
+"""
+PROMPT_S = 2.0  # from the signal to the process's end, on a busy 2-core machine
+
+
+def signal_and_time(proc: subprocess.Popen, *sigs) -> tuple[int, float]:
+    """Send ``sigs`` (0.2 s apart); (exit code, seconds from the last one to the end)."""
+    for i, sig in enumerate(sigs):
+        if i:
+            time.sleep(0.2)
+        proc.send_signal(sig)
+    t0 = time.monotonic()
+    rc = proc.wait(timeout=300)
+    return rc, time.monotonic() - t0
+
+
+@pytest.mark.parametrize("idle, sigs, code", [
+    ("idle", [signal.SIGTERM], 143),  # nothing trained yet (preparing, compiling): the first signal
+    ("training", [signal.SIGINT, signal.SIGINT], 130),  # the first waits for the chunk's end, the second not
+])
+def test_a_signal_that_ends_the_run_does_so_at_once_inside_a_long_compiled_call(idle, sigs, code):
+    proc = subprocess.Popen([sys.executable, "-c", SPIN, idle], cwd=REPO, env=ENV, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    assert proc.stdout.readline() == "ready\n", proc.communicate()
+    time.sleep(0.3)  # inside the long call
+    rc, took = signal_and_time(proc, *sigs)
+    out, err = proc.communicate()
+    assert rc == code and took < PROMPT_S, f"rc {rc} after {took:.1f} s\n{err}"
+    assert "spun" not in out and "Traceback" not in err and "terminate called" not in err, err
+    assert "stopped at once" in youla_lines(err)[-1], err
+
+
+def wait_for_line(log: Path, text: str, proc: subprocess.Popen, timeout=300.0):
+    t0 = time.monotonic()
+    while text not in log.read_text():
+        if proc.poll() is not None:
+            raise AssertionError(f"the run ended (rc {proc.returncode}) before '{text}':\n{log.read_text()}")
+        if time.monotonic() - t0 > timeout:
+            proc.kill()
+            raise AssertionError(f"no '{text}' within {timeout} s")
+        time.sleep(0.02)
+
+
+@pytest.mark.slow  # 25 s on the 2-core CPU; the default suite has the same case through a compiled loop above
+def test_sigterm_while_the_program_compiles_exits_143_at_once_leaving_the_folder_as_it_was(tmp_path):
+    """A real run (its own training program is compiled anew: --no-cache): SIGTERM as the compile starts
+    ends it with 143 at once, no C++ abort, and its folder is as it was (config.json alone)."""
+    out, log = tmp_path / "run", tmp_path / "stderr.txt"
+    proc = spawn([a for a in TINY if a != "--quiet"] + ["--no-recording"], out, log)
+    wait_for_line(log, "youla: preparing", proc)  # printed as the compile starts
+    before = (out / "config.json").read_bytes()
+    time.sleep(0.3)
+    rc, took = signal_and_time(proc, signal.SIGTERM)
+    err = log.read_text()
+    assert rc == 143 and took < PROMPT_S, f"rc {rc} after {took:.1f} s\n{err}"
+    assert "Traceback" not in err and "terminate called" not in err and "FATAL" not in err, err
+    assert "stopped at once" in youla_lines(err)[-1], err
+    assert (out / "config.json").read_bytes() == before
+    assert sorted(p.name for p in out.iterdir()) == [runio.FolderLock.NAME, "config.json"]
+
+
+# A chunk of CHUNK epochs takes seconds (~20 ms an epoch), so a signal answered only between chunks comes late.
+CHUNK = 200
+SLOW_CHUNKS = ["train", "--policy", "mlp", "--preset", "reference", "--seeds", "2", "--epochs", str(3 * CHUNK),
+               "--eval-every", str(CHUNK), "--chunk", str(CHUNK), "--eval-batch", "8", "--batch", "4",
+               "--horizon-s", "1.0", "--no-recording", "--no-cache"]
+
+
+@pytest.mark.slow  # a minute on the 2-core CPU (two starts and a compile)
+def test_a_second_ctrl_c_mid_chunk_and_sigterm_while_resuming_end_the_run_at_once(tmp_path):
+    """Two Ctrl-C in the middle of a chunk that takes seconds: exit 130 at once, the checkpoint written
+    before it whole. Resumed, SIGTERM while its program compiles: exit 143 at once, no C++ abort, every file
+    of the folder as it was."""
+    out, log = tmp_path / "run", tmp_path / "stderr.txt"
+    ckpt = out / "checkpoints" / "mlp.ckpt"
+    proc = spawn(SLOW_CHUNKS, out, log)
+    wait_for_file(ckpt, proc)  # written at epoch CHUNK, as the second chunk starts
+    rc, took = signal_and_time(proc, signal.SIGINT, signal.SIGINT)
+    err = log.read_text()
+    assert rc == 130 and took < PROMPT_S, f"rc {rc} after {took:.1f} s\n{err}"
+    assert "Traceback" not in err and "stopped at once" in youla_lines(err)[-1], err
+    assert runio.check_checkpoint(ckpt, {"policy": "mlp"})["epoch"] == CHUNK
+    lock = runio.FolderLock.NAME  # holds the pid of the process that holds it
+    before = {k: v for k, v in snapshot(out).items() if k != lock}
+
+    proc = spawn(SLOW_CHUNKS, out, log)
+    wait_for_line(log, "youla: preparing", proc)
+    time.sleep(0.3)
+    rc, took = signal_and_time(proc, signal.SIGTERM)
+    err = log.read_text()
+    assert rc == 143 and took < PROMPT_S, f"rc {rc} after {took:.1f} s\n{err}"
+    assert "Traceback" not in err and "terminate called" not in err and "FATAL" not in err, err
+    assert {k: v for k, v in snapshot(out).items() if k != lock} == before  # nothing written or half-written
 
 
 # ---------------------------------------------------------------------------------- corrupted/foreign files

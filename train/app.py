@@ -8,9 +8,11 @@ checkpoints, the progress bar and the optional Rerun recording to the trainer's 
 from __future__ import annotations
 
 import dataclasses
+import os
 import platform
 import signal
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -32,36 +34,81 @@ def versions() -> dict:
 
 
 class Interrupt:
-    """SIGINT (or SIGTERM, e.g. a batch scheduler's preemption) sets a flag the trainer polls between
-    compiled chunks; a second signal aborts at once. ``exit_code``: 128 + the signal number (130 for SIGINT)."""
+    """SIGINT or SIGTERM (e.g. a batch scheduler's preemption) while training sets ``flag``, which the trainer
+    polls between compiled chunks: the run then checkpoints every class and exits with ``exit_code`` (128 +
+    the signal number: 130 for SIGINT, 143 for SIGTERM). A second signal, or the first while ``idle`` (before
+    this process has trained anything, e.g. while it traces and compiles: the checkpoints on disk are
+    already its newest state), ends the process at once with 128 + that signal's number.
+
+    The Python handler only lets Python's C-level handler run, which writes the signal's number to a wakeup
+    pipe (``signal.set_wakeup_fd``) the moment it arrives; a thread reading that pipe acts. Python calls a
+    handler in the main thread between bytecodes, so a handler alone would wait out a call into C++ (XLA
+    compiling a program, a long compiled chunk), and an exception raised from one would surface in whatever
+    runs then, Python called back from C++ included, which cannot always pass it on. The thread ends the
+    process with ``os._exit``: nothing is raised, no finalizer runs beside C++ threads still at work, and
+    every file written so far is whole (files are replaced atomically; a temporary left behind is removed
+    by the next run)."""
 
     SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
-    def __init__(self):
+    def __init__(self, idle: bool = False):
         self.flag = False
         self.signum = None
+        self.idle = idle
         self._old = {}
+        self._old_fd = -1
+        self._pipe = None
+        self._thread = None
 
     @property
     def exit_code(self) -> int:
         return 128 + int(self.signum or signal.SIGINT)
 
-    def __enter__(self):
-        def handler(signum, frame):
-            if self.flag:
-                raise KeyboardInterrupt
-            self.flag = True
-            self.signum = signum
-            print(f"\nyoula: {signal.Signals(signum).name} received; saving a checkpoint at the next chunk "
-                  "boundary (Ctrl-C again to abort now)", file=sys.stderr, flush=True)
+    @staticmethod
+    def _note(signum, frame):
+        """Nothing here: the C-level handler has written ``signum`` to the wakeup pipe (see the class)."""
 
+    def _watch(self, fd: int):
+        while True:
+            data = os.read(fd, 64)
+            if not data:  # __exit__ closed the pipe's other end
+                return
+            for signum in data:
+                if signum in self.SIGNALS:
+                    self._received(signum)
+
+    def _received(self, signum: int):
+        name = signal.Signals(signum).name
+        if self.flag or self.idle:
+            why = ("before anything was trained here, so the checkpoints are the newest state" if not self.flag
+                   else "the checkpoints written so far are whole (files are replaced atomically)")
+            os.write(2, f"\nyoula: {name} received; stopped at once: {why}. Re-run the same command (same "
+                        "--out) to resume from the last one.\n".encode())
+            os._exit(128 + signum)
+        self.signum = signum
+        self.flag = True
+        os.write(2, f"\nyoula: {name} received; saving a checkpoint at the next chunk boundary (Ctrl-C "
+                    "again to abort now)\n".encode())
+
+    def __enter__(self):
+        r, w = os.pipe()
+        os.set_blocking(w, False)  # set_wakeup_fd requires it; a full pipe drops the byte, never blocks
+        self._pipe = (r, w)
         for sig in self.SIGNALS:
-            self._old[sig] = signal.signal(sig, handler)
+            self._old[sig] = signal.signal(sig, self._note)
+        self._old_fd = signal.set_wakeup_fd(w, warn_on_full_buffer=False)
+        self._thread = threading.Thread(target=self._watch, args=(r,), name="youla-signals", daemon=True)
+        self._thread.start()
         return self
 
     def __exit__(self, *exc):
+        signal.set_wakeup_fd(self._old_fd)
         for sig, old in self._old.items():
             signal.signal(sig, old)
+        r, w = self._pipe
+        os.close(w)
+        self._thread.join()
+        os.close(r)
 
 
 class LineProgress:
@@ -182,7 +229,10 @@ def _run_classes(configs, cartpole, out: Path, lock, *, run_config, recording_op
     t0 = time.perf_counter()
     summary = {"config": run_config, "versions": versions(), "policies": {}}
     try:
-        with Interrupt() as intr:  # from here on a signal stops the run at a chunk boundary (compiling included)
+        # A signal while preparing ends the process at once, from then on it stops the run at a chunk boundary.
+        # With several processes every one stops at the same boundary (one leaving alone would keep the others
+        # waiting for it), so none ends at once on a first signal.
+        with Interrupt(idle=jax.process_count() == 1) as intr:
             prepared = prepare(configs, cartpole, store=store, precompile=False)
             if any(done.get(n) != prepared.states[n].loss.shape[0] for n in prepared.states):  # training left
                 if not quiet:
@@ -190,6 +240,7 @@ def _run_classes(configs, cartpole, out: Path, lock, *, run_config, recording_op
                           f"of them{': up to minutes the first time, seconds once it is cached)' if store else ')'}",
                           file=sys.stderr, flush=True)
                 prepared.precompile()
+            intr.idle = False
             results = train_all(prepared, cartpole, out, recording, intr, quiet=quiet)
         if results is None:  # interrupted: every class checkpointed at the same epoch
             if recording is not None:
