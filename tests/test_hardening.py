@@ -11,6 +11,7 @@ from __future__ import annotations
 import atexit
 import contextlib
 import dataclasses
+import errno
 import hashlib
 import io
 import json
@@ -462,6 +463,55 @@ def test_full_disk_and_read_only_folder_keep_the_last_checkpoint(tmp_path, cartp
         assert code == 0 and "mlp from epoch 2/4" in err, err
         assert runio.check_checkpoint(ckpt, {"policy": "mlp"})["epoch"] == 4
         assert (out / "summary.json").is_file()
+
+
+def fill(folder: Path) -> None:
+    """Write zeros into ``folder/filler`` until the file system is full."""
+    with open(folder / "filler", "wb", buffering=0) as f:
+        block = bytes(4096)
+        try:
+            while True:
+                f.write(block)
+        except OSError as err:
+            assert err.errno == errno.ENOSPC
+
+
+def test_a_full_disk_while_writing_figures_names_the_file_and_keeps_the_old_ones(tmp_path, monkeypatch, cartpole):
+    """The disk fills up as a re-run rewrites the figures of its folder: write() fails with ENOSPC and no
+    file name. The one line names the figure, and the figure that was there stays whole. The same for the
+    first file a run writes, its folder's lock."""
+    if os.geteuid() != 0:
+        pytest.skip("needs root to mount a tiny tmpfs")
+    def summary(curves):
+        return {"policies": {"mlp": {"seeds": [{"seed": s, "loss_curve": c, "failed": False}
+                                              for s, c in enumerate(curves)]}}}
+
+    noisy = np.random.default_rng(0).uniform(1.0, 4.0, (3, 2000)).tolist()  # a larger PNG than the first
+    with tiny_tmpfs(tmp_path / "fs", "4m") as fs:
+        out = fs / "run"
+        out.mkdir()
+        app.make_figures(out, summary([[4.0, 2.0, 1.0]]), {}, cartpole)  # the first run's figure
+        before = snapshot(out / "figures")
+        assert list(before) == ["training_curves.png"]
+
+        def results_on_a_full_disk(configs, cartpole_, out_, **kwargs):
+            fill(fs)
+            app.make_figures(Path(out_), summary(noisy), {}, cartpole_)
+
+        monkeypatch.setattr(app, "run_classes", results_on_a_full_disk)
+        code, err = main_quiet([*TINY, "--out", str(out)])
+        lines = youla_lines(err)
+        assert code == 1 and len(lines) == 1, err
+        assert "No space left on device" in lines[0] and str(out / "figures" / "training_curves.png") in lines[0], \
+            lines[0]
+        assert snapshot(out / "figures") == before  # the figure as it was, no temporary beside it
+
+        monkeypatch.undo()  # the disk still full, a new run takes its folder's lock first
+        code, err = main_quiet([*TINY, "--out", str(fs / "run2")])
+        lines = youla_lines(err)
+        assert code == 1 and len(lines) == 1, err
+        assert "No space left on device" in lines[0] and str(fs / "run2" / runio.FolderLock.NAME) in lines[0], \
+            lines[0]
 
 
 # ----------------------------------------------------------------------------------------------- bad models

@@ -367,8 +367,9 @@ def _run_command(argv) -> int:
     except BrokenPipeError:
         raise
     except OSError as err:  # unwritable output, disk full
-        print(f"youla: error: {err.strerror or err}: {err.filename or ''} (earlier checkpoints are intact)",
-              file=sys.stderr)
+        # a write that fails names no file (ENOSPC from write()); the writers set it, else name the output
+        where = err.filename or f"writing into {getattr(args, 'out', None) or 'the output'}"
+        print(f"youla: error: {err.strerror or err}: {where} (earlier checkpoints are intact)", file=sys.stderr)
         return 1
     except KeyboardInterrupt:  # a second Ctrl-C: no checkpoint now, but every one written so far is whole
         print("\nyoula: aborted; the checkpoints written so far are intact (files are replaced atomically). "

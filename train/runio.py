@@ -26,7 +26,6 @@ import sys
 import tempfile
 from pathlib import Path
 
-import equinox as eqx
 import numpy as np
 
 CKPT_MAGIC = b"YOULA_MJX_CKPT 1\n"
@@ -231,8 +230,13 @@ class FolderLock:
             print(f"youla: cannot lock {path} ({err.strerror}); a second run on this folder would not be "
                   "detected", file=sys.stderr)
             return
-        os.ftruncate(fd, 0)
-        os.write(fd, f"process {os.getpid()} on {socket.gethostname()}\n".encode())
+        try:
+            os.ftruncate(fd, 0)
+            os.write(fd, f"process {os.getpid()} on {socket.gethostname()}\n".encode())
+        except OSError as err:  # a full disk: os.write's error names no file
+            os.close(fd)
+            err.filename = err.filename or str(path)
+            raise
         self.fd = fd
 
     def release(self) -> None:
@@ -323,6 +327,8 @@ def save_checkpoint(path: Path, state, header: dict) -> None:
     The header also records the length and SHA-256 of the leaves, so a truncated or altered file is
     recognised before anything is read into a run (:func:`check_checkpoint`).
     """
+    import equinox as eqx  # here, not at import: viz.figures writes through this module without JAX
+
     buf = io.BytesIO()
     eqx.tree_serialise_leaves(buf, state)
     body = buf.getvalue()
@@ -384,6 +390,8 @@ def load_checkpoint(path: Path, template, expect: dict):
     path = Path(path)
     header, body = _read_checkpoint(path, expect)
     try:
+        import equinox as eqx
+
         state = eqx.tree_deserialise_leaves(io.BytesIO(body), template)
     except Exception as err:  # equinox/numpy raise various errors on short or foreign data
         raise RunFolderError(f"{path}: corrupted or foreign checkpoint ({type(err).__name__}: "

@@ -10,6 +10,7 @@ rerun or jax.
 
 from __future__ import annotations
 
+import io
 import math
 import warnings
 from pathlib import Path
@@ -25,6 +26,7 @@ from matplotlib import colors as mcolors  # noqa: E402
 from matplotlib import ticker  # noqa: E402
 from matplotlib.patches import Circle, Rectangle  # noqa: E402
 
+from train.runio import atomic_write  # noqa: E402
 from viz._style import ordered, policy_hex, policy_label  # noqa: E402
 
 DPI = 150
@@ -50,10 +52,15 @@ def _plain_log_ticks(ax) -> None:
 
 
 def _save(fig, out_png) -> Path:
+    """The figure as a PNG at ``out_png``, replaced atomically like every file of a run folder: a full disk
+    leaves the figure that was there and raises an error naming the file."""
     out = Path(out_png)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=DPI, bbox_inches="tight")
-    plt.close(fig)
+    buf = io.BytesIO()
+    try:
+        fig.savefig(buf, format="png", dpi=DPI, bbox_inches="tight")
+    finally:
+        plt.close(fig)
+    atomic_write(out, buf.getvalue())
     return out
 
 
