@@ -94,6 +94,16 @@ def test_grid_is_the_full_product_first_spec_slowest():
     np.testing.assert_allclose(st["gear"], [1.0, 1.0, 1.0, 2.0])
 
 
+def test_design_size_counts_the_points_without_making_them():
+    specs = [("pole_mass", 0.5, 1.5, 3), ("gear", 1.0, 2.0, 2)]
+    assert mismatch.design_size(specs) == len(mismatch.grid(specs)["gear"]) == 6
+    assert mismatch.design_size(specs, star=True) >= len(mismatch.star(specs)["gear"]) == 4
+    assert mismatch.design_size([("pole_mass", 0.5, 2.0, 10**6), ("gear", 0.5, 1.0, 10**6)]) == 10**12
+    assert mismatch.points_per_call(10, 2, 256, 1) == 10  # all of them: 5,120 rollouts
+    assert mismatch.points_per_call(10**6, 2, 256, 1) == mismatch.MAX_ROLLOUTS_PER_CALL // 512
+    assert mismatch.points_per_call(10**6, 2, 10**6, 1) == 1 and mismatch.points_per_call(3, 1, 1, 1, chunk=8) == 3
+
+
 def test_rigid_pole_stacks_as_a_variant_of_the_nominal_model(cartpole, rigid_cartpole):
     """The rigid-pole MJCF differs from cartpole.xml in its model name too, which an mjx.Model keeps as
     static metadata; re-named, it has the nominal pytree structure and its own arrays, and

@@ -210,6 +210,38 @@ def test_mismatch_refuses_a_run_whose_model_file_has_changed(tmp_path, capsys):
     assert not out.exists()
 
 
+def lqr_run(tmp_path: Path, seeds: int = 1) -> Path:
+    """A `youla compare` folder of the lqr class alone (no checkpoint needed) on models/cartpole.xml."""
+    import dataclasses
+
+    from youla_mjx.trainer import TrainConfig
+
+    runs = tmp_path / "run"
+    (runs / "checkpoints").mkdir(parents=True)
+    cfg = dataclasses.asdict(TrainConfig(policy="lqr", plant="mjx", seeds=seeds, epochs=1))
+    cfg.pop("policy")
+    cfg.update(policies=["lqr"], model=str(model.DEFAULT_MODEL), model_content=model.fingerprint(model.load()),
+               matmul_precision="highest", kind="compare")
+    (runs / "config.json").write_text(json.dumps(cfg))
+    return runs
+
+
+MISMATCH_TOO_BIG = {  # flags, the flag the message names
+    "grid": (["--param", "pole_mass=0.5:2:100000", "--param", "cart_mass=0.5:2:100000"], "--param"),
+    "held-out states": (["--param", "gear=0.5:1:2", "--eval-batch", "1000000000"], "--eval-batch"),
+}
+
+
+@pytest.mark.parametrize("case", list(MISMATCH_TOO_BIG))
+def test_a_sweep_too_big_is_refused_before_anything_is_written(case, tmp_path, capsys):
+    flags, flag = MISMATCH_TOO_BIG[case]
+    out = tmp_path / "sweep"
+    line = one_error(*run_main(capsys, ["mismatch", "--runs", str(lqr_run(tmp_path)), "--out", str(out),
+                                        *flags, "--no-cache"]))
+    assert line.startswith("youla: error: memory: the run needs about") and f"lower {flag}" in line, line
+    assert not out.exists()
+
+
 # ------------------------------------------------------------------------------------------------ caches
 
 

@@ -224,6 +224,7 @@ def run(args: Args) -> dict:
             raise ValueError(f"runs: the run's model {p.model_path} has changed since the run ('{diffs[0]}': "
                              f"{runio.field_value(have, diffs[0])} then, {runio.field_value(now, diffs[0])} now); "
                              "restore the file the run was trained on")
+    check_size(p, args, cp)
     runs = Path(args.runs)
     problem = mismatch.mjx_problem(dataclasses.replace(p.base, eval_batch=p.eval_batch), cp)
     params, statics = {}, {}
@@ -264,6 +265,20 @@ def run(args: Args) -> dict:
         print(report(result))
         print(f"youla mismatch: results in {out}/ (mismatch.json, mismatch.md, figures/, recording.rrd)")
         return result
+
+
+def check_size(p: Plan, args: Args, cp) -> float:
+    """The sweep's memory estimate against the device (``youla_mjx.sizes.check_sweep``), before the grid, the
+    held-out states or any file is made; ``ValueError`` naming the flag to lower when it cannot fit."""
+    from youla_mjx import mismatch, sizes
+
+    cfg = p.base
+    eval_steps = sizes.n_steps(cfg.horizon_s, cp.dt, factor=cfg.goal_factor) * cfg.goal_factor
+    # the design, the nominal point when the grid lacks it, and the structural variant
+    n_points = (mismatch.design_size(p.specs, star=args.star) if p.specs else 0) + 1 + int(args.rigid_pole)
+    k = len(p.policies)
+    return sizes.check_sweep(n_points, k, cfg.seeds, p.eval_batch, eval_steps,
+                             mismatch.points_per_call(n_points, cfg.seeds, p.eval_batch, k, args.chunk))
 
 
 REPRODUCE_RTOL = 1e-4  # float32 runs: the same program compiled in another process, fused differently

@@ -99,6 +99,20 @@ def check_specs(specs: Sequence[tuple]) -> list[tuple[str, float, float, int]]:
     return out
 
 
+def design_size(specs: Sequence[tuple], star: bool = False) -> int:
+    """How many points :func:`grid` (or, with ``star``, at most how many :func:`star`) makes of ``specs``,
+    without making them."""
+    specs = check_specs(specs)
+    return sum(n for *_, n in specs) if star else math.prod(n for *_, n in specs)
+
+
+def points_per_call(n_points: int, n_seeds: int, n_states: int, n_classes: int, chunk: int | None = None) -> int:
+    """The grid points a :class:`Sweep` call takes: ``chunk``, by default as many as keep a call within
+    ``MAX_ROLLOUTS_PER_CALL`` rollouts (at least one); never more than ``n_points``."""
+    chunk = int(chunk or max(1, MAX_ROLLOUTS_PER_CALL // (n_seeds * n_states * n_classes)))
+    return max(1, min(chunk, n_points))
+
+
 def grid(specs: Sequence[tuple]) -> dict[str, np.ndarray]:
     """The full product grid of ``[(name, lo, hi, n)]`` (``n`` values from ``lo`` to ``hi`` inclusive each).
 
@@ -289,8 +303,7 @@ class Sweep:
             return self._finish(self._metrics(out), fixed)
         G = int(batched[0][0].shape[0])
         B = int(self.problem.eval_x0.shape[0])
-        chunk = int(chunk or max(1, MAX_ROLLOUTS_PER_CALL // (S * B * len(params))))
-        chunk = max(1, min(chunk, G))
+        chunk = points_per_call(G, S, B, len(params), chunk)
         if self.mesh is not None:
             chunk = -(-chunk // self.mesh.size) * self.mesh.size
         params = self._place(params)

@@ -1,9 +1,10 @@
 """What a run's sizes imply, checked before anything is allocated or written: step counts and memory.
 
 Every command that builds rollouts goes through these checks (``trainer.Problem`` for the step counts,
-:func:`check_training` and :func:`check_draws` before a run starts), so an overflowing horizon, a run that
-cannot fit the device or an epoch count beyond the int32 counter are refused with one line naming the field
-(``ValueError``, "memory: ..." for the estimate), never met as an allocation failure half-way through.
+:func:`check_training`, :func:`check_draws` and :func:`check_sweep` before a run starts), so an overflowing
+horizon, a run that cannot fit the device or an epoch count beyond the int32 counter are refused with one
+line naming the field (``ValueError``, "memory: ..." for the estimate), never met as an allocation failure
+half-way through.
 
 The memory estimate is a stated figure per rollout-step, not a compile: the bytes XLA's memory analysis
 reports for the training program, per closed-loop step of one rollout (forward values kept for the
@@ -32,6 +33,15 @@ EVAL_BYTES_PER_ROLLOUT_STEP = 100
 BYTES_PER_PARAM = 4 * 4
 # Per epoch of one seed: the loss, gradient-norm and skipped histories of the checkpoint.
 BYTES_PER_EPOCH = 4 + 4 + 1
+# Bytes per rollout-step of the `youla mismatch` program (held-out rollouts and the certificate's Jacobians
+# under the vmaps over grid points and seeds), float32: XLA's memory analysis of ``mismatch.Sweep``'s program
+# on the CPU at two held-out batch sizes (``scripts/memory_figures.py --mismatch``, docs/benchmarks.md),
+# rounded up.
+SWEEP_BYTES_PER_ROLLOUT_STEP = 100
+# Per row of a sweep's results (grid point x class x seed) on the host: the row (0.8 kB) and the peak of
+# writing it into mismatch.json (3.0 kB), tracemalloc of ``mismatch.to_rows`` and ``json.dumps`` of 4,000
+# rows, rounded up.
+SWEEP_BYTES_PER_ROW = 4_000
 # Per certified draw and parameter: the draw, its Jacobian's forward pass and the host copies (float64):
 # 39-55 B measured from the peak memory of `youla certify` at 300 and 1,200 draws (youla_mad, lstm,
 # residual_lstm), rounded up.
@@ -148,3 +158,24 @@ def check_draws(n: int, n_params: int, limit: int | None = None, what: str | Non
     """The certificate of ``n`` random draws of a class of ``n_params`` parameters (``youla certify``)."""
     return check_fits([Part(f"{n:,} draws x {n_params:,} parameters (the Jacobians' forward pass)",
                             float(CERTIFY_BYTES_PER_PARAM) * n * max(n_params, 1), ("random",))], limit, what)
+
+
+def sweep_parts(n_points: int, n_classes: int, seeds: int, eval_batch: int, eval_steps: int,
+                points_per_call: int) -> list[Part]:
+    """The estimate of a model-mismatch sweep (``youla_mjx.mismatch``) of ``n_points`` true plants, of which
+    the compiled program takes ``points_per_call`` at a time."""
+    rollouts = points_per_call * n_classes * seeds * eval_batch
+    return [
+        Part(f"one call of the sweep program ({points_per_call:,} grid point(s) x {n_classes} class(es) x "
+             f"{seeds} seed(s) x {eval_batch:,} held-out states x {eval_steps:,} steps)",
+             float(SWEEP_BYTES_PER_ROLLOUT_STEP) * rollouts * eval_steps,
+             ("chunk", "eval_batch") if points_per_call > 1 else ("eval_batch",)),
+        Part(f"the results ({n_points:,} grid points x {n_classes} class(es) x {seeds} seed(s))",
+             float(SWEEP_BYTES_PER_ROW) * n_points * n_classes * seeds, ("param",)),
+    ]
+
+
+def check_sweep(n_points: int, n_classes: int, seeds: int, eval_batch: int, eval_steps: int,
+                points_per_call: int, limit: int | None = None, what: str | None = None) -> float:
+    """:func:`sweep_parts` against the device (:func:`check_fits`). Returns the estimate in bytes."""
+    return check_fits(sweep_parts(n_points, n_classes, seeds, eval_batch, eval_steps, points_per_call), limit, what)
