@@ -33,6 +33,15 @@ def versions() -> dict:
             "devices": [str(d) for d in jax.devices()]}
 
 
+def _say(line: str) -> None:
+    """One line on stderr's descriptor itself: Python's ``sys.stderr`` may be in the middle of a write of the
+    main thread, and a closed stderr must not keep the signal thread from acting."""
+    try:
+        os.write(2, f"\n{line}\n".encode())
+    except OSError:
+        pass
+
+
 class Interrupt:
     """SIGINT or SIGTERM (e.g. a batch scheduler's preemption) while training sets ``flag``, which the trainer
     polls between compiled chunks: the run then checkpoints every class and exits with ``exit_code`` (128 +
@@ -40,14 +49,14 @@ class Interrupt:
     this process has trained anything, e.g. while it traces and compiles: the checkpoints on disk are
     already its newest state), ends the process at once with 128 + that signal's number.
 
-    The Python handler only lets Python's C-level handler run, which writes the signal's number to a wakeup
-    pipe (``signal.set_wakeup_fd``) the moment it arrives; a thread reading that pipe acts. Python calls a
-    handler in the main thread between bytecodes, so a handler alone would wait out a call into C++ (XLA
-    compiling a program, a long compiled chunk), and an exception raised from one would surface in whatever
-    runs then, Python called back from C++ included, which cannot always pass it on. The thread ends the
-    process with ``os._exit``: nothing is raised, no finalizer runs beside C++ threads still at work, and
-    every file written so far is whole (files are replaced atomically; a temporary left behind is removed
-    by the next run)."""
+    The Python handler does nothing: installing one makes Python's C-level handler write the signal's number
+    to a wakeup pipe (``signal.set_wakeup_fd``) the moment it arrives, and a thread reading that pipe acts.
+    Python calls a handler in the main thread between bytecodes, so a handler alone would wait out a call
+    into C++ (XLA compiling a program, a long compiled chunk; two signals during one such call even reach it
+    as one), and an exception raised from one would surface in whatever runs then, Python called back from
+    C++ included, which cannot always pass it on. The thread ends the process with ``os._exit``: nothing is
+    raised, no finalizer runs beside C++ threads still at work, and every file written so far is whole
+    (files are replaced atomically; a temporary left behind is removed by the next run)."""
 
     SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
@@ -82,13 +91,12 @@ class Interrupt:
         if self.flag or self.idle:
             why = ("before anything was trained here, so the checkpoints are the newest state" if not self.flag
                    else "the checkpoints written so far are whole (files are replaced atomically)")
-            os.write(2, f"\nyoula: {name} received; stopped at once: {why}. Re-run the same command (same "
-                        "--out) to resume from the last one.\n".encode())
+            _say(f"youla: {name} received; stopped at once: {why}. Re-run the same command (same --out) to "
+                 "resume from the last one.")
             os._exit(128 + signum)
         self.signum = signum
         self.flag = True
-        os.write(2, f"\nyoula: {name} received; saving a checkpoint at the next chunk boundary (Ctrl-C "
-                    "again to abort now)\n".encode())
+        _say(f"youla: {name} received; saving a checkpoint at the next chunk boundary (Ctrl-C again to abort now)")
 
     def __enter__(self):
         r, w = os.pipe()
