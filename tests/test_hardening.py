@@ -264,7 +264,7 @@ def wait_for_line(log: Path, text: str, proc: subprocess.Popen, timeout=300.0):
         time.sleep(0.02)
 
 
-@pytest.mark.slow  # 25 s on the 2-core CPU; the default suite has the same case through a compiled loop above
+@pytest.mark.slow  # a process start and a compile; the default suite has the case through a compiled loop above
 def test_sigterm_while_the_program_compiles_exits_143_at_once_leaving_the_folder_as_it_was(tmp_path):
     """A real run (its own training program is compiled anew: --no-cache): SIGTERM as the compile starts
     ends it with 143 at once, no C++ abort, and its folder is as it was (config.json alone)."""
@@ -289,7 +289,7 @@ SLOW_CHUNKS = ["train", "--policy", "mlp", "--preset", "reference", "--seeds", "
                "--horizon-s", "1.0", "--no-recording", "--no-cache"]
 
 
-@pytest.mark.slow  # a minute on the 2-core CPU (two starts and a compile)
+@pytest.mark.slow  # two process starts, a compile and a chunk of seconds
 def test_a_second_ctrl_c_mid_chunk_and_sigterm_while_resuming_end_the_run_at_once(tmp_path):
     """Two Ctrl-C in the middle of a chunk that takes seconds: exit 130 at once, the checkpoint written
     before it whole. Resumed, SIGTERM while its program compiles: exit 143 at once, no C++ abort, every file
