@@ -4,6 +4,7 @@
     youla compare  --plant ... --preset ... --seeds N --epochs E --out DIR [--policies a,b,c]
     youla certify  --policy NAME --random N [--scale S]
     youla mismatch --runs DIR --out DIR2 --param NAME=LO:HI:N [...]
+    youla identify --out DIR [--true NAME=SCALE ...] [--model PATH] [--fix NAME=SCALE ...] [--noise STD]
     youla bench    --plant ... --policy NAME --batch B[,B2] --seeds S --epochs E --out FILE.json
 
 Bad input exits with code 2 and one line naming the field and the allowed values; nothing is written.
@@ -256,7 +257,8 @@ def _commands():
         "certify": (certify_app.CertifyArgs, certify_app.run),
     }
     # Subcommands of other applications register here (module, args class, run function).
-    for name, module in (("mismatch", "train.mismatch_app"), ("bench", "train.bench_app")):
+    for name, module in (("mismatch", "train.mismatch_app"), ("identify", "train.identify_app"),
+                         ("bench", "train.bench_app")):
         try:
             mod = __import__(module, fromlist=["Args", "run"])
         except ModuleNotFoundError as err:

@@ -9,6 +9,8 @@ _EXPORTS = {
     "tip_paths": "viz.figures",
     "training_curves": "viz.figures",
     "mismatch_figures": "viz.figures",
+    "prediction_error_figure": "viz.figures",
+    "identification_recording": "viz.identify_recording",
 }
 
 __all__ = list(_EXPORTS)

@@ -3,6 +3,7 @@
 - :func:`tip_paths`: Figure 1a, tip trajectories of every class around the obstacles.
 - :func:`training_curves`: Figure 1b, training loss per class (mean over seeds, min-max envelope).
 - :func:`mismatch_figures`: certificate margin and cost over a model-mismatch sweep.
+- :func:`prediction_error_figure`: multi-step prediction error of the nominal and the identified model.
 
 Inputs are plain numpy arrays and the dicts of ``summary.json`` / ``mismatch.json``; nothing here imports
 rerun or jax.
@@ -372,3 +373,29 @@ def mismatch_figures(rows: list[dict], out_dir, swept: list[str] | None = None) 
                 fixed[other] = float(vals[np.argmin(abs(vals - 1.0))])
         paths.append(_curve_figure(rows, param, fixed, out_dir / f"mismatch_{_slug(param)}.png"))
     return paths
+
+
+def prediction_error_figure(before: np.ndarray, after: np.ndarray, dt: float, out_png,
+                            labels: tuple[str, str] = ("nominal model", "identified model")) -> Path:
+    """RMS multi-step prediction error of two models per state component against the prediction time
+    (``youla identify``). ``before``/``after``: shape ``(H + 1, 4)``, SI units (``youla_mjx.identify.
+    prediction_error``); a log y-axis, with zero errors drawn at the axis floor."""
+    from viz._style import STATE_NAMES, STATE_UNITS
+
+    before, after = np.asarray(before, float), np.asarray(after, float)
+    t = np.arange(before.shape[0]) * dt
+    fig, axes = plt.subplots(1, 4, figsize=(13, 3.4))
+    positive = np.concatenate([before[before > 0], after[after > 0]])
+    floor = float(positive.min()) / 10 if positive.size else 1e-16
+    for k, ax in enumerate(axes):
+        for err, label, style in ((before, labels[0], "o-"), (after, labels[1], "s-")):
+            ax.plot(t, np.maximum(err[:, k], floor), style, ms=3, lw=1.4, label=label)
+        ax.set_yscale("log")
+        ax.set_xlabel("prediction time [s]")
+        ax.set_title(f"{STATE_NAMES[k]} [{STATE_UNITS[k]}]")
+        ax.grid(alpha=0.3)
+    axes[0].set_ylabel("RMS prediction error")
+    handles, names = axes[0].get_legend_handles_labels()
+    fig.legend(handles, names, loc="lower center", ncol=2, fontsize=8, frameon=False, bbox_to_anchor=(0.5, 0.0))
+    fig.tight_layout(rect=(0, 0.08, 1, 1))
+    return _save(fig, out_png)
