@@ -16,6 +16,8 @@ import subprocess
 import sys
 import time
 
+import pytest
+
 ARGS = ["train", "--policy", "residual_mlp", "--seeds", "2", "--batch", "4", "--horizon-s", "0.25",
         "--eval-batch", "4", "--no-recording", "--no-cache", "--quiet"]
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -111,6 +113,7 @@ def test_stop_signal_on_one_process_stops_all_and_process_0_checkpoints(tmp_path
     assert not b.exists()
 
 
+@pytest.mark.slow  # ~60 s on 2 cores; one process reading its stored programs is in test_cli and test_aot
 def test_a_second_run_reads_its_programs_from_each_process_store(tmp_path):
     """The program store with several processes: a second run reads its traced programs back, with the same
     losses; each process may have its own cache (another host's disk), and a process whose store lost them

@@ -149,6 +149,7 @@ def test_plan_modes():
         sharding.plan(5, 16, devices=devs, mode="seeds")
 
 
+@pytest.mark.slow  # two MJX sweep compiles (~110 s on 2 cores); the device split of training is checked above
 def test_mismatch_grid_points_are_split_over_the_devices_with_the_same_numbers():
     import numpy as np
 
