@@ -144,8 +144,10 @@ def test_compare_trains_every_class_and_writes_the_table(tmp_path, capsys):
     assert sorted(p.name for p in (out / "checkpoints").iterdir()) == ["mlp.ckpt"]
     assert json.loads((out / "config.json").read_text())["policies"] == ["mlp", "lqr"]
     table = (out / "table.md").read_text()
-    rows = [line for line in table.splitlines() if line.startswith("| ") and not line.startswith("| policy")]
+    first = table.split("\n\n")[1]  # the comparison table (the statistics tables follow it)
+    rows = [line for line in first.splitlines() if line.startswith("| ") and not line.startswith("| policy")]
     assert [r.split("|")[1].strip() for r in rows] == ["mlp", "lqr"]
+    assert "| mlp | " in table.split("Statistics over seeds")[1]
     assert table.strip() in stdout  # also printed
     # The LQR row: its loss on every seed's batch, the same as each trained seed's LQR bar.
     lqr = [s["final_loss"] for s in summary["policies"]["lqr"]["seeds"]]

@@ -91,3 +91,34 @@ def test_seed_distributions_figure(tmp_path):
 
     h, w = matplotlib.image.imread(out).shape[:2]
     assert w > 1000 and h > 200
+
+
+def _history(certified, margin, map_margin):
+    """An eval history of two seeds evaluated at epochs 0, 10, 20, 30; seed 1 gets the given values at 20."""
+    base = {"epochs": [0, 10, 20, 30], "certified": [[True, True]] * 4, "stability_margin": [[-0.5, -0.5]] * 4,
+            "map_margin": [[-0.5, -0.5]] * 4}
+    for key, v in (("certified", certified), ("stability_margin", margin), ("map_margin", map_margin)):
+        base[key] = [row[:] for row in base[key]]
+        base[key][2][1] = v
+    return base
+
+
+@pytest.mark.parametrize("certified,margin,map_margin,cause", [
+    (True, -0.5, -0.5, "basin"), (False, 0.3, 0.4, "ODE unstable"), (False, -0.5, 2.0, "RK4 map unstable"),
+    (False, -0.5, -0.5, "no equilibrium"), (False, None, None, "ODE unstable")])
+def test_a_diverging_seed_is_found_and_its_cause_read_from_the_next_certificate(certified, margin, map_margin,
+                                                                               cause):
+    curve = [10.0, 5.0, 3.0, 2.0] + [2.1] * 10 + [30.0, 4e5] + [4e5] * 10  # best 2.0 at epoch 4, 30 > 20 at 15
+    d = stats.divergence(curve, _history(certified, margin, map_margin), seed=1)
+    assert d == {"best_epoch": 4, "best_loss": 2.0, "epoch": 15, "loss": 30.0, "eval_epoch": 20, "cause": cause}
+    # the other seed's certificate is not read for this one
+    assert stats.divergence(curve, _history(certified, margin, map_margin), seed=0)["cause"] == "basin"
+
+
+def test_divergence_needs_a_tenfold_rise_after_the_best_epoch():
+    assert stats.divergence([10.0, 5.0, 2.0, 19.9, 3.0], {"epochs": [5]}, seed=0) is None  # 19.9 < 10 x 2
+    assert stats.divergence([100.0, 5.0, 2.0], {}, seed=0) is None                        # falling: no rise
+    d = stats.divergence([3.0, 2.0, float("nan")], {"epochs": [0]}, seed=0)              # non-finite counts
+    assert d["epoch"] == 3 and d["loss"] is None and d["cause"] == "not evaluated"
+    d = stats.divergence([3.0, 2.0, 50.0], {"epochs": [3]}, seed=0, skipped_epochs=[3])
+    assert d["cause"] == "non-finite updates"

@@ -556,6 +556,9 @@ def add_statistics(summary: dict) -> dict:
         seeds = p["seeds"]
         finals, e3 = [s["final_loss"] for s in seeds], [s["epochs_to_3"] for s in seeds]
         p["stats"] = stats.class_stats(finals, e3, [s["goal_rate"] for s in seeds])
+        for s in seeds:
+            s["divergence"] = stats.divergence(s.get("loss_curve") or [], p.get("eval_history") or {}, s["seed"],
+                                               s.get("skipped_epochs") or ())
         per_class[name] = {"final_loss": finals, "epochs_to_3": e3}
     summary["comparisons"] = stats.comparisons(per_class)
     return summary
@@ -579,6 +582,14 @@ def statistics_table(summary: dict) -> list[str]:
                      f"[{'—' if ci is None else f'{ci[0]:.3f}, {ci[1]:.3f}'}] | "
                      f"{num(st['epochs_to_3_median'], '.0f')} ({num(lo, '.0f')}-{num(hi, '.0f')}) | "
                      f"{st['epochs_to_3_reached']}/{st['n_seeds']} | {_fmt(st['goal_rate_mean'], '.2f')} |")
+    diverged = [(name, s) for name, p in summary["policies"].items() for s in p["seeds"] if s.get("divergence")]
+    if diverged:
+        lines += ["", f"Seeds whose loss rose over {stats.DIVERGENCE_FACTOR:g}x above their best (cause from the "
+                  "certificate at the next evaluation; `divergence` in summary.json):", ""]
+        for name, s in diverged:
+            d = s["divergence"]
+            lines.append(f"- {name} seed {s['seed']}: best {d['best_loss']:.4g} at epoch {d['best_epoch']}, "
+                         f"{_fmt(d['loss'], '.4g')} at epoch {d['epoch']}: {d['cause']}")
     first = next(iter(summary["policies"]), None)
     tests = [c for c in summary.get("comparisons", []) if c["a"] == first]
     if tests:

@@ -116,4 +116,55 @@ def comparisons(per_class: Mapping[str, Mapping[str, Sequence]]) -> list[dict]:
     return out
 
 
-__all__ = ["class_stats", "comparisons", "below", "mean_ci", "as_ranked", "CONFIDENCE"]
+DIVERGENCE_FACTOR = 10.0
+
+
+def divergence(loss_curve: Sequence, eval_history: Mapping, seed: int, skipped_epochs: Sequence[int] = ()
+               ) -> dict | None:
+    """Whether one seed's training diverged -- its loss rose more than :data:`DIVERGENCE_FACTOR` times above its
+    best after the best epoch (or stopped being finite) -- and why, from the certificate at the first
+    evaluation at or after that epoch (``eval_history``: ``epochs`` and per-seed lists ``certified``,
+    ``stability_margin``, ``map_margin`` as ``summary.json`` holds them). None when it did not diverge.
+
+    Returns ``{best_epoch, best_loss, epoch, loss, eval_epoch, cause}``, epochs 1-based as in
+    ``epochs_to_3``. ``cause`` is one of ``"non-finite updates"`` (updates were skipped from the best epoch
+    on), ``"ODE unstable"`` (the loop's margin at the origin is >= 0), ``"RK4 map unstable"`` (the ODE is
+    certified, its simulated RK4 step is not: a mode beyond RK4's stability region), ``"no equilibrium"``
+    (both margins < 0, yet the origin is no equilibrium of the loop), ``"basin"`` (certified there: the
+    origin is still locally exponentially stable, and the training states left its basin of attraction), or
+    ``"not evaluated"`` (no evaluation after the rise)."""
+    loss = as_ranked(loss_curve)
+    finite = np.isfinite(loss)
+    if not finite.any():
+        return None
+    best = int(np.argmin(np.where(finite, loss, np.inf)))
+    after = np.flatnonzero(~(loss[best + 1:] <= DIVERGENCE_FACTOR * loss[best]))
+    if after.size == 0:
+        return None
+    k = best + 1 + int(after[0])
+    out = {"best_epoch": best + 1, "best_loss": float(loss[best]), "epoch": k + 1,
+           "loss": _finite_or_none(loss[k]), "eval_epoch": None}
+    if any(best + 1 <= e <= k + 1 for e in skipped_epochs):
+        return {**out, "cause": "non-finite updates"}
+    evals = [i for i, e in enumerate(eval_history.get("epochs", [])) if e >= k + 1]
+    if not evals:
+        return {**out, "cause": "not evaluated"}
+    i = evals[0]
+    def value(key):  # the seed's value at evaluation i (None where the history holds none)
+        per_eval = eval_history.get(key) or []
+        return per_eval[i][seed] if i < len(per_eval) and per_eval[i] is not None else None
+
+    margin, map_margin, certified = value("stability_margin"), value("map_margin"), value("certified")
+    out["eval_epoch"] = int(eval_history["epochs"][i])
+    if certified:
+        cause = "basin"
+    elif margin is None or not math.isfinite(margin) or margin >= 0:
+        cause = "ODE unstable"
+    elif map_margin is not None and (not math.isfinite(map_margin) or map_margin >= 0):
+        cause = "RK4 map unstable"
+    else:
+        cause = "no equilibrium"
+    return {**out, "cause": cause}
+
+
+__all__ = ["class_stats", "comparisons", "below", "mean_ci", "as_ranked", "divergence", "CONFIDENCE"]

@@ -647,8 +647,11 @@ def prepare(configs: TrainConfig | Sequence[TrainConfig], cartpole: CartPole, *,
     return prep
 
 
+HISTORY_KEYS = ("cost", "collision_rate", "goal_rate", "certified", "stability_margin", "map_margin")
+
+
 def _history() -> dict:
-    return {"epochs": [], "cost": [], "collision_rate": [], "goal_rate": [], "certified": [], "stability_margin": []}
+    return {"epochs": [], **{k: [] for k in HISTORY_KEYS}}
 
 
 def train_classes(configs: Sequence[TrainConfig], cartpole: CartPole, *, progress_fn: Callable | None = None,
@@ -710,8 +713,9 @@ def train_classes(configs: Sequence[TrainConfig], cartpole: CartPole, *, progres
             e, h = int(states[n].epoch), histories[n]
             if not h["epochs"] or h["epochs"][-1] != e:
                 h["epochs"].append(e)
-                for k in ("cost", "collision_rate", "goal_rate", "certified", "stability_margin"):
-                    h[k].append(np.asarray(recs[n][k]).tolist())
+                for k in HISTORY_KEYS:
+                    # a checkpoint's history may lack a key (written without it): no value at its evaluations
+                    h.setdefault(k, [None] * (len(h["epochs"]) - 1)).append(np.asarray(recs[n][k]).tolist())
             emit({"kind": "eval", "policy": n, "epoch": e, **{k: v for k, v in recs[n].items() if k != "show"}})
         return recs
 
