@@ -253,7 +253,7 @@ def seed_distributions(summary: dict, out_png) -> Path:
     policies = summary.get("policies", {})
     names = ordered(policies)
     epochs = (summary.get("config", {}) or {}).get("epochs")
-    fig, (ax_l, ax_e) = plt.subplots(1, 2, figsize=(11, 0.5 + 0.55 * max(len(names), 1)), sharey=True)
+    fig, (ax_l, ax_e) = plt.subplots(1, 2, figsize=(11, max(2.6, 1.0 + 0.55 * len(names))), sharey=True)
     rng = np.random.default_rng(0)  # vertical jitter of the dots, fixed so that the file is reproducible
     finite_losses = [s["final_loss"] for n in names for s in policies[n].get("seeds", [])
                      if s.get("final_loss") is not None and np.isfinite(s["final_loss"]) and s["final_loss"] > 0]
