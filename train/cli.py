@@ -5,6 +5,7 @@
     youla certify  --policy NAME --random N [--scale S]
     youla mismatch --runs DIR --out DIR2 --param NAME=LO:HI:N [...]
     youla identify --out DIR [--true NAME=SCALE ...] [--model PATH] [--fix NAME=SCALE ...] [--noise STD]
+    youla model    [--model PATH] [--x V,V,...] [--u V,...] [--json]
     youla bench    --plant ... --policy NAME --batch B[,B2] --seeds S --epochs E --out FILE.json
 
 Bad input exits with code 2 and one line naming the field and the allowed values; nothing is written.
@@ -258,7 +259,7 @@ def _commands():
     }
     # Subcommands of other applications register here (module, args class, run function).
     for name, module in (("mismatch", "train.mismatch_app"), ("identify", "train.identify_app"),
-                         ("bench", "train.bench_app")):
+                         ("model", "train.model_app"), ("bench", "train.bench_app")):
         try:
             mod = __import__(module, fromlist=["Args", "run"])
         except ModuleNotFoundError as err:

@@ -99,17 +99,24 @@ def linearization_closed_form(phys: PhysParams):
 
 
 def lqr_gain(phys: PhysParams, Q=LQR_Q, R=LQR_R):
-    """LQR gain K, shape ``(1, 4)``, with u = K x (paper convention), so that A + B K is Hurwitz.
+    """LQR gain K, shape ``(1, 4)``, with u = K x (paper convention), so that A + B K is Hurwitz, for the
+    hand-written cart-pole's linearization (:func:`lqr_from`)."""
+    return lqr_from(*linearize(phys), Q, R)
+
+
+def lqr_from(A, B, Q, R):
+    """LQR gain K, shape ``(m, n)``, u = K x, for ``(A, B)`` of shapes (n, n) and (n, m).
 
     Solves the continuous algebraic Riccati equation with ``scipy.linalg.solve_continuous_are``; raises
     :class:`ModelError` when the linearization is not stabilizable.
     """
-    A, B = linearize(phys)
-    ctrb = np.hstack([np.linalg.matrix_power(A, k) @ B for k in range(A.shape[0])])
+    A, B = np.asarray(A, np.float64), np.asarray(B, np.float64)
+    n = A.shape[0]
+    ctrb = np.hstack([np.linalg.matrix_power(A, k) @ B for k in range(n)])
     eig = np.linalg.eigvals(A)
     # PBH test on the unstable modes: (A, B) stabilizable iff rank [A - lam I, B] = n for Re(lam) >= 0.
     for lam in eig[eig.real >= 0]:
-        if np.linalg.matrix_rank(np.hstack([A - lam * np.eye(4), B]), tol=1e-9) < 4:
+        if np.linalg.matrix_rank(np.hstack([A - lam * np.eye(n), B]), tol=1e-9) < n:
             raise ModelError(f"the linearization is not stabilizable (uncontrollable mode {lam:.4g}; "
                              f"controllability matrix rank {np.linalg.matrix_rank(ctrb)})")
     try:
