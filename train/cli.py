@@ -72,8 +72,8 @@ def setup_jax(*, cache_dir: Optional[Path], no_cache: bool, matmul_precision: st
     if cache is not None:
         jax.config.update("jax_compilation_cache_dir", str(cache))
         # every program, the small ones of eager setup included: a warm start then reads the ~185 op
-        # programs that building a problem and its initial parameters compile (7.2 -> 2.8 s per process on
-        # the 2-core CPU, docs/benchmarks.md) instead of compiling them again
+        # programs that building a problem and its initial parameters compile instead of compiling them
+        # again (docs/benchmarks.md, "Compile time and warm starts")
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
         jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
     limited = cache is not None and cache_max_mb > 0

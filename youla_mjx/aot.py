@@ -1,8 +1,8 @@
 """Traced programs kept between processes (``jax.export``), so that a warm start skips JAX's tracing too.
 
 JAX's persistent compilation cache skips XLA's compile in a second process, but not JAX's tracing and
-lowering, which is most of a warm start for the MJX training chunk (11.8 s of 13.7 s on the 2-core CPU,
-docs/benchmarks.md). :func:`load_or_export` keeps the traced program itself: the first process exports it
+lowering, which is most of a warm start for the MJX training chunk (docs/benchmarks.md, "Compile time and
+warm starts"). :func:`load_or_export` keeps the traced program itself: the first process exports it
 (``jax.export``: StableHLO plus its calling convention) and hands the serialized bytes to a ``store``; a
 later process with the same fingerprint deserializes them and only lowers the exported module (cheap) and
 compiles it (a persistent-cache hit when that cache is on).

@@ -45,8 +45,7 @@ N_X = 4
 TARGET_PARAMS = 7300
 # Fixed output gain [N] of every learned network (all classes alike): with the last layer started small
 # (x 0.1) the initial residual is ~1 N, and Adam's per-parameter steps of ~lr move the force by newtons
-# rather than tenths of a newton per epoch. Measured (youla_mad, reference preset, analytic, 5 seeds): loss
-# at epoch 40 went from 10.6-15.1 (gain 1) to 3.0-7.1 (gain 10).
+# rather than tenths of a newton per epoch (the loss this gives: docs/benchmarks.md, "Design constants").
 U_SCALE = 10.0
 # RK4's stability region {z : |1 + z + z^2/2 + z^3/6 + z^4/24| <= 1} contains the closed left half-disk of
 # radius 2.6156 (computed on a polar grid of 20001 angles); the Youla modes are kept in the square
