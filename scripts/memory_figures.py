@@ -21,6 +21,7 @@ import jax
 import jax.numpy as jnp
 
 from youla_mjx import model as model_lib, trainer
+from youla_mjx.policies import DEFAULT_COMPARE, LEARNABLE
 
 
 def program_bytes(compiled) -> int:
@@ -79,7 +80,7 @@ def sweep_main(a) -> int:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--plants", default="analytic,mjx")
-    ap.add_argument("--policies", default="youla_mad,youla,residual_mlp,residual_lstm,mlp,lstm")
+    ap.add_argument("--policies", default=",".join(n for n in DEFAULT_COMPARE if n in LEARNABLE))
     ap.add_argument("--horizon-s", type=float, default=1.0)
     ap.add_argument("--batches", default="8,32")
     ap.add_argument("--out", type=Path, required=True)

@@ -22,6 +22,7 @@ from _util import CompileLog, session_compilation_cache, restore_jax_config, sna
 
 from train import app, cli, runio
 from youla_mjx import stats
+from youla_mjx.policies import DEFAULT_COMPARE
 
 
 session_compilation_cache()
@@ -144,7 +145,8 @@ def test_compare_trains_every_class_and_writes_the_table(tmp_path, capsys):
     assert sorted(p.name for p in (out / "checkpoints").iterdir()) == ["mlp.ckpt"]
     assert json.loads((out / "config.json").read_text())["policies"] == ["mlp", "lqr"]
     table = (out / "table.md").read_text()
-    rows = [line for line in table.splitlines() if line.startswith("| ") and not line.startswith("| policy")]
+    first = table.split("| policy |", 1)[1].split("\n\n", 1)[0]  # the class table, not the statistics below
+    rows = [line for line in first.splitlines() if line.startswith("| ")]
     assert [r.split("|")[1].strip() for r in rows] == ["mlp", "lqr"]
     assert table.strip() in stdout  # also printed
     # The LQR row: its loss on every seed's batch, the same as each trained seed's LQR bar.
@@ -382,4 +384,4 @@ def test_the_readme_main_job_finishes(tmp_path):
                          capture_output=True, text=True, timeout=3000)
     assert res.returncode == 0, res.stderr[-2000:]
     summary = json.loads((tmp_path / "run" / "summary.json").read_text())
-    assert list(summary["policies"]) == list(cli.CompareArgs().policies.split(","))
+    assert list(summary["policies"]) == list(DEFAULT_COMPARE)

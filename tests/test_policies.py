@@ -18,7 +18,7 @@ import pytest
 
 from youla_mjx import cost, policies, rollout
 from youla_mjx.plant import AnalyticPlant
-from youla_mjx.policies import LEARNABLE, POLICIES, make_policy
+from youla_mjx.policies import LEARNABLE, POLICIES, make_context, make_policy
 
 YOULA = ("youla_mad", "youla")
 N_GRAD_STEPS = 20  # 0.5 s at dt = 0.025
@@ -74,6 +74,27 @@ def test_parameter_counts_match_the_paper(cartpole):
     pol = make_policy("youla_mad", key=jax.random.PRNGKey(0))
     assert counts["youla_mad"] == sum(x.size for x in jax.tree.leaves(eqx.filter(pol, eqx.is_inexact_array)))
     assert policies.count_params(make_policy("youla_mad", key=jax.random.PRNGKey(0), width=20)) < counts["youla_mad"]
+
+
+def test_declared_capabilities_agree_with_the_classes(cartpole):
+    """What a class declares is what it is: learnable iff it has parameters, an observer iff its controller
+    state starts with x_hat (x_hat(0) = x0 + dx_hat0(x0), so cont[:4] of the initial state moves with x0);
+    every class has its own label and colour; the default compare is every class but the opt-in ones."""
+    ctx = make_context(cartpole)
+    x0 = jnp.array([0.3, -0.2, 0.1, 0.4])
+    for name, cls in POLICIES.items():
+        pol = make_policy(name, key=jax.random.PRNGKey(0))
+        assert cls.name == name and isinstance(pol, cls)
+        assert cls.learnable == (policies.count_params(pol) > 0), name
+        state = pol.init_state(x0, ctx)
+        if cls.has_observer:
+            assert state.cont.shape[0] >= 4 and not np.allclose(state.cont[:4], 0.0), name
+        else:
+            assert state.cont.shape[0] == 0 or not np.allclose(state.cont[:4], x0), name
+    assert len({c.label for c in POLICIES.values()}) == len({c.colour for c in POLICIES.values()}) == len(POLICIES)
+    assert policies.DEFAULT_COMPARE == ("youla_mad", "youla", "residual_mlp", "residual_lstm", "mlp", "lstm", "lqr")
+    assert policies.LEARNABLE == tuple(n for n in POLICIES if n != "lqr")
+    assert policies.REFERENCE is policies.LQR
 
 
 def test_make_policy_rejects_unknown_names():

@@ -23,10 +23,8 @@ from train import runio
 from youla_mjx import aot
 from youla_mjx import model as model_lib
 from youla_mjx import sharding, stats
+from youla_mjx.policies import DEFAULT_COMPARE, POLICIES
 from youla_mjx.trainer import TrainConfig, TrainResult, prepare, train_classes
-
-DEFAULT_COMPARE = ("youla_mad", "youla", "residual_mlp", "residual_lstm", "mlp", "lstm", "lqr")
-
 
 def versions() -> dict:
     return {"python": platform.python_version(), **aot.library_versions(),
@@ -604,7 +602,8 @@ def table(summary: dict) -> str:
         seeds = p["seeds"]
         fl = p["final_loss"]
         e3 = [s["epochs_to_3"] for s in seeds]
-        e3s = "—" if name == "lqr" else ", ".join("—" if e is None else str(e) for e in e3)
+        cls = POLICIES.get(name)
+        e3s = "—" if cls is not None and not cls.learnable else ", ".join("—" if e is None else str(e) for e in e3)
         mean = lambda k: _nanmean([np.nan if s.get(k) is None else s[k] for s in seeds])
         worst = lambda k: max((s[k] for s in seeds if s.get(k) is not None), default=None)
         margins = [s["stability_margin"] for s in seeds if s["stability_margin"] is not None]
@@ -638,10 +637,11 @@ def run_config_dict(base: TrainConfig, policies, cartpole, extra: dict) -> dict:
     return d
 
 
-def parse_policies(text: str, field: str = "policies") -> list[str]:
-    """Comma-separated class names; ``field`` names the flag in error messages (``policy`` for `train`)."""
-    from youla_mjx.policies import POLICIES
-
+def parse_policies(text: str | None, field: str = "policies") -> list[str]:
+    """Comma-separated class names; ``field`` names the flag in error messages (``policy`` for `train`).
+    ``None``: the default compare (``policies.DEFAULT_COMPARE``)."""
+    if text is None:
+        return list(DEFAULT_COMPARE)
     names = [p.strip() for p in text.split(",") if p.strip()]
     if not names:
         raise ValueError(f"{field}: give at least one policy name (allowed: {', '.join(POLICIES)})")
@@ -657,5 +657,4 @@ def load_model(path):
     return model_lib.load(path)
 
 
-__all__ = ["run_classes", "class_configs", "run_config_dict", "parse_policies", "table", "DEFAULT_COMPARE",
-           "load_rollouts"]
+__all__ = ["run_classes", "class_configs", "run_config_dict", "parse_policies", "table", "load_rollouts"]

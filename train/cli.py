@@ -159,8 +159,9 @@ class TrainArgs(RunArgs):
 
 @dataclasses.dataclass
 class CompareArgs(RunArgs):
-    policies: str = "youla_mad,youla,residual_mlp,residual_lstm,mlp,lstm,lqr"
-    """Comma-separated policy classes, trained together in one compiled program."""
+    policies: Optional[str] = None
+    """Comma-separated policy classes, trained together in one compiled program (default: every class of
+    youla_mjx.policies.DEFAULT_COMPARE, i.e. each that declares in_default_compare)."""
 
 
 def parse_randomize(items) -> tuple:

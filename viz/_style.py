@@ -1,7 +1,8 @@
 """Colours and labels shared by the Rerun recordings and the matplotlib figures (no rerun import here).
 
-One fixed colour per policy class, keyed on the policy name, so that a class looks the same in every
-recording and figure of the project; names outside the table get a stable colour from a spare palette.
+One fixed colour per policy class (``Policy.colour``), keyed on the policy name, so that a class looks the
+same in every recording and figure of the project; names outside the registry get a stable colour from a
+spare palette.
 """
 
 from __future__ import annotations
@@ -10,32 +11,13 @@ import zlib
 
 import numpy as np
 
-# Order in which classes are listed in legends (the comparison table's order).
-POLICY_ORDER = ("youla_mad", "youla", "residual_mlp", "residual_lstm", "residual_lstm_memoryless", "mlp", "lstm",
-                "lqr")
+from youla_mjx.policies import POLICIES
 
-_POLICY_HEX = {
-    "youla_mad": "#d62728",  # red: the paper's method
-    "youla": "#ff7f0e",
-    "residual_mlp": "#1f77b4",
-    "residual_lstm": "#17becf",
-    "residual_lstm_memoryless": "#bcbd22",
-    "mlp": "#2ca02c",
-    "lstm": "#9467bd",
-    "lqr": "#7f7f7f",
-}
+# Order, colour and label of each class come from the registry (``policies.POLICIES``).
+POLICY_ORDER = tuple(POLICIES)
+_POLICY_HEX = {n: cls.colour for n, cls in POLICIES.items()}
 _SPARE_HEX = ("#8c564b", "#e377c2", "#393b79", "#637939", "#8c6d31", "#843c39", "#7b4173")
-
-LABELS = {
-    "youla_mad": "Youla + MAD",
-    "youla": "Youla",
-    "residual_mlp": "residual MLP",
-    "residual_lstm": "residual LSTM",
-    "residual_lstm_memoryless": "residual LSTM (memoryless)",
-    "mlp": "MLP",
-    "lstm": "LSTM",
-    "lqr": "LQR",
-}
+LABELS = {n: cls.label for n, cls in POLICIES.items()}
 
 STATE_NAMES = ("p", "p_dot", "theta", "theta_dot")
 STATE_UNITS = ("m", "m/s", "rad", "rad/s")

@@ -91,9 +91,16 @@ def softplus(x):
 
 
 class Policy(eqx.Module):
-    """Abstract policy. Subclasses set the class attributes and override what they use."""
+    """Abstract policy. Subclasses set the class attributes and override what they use.
 
-    name: ClassVar[str] = "abstract"
+    The class attributes are what the trainer, certificate, mismatch sweep and figures ask of a class; no
+    code outside this module branches on a class's ``name``."""
+
+    name: ClassVar[str] = "abstract"     # the CLI's and the checkpoints' name
+    label: ClassVar[str] = "abstract"    # the name in tables, legends and recordings
+    colour: ClassVar[str] = "#000000"    # one fixed colour per class in every figure and recording
+    learnable: ClassVar[bool] = True     # has parameters to train (False: evaluated once, never trained)
+    in_default_compare: ClassVar[bool] = True  # one of `youla compare`'s classes when none are named
     has_observer: ClassVar[bool] = False  # cont[:4] is x_hat
     disc_in_loop: ClassVar[bool] = True   # whether the LSTM state drives u at the origin (certificate)
 
@@ -178,6 +185,8 @@ class Youla(Policy):
     """
 
     name: ClassVar[str] = "youla"
+    label: ClassVar[str] = "Youla"
+    colour: ClassVar[str] = "#ff7f0e"
     has_observer: ClassVar[bool] = True
     disc_in_loop: ClassVar[bool] = False
 
@@ -294,6 +303,8 @@ class YoulaMAD(Youla):
     """
 
     name: ClassVar[str] = "youla_mad"
+    label: ClassVar[str] = "Youla + MAD"
+    colour: ClassVar[str] = "#d62728"  # red: the paper's method
     mad: LSTM
 
     def __init__(self, *, key, n_q=32, width=52, depth=2, r_width=16, lstm_hidden=16, eps=0.05,
@@ -321,6 +332,9 @@ class LQR(Policy):
     """u = K x (no parameters)."""
 
     name: ClassVar[str] = "lqr"
+    label: ClassVar[str] = "LQR"
+    colour: ClassVar[str] = "#7f7f7f"
+    learnable: ClassVar[bool] = False
     disc_in_loop: ClassVar[bool] = False
 
     def __init__(self, *, key=None):
@@ -334,6 +348,8 @@ class MLPPolicy(Policy):
     """u = MLP(x) (``residual=False``) or u = K x + MLP(x) (``residual_mlp``); tanh MLP with biases."""
 
     name: ClassVar[str] = "mlp"
+    label: ClassVar[str] = "MLP"
+    colour: ClassVar[str] = "#2ca02c"
     disc_in_loop: ClassVar[bool] = False
     residual_k: ClassVar[bool] = False
     net: eqx.nn.MLP
@@ -350,6 +366,8 @@ class MLPPolicy(Policy):
 
 class ResidualMLP(MLPPolicy):
     name: ClassVar[str] = "residual_mlp"
+    label: ClassVar[str] = "residual MLP"
+    colour: ClassVar[str] = "#1f77b4"
     residual_k: ClassVar[bool] = True
 
 
@@ -358,6 +376,8 @@ class LSTMPolicy(Policy):
     through the rollout (one cell update per control step)."""
 
     name: ClassVar[str] = "lstm"
+    label: ClassVar[str] = "LSTM"
+    colour: ClassVar[str] = "#9467bd"
     residual_k: ClassVar[bool] = False
     net: LSTM
     u_scale: float = eqx.field(static=True)
@@ -380,6 +400,8 @@ class LSTMPolicy(Policy):
 
 class ResidualLSTM(LSTMPolicy):
     name: ClassVar[str] = "residual_lstm"
+    label: ClassVar[str] = "residual LSTM"
+    colour: ClassVar[str] = "#17becf"
     residual_k: ClassVar[bool] = True
 
 
@@ -392,16 +414,24 @@ class ResidualLSTMMemoryless(ResidualLSTM):
     compare), for reproducing the paper's comparison as published."""
 
     name: ClassVar[str] = "residual_lstm_memoryless"
+    label: ClassVar[str] = "residual LSTM (memoryless)"
+    colour: ClassVar[str] = "#bcbd22"
+    in_default_compare: ClassVar[bool] = False
 
     def update_disc(self, disc, x):
         return self.net.step(jnp.zeros_like(disc), x)
 
 
+# The registry of every class, in the order of tables and legends.
 POLICIES: dict[str, type[Policy]] = {
-    cls.name: cls for cls in (YoulaMAD, Youla, ResidualMLP, ResidualLSTM, MLPPolicy, LSTMPolicy, LQR,
-                              ResidualLSTMMemoryless)
+    cls.name: cls for cls in (YoulaMAD, Youla, ResidualMLP, ResidualLSTM, ResidualLSTMMemoryless, MLPPolicy,
+                              LSTMPolicy, LQR)
 }
-LEARNABLE = tuple(n for n in POLICIES if n != "lqr")
+LEARNABLE = tuple(n for n, cls in POLICIES.items() if cls.learnable)
+DEFAULT_COMPARE = tuple(n for n, cls in POLICIES.items() if cls.in_default_compare)
+# The class whose loss on each seed's training batch is the bar a trained seed must beat (a seed above it
+# is failed): u = K x, the linear part every residual class starts from.
+REFERENCE: type[Policy] = LQR
 
 
 def make_policy(name: str, *, key, **sizes) -> Policy:

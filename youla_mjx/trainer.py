@@ -41,7 +41,7 @@ import optax
 from youla_mjx import aot, certificate, cost, model as model_lib, plant as plant_lib, sharding, sizes
 from youla_mjx.cost import CostWeights
 from youla_mjx.model import CartPole
-from youla_mjx.policies import POLICIES, Context, make_context, make_policy, count_params
+from youla_mjx.policies import POLICIES, REFERENCE, Context, make_context, make_policy, count_params
 from youla_mjx.rollout import DIVERGENCE_BOUND, diverged, rollout, rollouts
 
 EVAL_KEY_OFFSET = 1_000_003
@@ -453,8 +453,9 @@ def reference_losses(problem: Problem, policies: Sequence, epoch: int) -> np.nda
 
 
 def lqr_losses(problem: Problem, epoch: int) -> np.ndarray:
-    """Loss of u = K x on each seed's training batch of ``epoch`` (the bar a trained seed must beat)."""
-    return reference_losses(problem, [make_policy("lqr", key=None)], epoch)[0]
+    """Loss of u = K x (:data:`policies.REFERENCE`) on each seed's training batch of ``epoch`` (the bar a
+    trained seed must beat)."""
+    return reference_losses(problem, [REFERENCE(key=None)], epoch)[0]
 
 
 def nonfinite_diagnostics(problem: Problem, static, params_seed, seed: int, epoch: int) -> dict:
@@ -550,10 +551,10 @@ class Prepared:
     """What :func:`train_classes` builds and compiles before its first epoch, made by :func:`prepare`.
 
     ``statics``: ``{policy: static part}`` of every class; ``fixed``: ``{policy: params}`` of the classes
-    without parameters (nothing to train: ``lqr``); ``states``: ``{policy: initial TrainState}`` (placed) of
+    without parameters (nothing to train, ``not Policy.learnable``: ``lqr``); ``states``: ``{policy: initial TrainState}`` (placed) of
     the others. ``evaluate`` evaluates every class in one program; :meth:`chunk_for` gives the one program
     that trains a set of classes (the set of all trained classes is made here; a resumed run whose classes
-    stand at different epochs trains each set at one epoch apart). ``references``: ``{"lqr": LQR's loss on
+    stand at different epochs trains each set at one epoch apart). ``references``: ``{REFERENCE.name: LQR's loss on
     each seed's last training batch (the failure bar), policy: loss of each fixed class}``.
     """
 
@@ -606,10 +607,10 @@ class Prepared:
 
     def compute_references(self) -> dict:
         names = list(self.fixed)
-        pols = [make_policy("lqr", key=None)] + [eqx.combine(jax.tree.map(lambda a: a[0], self.fixed[n]),
+        pols = [REFERENCE(key=None)] + [eqx.combine(jax.tree.map(lambda a: a[0], self.fixed[n]),
                                                              self.statics[n]) for n in names]
         losses = reference_losses(self.problem, pols, self.problem.config.epochs - 1)
-        return {"lqr": losses[0], **dict(zip(names, losses[1:]))}
+        return {REFERENCE.name: losses[0], **dict(zip(names, losses[1:]))}
 
 
 def prepare(configs: TrainConfig | Sequence[TrainConfig], cartpole: CartPole, *, n_show: int = 4,
@@ -773,7 +774,7 @@ def train_classes(configs: Sequence[TrainConfig], cartpole: CartPole, *, progres
     results = []
     for c in configs:
         n = c.policy
-        rec, bar = recs[n], refs["lqr"]
+        rec, bar = recs[n], refs[REFERENCE.name]
         if n in states:
             st = states[n]
             loss, gnorm, skipped = (np.asarray(st.loss, np.float64), np.asarray(st.grad_norm, np.float64),
