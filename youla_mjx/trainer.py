@@ -814,6 +814,19 @@ def _n_params(prepared: Prepared, name: str, states) -> int:
     return count_params(eqx.combine(jax.tree.map(lambda a: a[0], params), prepared.statics[name]))
 
 
+def trained_policy(config: TrainConfig, result: TrainResult, seed: int = 0):
+    """The policy of ``seed`` (an index into ``config.seeds``) as trained in ``result``: a :class:`Policy`
+    module ready for :func:`youla_mjx.rollout.rollout` and :func:`youla_mjx.certificate.certify`. A class
+    without parameters (``not Policy.learnable``) is returned as built."""
+    built = make_policy(config.policy, key=jax.random.PRNGKey(0), **dict(config.policy_kwargs))
+    if result.state is None:
+        return built
+    if not 0 <= seed < config.seeds:
+        raise ValueError(f"seed: {seed} is not one of the run's {config.seeds} seeds (0 .. {config.seeds - 1})")
+    _, static = eqx.partition(built, eqx.is_inexact_array)
+    return eqx.combine(jax.tree.map(lambda a: a[seed], result.state.params), static)
+
+
 def train(config: TrainConfig, cartpole: CartPole, *, progress_fn: Callable | None = None,
           checkpoint_fn: Callable | None = None, restore_fn: Callable | None = None,
           should_stop: Callable[[], bool] | None = None, n_show: int = 4,
