@@ -19,22 +19,25 @@ TINY = 'ym.TrainConfig(policy="youla", plant="analytic", seeds=1, epochs=2, batc
 
 
 # where each public name lives in the library
-HOMES = {"load_model": "youla_mjx.model", "identify": "youla_mjx.identify", "mismatch_grid": "youla_mjx.mismatch",
-         "rollout": "youla_mjx.rollout", "certify": "youla_mjx.certificate", "sweep": "youla_mjx.mismatch",
+HOMES = {"load_model": "youla_mjx.model", "identify_model": "youla_mjx.identify",
+         "mismatch_grid": "youla_mjx.mismatch", "simulate": "youla_mjx.rollout", "certify": "youla_mjx.certificate", "sweep": "youla_mjx.mismatch",
          "train": "youla_mjx.trainer", "train_classes": "youla_mjx.trainer", "TrainConfig": "youla_mjx.trainer",
          "make_policy": "youla_mjx.policies"}
 
 
 def test_every_public_name_is_the_library_object():
-    """``__all__`` names exactly what the package binds, each one the function or class of its module (a
-    submodule import cannot rebind ``ym.rollout`` or ``ym.identify`` to the module)."""
+    """Each name of ``__all__`` is the function or class of its module, and no name shadows a submodule:
+    ``from youla_mjx import rollout, identify`` still gives the modules."""
     for name in ym.__all__:
         value = getattr(ym, name)
         assert not isinstance(value, type(ym)), f"{name} is a module"
         assert getattr(value, "__module__", HOMES.get(name, "youla_mjx")).startswith("youla_mjx"), name
     for name, home in HOMES.items():
         assert getattr(ym, name).__module__ == home, name
-    assert ym.identify is sys.modules["youla_mjx.identify"].fit
+    from youla_mjx import identify, rollout
+
+    assert isinstance(rollout, type(ym)) and isinstance(identify, type(ym))
+    assert ym.simulate is rollout.rollout and ym.identify_model is identify.fit
     assert ym.load_model is sys.modules["youla_mjx.model"].load
 
 
