@@ -1,7 +1,8 @@
 """Shared test set-up: float64 everywhere, and the cart-pole models loaded once per session.
 
 float64 is switched on at import, before any test module builds an ``mjx.Model`` or traces a function:
-the agreement checks (MuJoCo C vs MJX vs the analytic model to ~1e-14) are meaningless in float32.
+the agreement checks (MuJoCo C vs MJX vs the analytic model to 1e-10, ~1e-14 measured) fail in float32,
+which is what tests that float64 is on.
 """
 
 import jax

@@ -1,6 +1,7 @@
 """`youla bench` and the no-silent-recompile guarantee of the trainer's compiled chunk."""
 
 import json
+import time
 
 import jax
 import jax.numpy as jnp
@@ -78,8 +79,10 @@ def test_bench_writes_rows_and_table(tmp_path, capsys):
     from train.cli import main
 
     out = tmp_path / "bench.json"
+    t0 = time.perf_counter()
     code = main(["bench", "--plant", "analytic", "--policy", "residual_mlp", "--batch", "2,3", "--seeds", "2",
                  "--epochs", "2", "--horizon-s", "0.25", "--out", str(out), "--no-cache"])
+    elapsed = time.perf_counter() - t0
     assert code == 0
     doc = json.loads(out.read_text())
     rows = doc["rows"]
@@ -87,7 +90,10 @@ def test_bench_writes_rows_and_table(tmp_path, capsys):
     for r in rows:
         assert ROW_KEYS <= set(r), ROW_KEYS - set(r)
         assert r["plant"] == "analytic" and r["policy"] == "residual_mlp" and r["seeds"] == 2
-        assert r["epoch_s"] > 0 and r["compile_s"] > 0 and r["peak_mem_mb"] > 0
+        # the timings are parts of the command's own wall time, and compile_s is its two stages
+        assert 0 < r["epoch_min_s"] <= r["epoch_s"] < r["compile_s"] + r["epoch_s"] < elapsed
+        assert r["compile_s"] == pytest.approx(r["trace_lower_s"] + r["xla_compile_s"], rel=1e-9)
+        assert r["trace_lower_s"] > 0 and r["xla_compile_s"] > 0 and r["peak_mem_mb"] > 0
         assert r["steps_per_s"] == pytest.approx(2 * r["batch"] * r["n_steps"] / r["epoch_s"])
         assert r["n_steps"] == 10 and r["loss_finite"]
         assert {"remat", "horizon_s", "matmul_precision", "jax", "program_mem_mb"} <= set(r)

@@ -12,6 +12,7 @@ import hashlib
 import json
 import shutil
 import tempfile
+import time
 from pathlib import Path
 
 import jax
@@ -33,16 +34,22 @@ SEED_KEYS = {"seed", "final_loss", "loss_curve", "eval_cost", "collision_rate", 
              "stability_margin", "map_margin", "epochs_to_3"}
 
 
+# the longest wall time of a run_main so far: no run's summary can report a longer wall_s (in seconds)
+LONGEST_RUN_S = [0.0]
+
+
 def run_main(capsys, argv):
     capsys.readouterr()
+    t0 = time.perf_counter()
     code = cli.main(argv)
+    LONGEST_RUN_S[0] = max(LONGEST_RUN_S[0], time.perf_counter() - t0)
     out, err = capsys.readouterr()
     return code, out, err
 
 
 def check_summary_schema(summary: dict, policies: list[str], seeds: int, epochs: int):
     assert set(summary) >= {"config", "wall_s", "policies"}
-    assert isinstance(summary["wall_s"], float) and summary["wall_s"] > 0
+    assert isinstance(summary["wall_s"], float) and 0 < summary["wall_s"] < LONGEST_RUN_S[0]
     assert list(summary["policies"]) == policies
     for name, p in summary["policies"].items():
         assert isinstance(p["n_params"], int) and set(p["final_loss"]) == {"mean", "min", "max"}

@@ -176,10 +176,6 @@ def reference_trajectories(cartpole):
 # MuJoCo C == MJX == analytic RK4
 
 
-def test_float64_is_on():
-    assert jnp.zeros(1).dtype == jnp.float64
-
-
 def test_one_step_prediction_agrees(cartpole, mjx_step, analytic_step, mjx_plant, reference_trajectories):
     states, controls = reference_trajectories
     params = mjx_plant.nominal_params()
