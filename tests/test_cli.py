@@ -12,6 +12,7 @@ import hashlib
 import json
 import shutil
 import tempfile
+import time
 from pathlib import Path
 
 import jax
@@ -22,6 +23,7 @@ from _util import CompileLog, session_compilation_cache, restore_jax_config, sna
 
 from train import app, cli, runio
 from youla_mjx import stats
+from youla_mjx.policies import DEFAULT_COMPARE
 
 
 session_compilation_cache()
@@ -32,16 +34,22 @@ SEED_KEYS = {"seed", "final_loss", "loss_curve", "eval_cost", "collision_rate", 
              "stability_margin", "map_margin", "epochs_to_3"}
 
 
+# the longest wall time of a run_main so far: no run's summary can report a longer wall_s (in seconds)
+LONGEST_RUN_S = [0.0]
+
+
 def run_main(capsys, argv):
     capsys.readouterr()
+    t0 = time.perf_counter()
     code = cli.main(argv)
+    LONGEST_RUN_S[0] = max(LONGEST_RUN_S[0], time.perf_counter() - t0)
     out, err = capsys.readouterr()
     return code, out, err
 
 
 def check_summary_schema(summary: dict, policies: list[str], seeds: int, epochs: int):
     assert set(summary) >= {"config", "wall_s", "policies"}
-    assert isinstance(summary["wall_s"], float) and summary["wall_s"] > 0
+    assert isinstance(summary["wall_s"], float) and 0 < summary["wall_s"] < LONGEST_RUN_S[0]
     assert list(summary["policies"]) == policies
     for name, p in summary["policies"].items():
         assert isinstance(p["n_params"], int) and set(p["final_loss"]) == {"mean", "min", "max"}
@@ -384,4 +392,4 @@ def test_the_readme_main_job_finishes(tmp_path):
                          capture_output=True, text=True, timeout=3000)
     assert res.returncode == 0, res.stderr[-2000:]
     summary = json.loads((tmp_path / "run" / "summary.json").read_text())
-    assert list(summary["policies"]) == list(cli.CompareArgs().policies.split(","))
+    assert list(summary["policies"]) == list(DEFAULT_COMPARE)
