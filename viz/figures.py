@@ -245,6 +245,17 @@ _HORIZONTAL = ({"orientation": "horizontal"} if "orientation" in inspect.signatu
                else {"vert": False})
 
 
+def _seed_row(ax, values, ok, row, jitter, color, missing_at) -> None:
+    """One class's row of :func:`seed_distributions`: a box over the seeds with a value (``ok``), a dot per
+    seed, and the other seeds as crosses at ``missing_at``."""
+    if ok.sum() > 1:
+        ax.boxplot(values[ok], positions=[row], widths=0.5, showfliers=False, **_HORIZONTAL,
+                   medianprops={"color": color}, boxprops={"color": color}, whiskerprops={"color": color},
+                   capprops={"color": color})
+    ax.plot(values[ok], row + jitter[ok], "o", color=color, ms=4, alpha=0.8)
+    ax.plot(np.full((~ok).sum(), missing_at), row + jitter[~ok], "x", color=color, ms=6)
+
+
 def seed_distributions(summary: dict, out_png) -> Path:
     """Per-seed distributions behind the comparison's statistics: left, the final loss of every seed (box
     over seeds, each seed a dot, a diverged seed a cross at the top); right, epochs to < 3, with the seeds
@@ -265,21 +276,9 @@ def seed_distributions(summary: dict, out_png) -> Path:
         color = policy_hex(name)
         jitter = rng.uniform(-0.15, 0.15, len(seeds))
         loss = np.array([np.nan if s.get("final_loss") is None else s["final_loss"] for s in seeds], float)
-        ok = np.isfinite(loss) & (loss > 0)
-        if ok.sum() > 1:
-            ax_l.boxplot(loss[ok], positions=[row], widths=0.5, showfliers=False, **_HORIZONTAL,
-                         medianprops={"color": color}, boxprops={"color": color}, whiskerprops={"color": color},
-                         capprops={"color": color})
-        ax_l.plot(loss[ok], row + jitter[ok], "o", color=color, ms=4, alpha=0.8)
-        ax_l.plot(np.full((~ok).sum(), top_loss), row + jitter[~ok], "x", color=color, ms=6)
+        _seed_row(ax_l, loss, np.isfinite(loss) & (loss > 0), row, jitter, color, top_loss)
         e3 = np.array([np.nan if s.get("epochs_to_3") is None else s["epochs_to_3"] for s in seeds], float)
-        got = np.isfinite(e3)
-        if got.sum() > 1:
-            ax_e.boxplot(e3[got], positions=[row], widths=0.5, showfliers=False, **_HORIZONTAL,
-                         medianprops={"color": color}, boxprops={"color": color}, whiskerprops={"color": color},
-                         capprops={"color": color})
-        ax_e.plot(e3[got], row + jitter[got], "o", color=color, ms=4, alpha=0.8)
-        ax_e.plot(np.full((~got).sum(), never), row + jitter[~got], "x", color=color, ms=6)
+        _seed_row(ax_e, e3, np.isfinite(e3), row, jitter, color, never)
     ax_l.set_xscale("log")
     ax_l.xaxis.set_major_formatter(ticker.FuncFormatter(lambda v, _: f"{v:g}"))
     ax_l.xaxis.set_minor_formatter(ticker.NullFormatter())
