@@ -82,8 +82,10 @@ def trained(tmp_path_factory):
     import contextlib
 
     err = io.StringIO()
+    t0 = time.perf_counter()
     with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
         code = cli.main(argv)
+    LONGEST_RUN_S[0] = max(LONGEST_RUN_S[0], time.perf_counter() - t0)
     assert code == 0, err.getvalue()
     return argv, out, err.getvalue()
 
