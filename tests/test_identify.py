@@ -1,8 +1,9 @@
 """`youla identify` and ``youla_mjx.identify``: the fitted scales against the ground truth of the data.
 
 The default tests record their data on the sampled-data analytic plant (MJX steps the same RK4 scheme to
-~1e-14 per step, ``tests/test_foundation.py``), small: 3 episodes of 2 s. The end-to-end command on MJX is
-in the slow suite.
+~1e-14 per step, ``tests/test_foundation.py``), small: 3 episodes of 2 s, and every fit of the default suite goes through one compiled program (the grid
+fixture's: gear held at 1). The tests with all five parameters free (another program: the unidentifiable
+common scaling) and the end-to-end command on MJX are in the slow suite.
 """
 
 from __future__ import annotations
@@ -79,6 +80,7 @@ def test_with_noise_the_truth_lies_within_the_reported_3_sigma(grid_fits):
 COMMON = dict(pole_mass=1.5, cart_mass=2.0, pole_length=0.8, damping=3.0, gear=0.75)
 
 
+@pytest.mark.slow
 def test_at_the_exact_solution_the_common_scaling_of_masses_damping_and_gear_is_the_null_direction(cartpole):
     data = jax.tree.map(lambda a: a[0], _collect(cartpole, [COMMON], SMALL))
     problem = identify.make_problem(cartpole.phys, cartpole.dt)

@@ -273,8 +273,7 @@ def jacobians(problem: Problem, log_scales, x0, Y, U):
         return problem.residual((ls, x0w[None]), (Yw[None], Uw[None])).reshape(-1)
 
     def one(x0w, Yw, Uw):
-        jt = jax.jacfwd(window, argnums=0)(log_scales, x0w, Yw, Uw)
-        jx = jax.jacfwd(window, argnums=1)(log_scales, x0w, Yw, Uw)
+        jt, jx = jax.jacfwd(window, argnums=(0, 1))(log_scales, x0w, Yw, Uw)
         return jt, jx, window(log_scales, x0w, Yw, Uw)
 
     return jax.vmap(one)(x0, Y, U)
@@ -320,7 +319,7 @@ class Identified:
 
 def analyse(problem: Problem, sol: Solution, Y, U) -> Identified:
     """Covariance and identifiability of one solution (module docstring); ``sol`` unbatched."""
-    jt, jx, r = jax.jit(jacobians, static_argnums=0)(problem, sol.log_scales, sol.x0, Y, U)
+    jt, jx, r = _jacobians_jit(problem, sol.log_scales, sol.x0, Y, U)
     jt, jx, r = (np.asarray(a, np.float64) for a in (jt, jx, r))
     q, _ = np.linalg.qr(jx)  # (W, n, 4): an orthonormal basis of each window's J_x range
     jp = (jt - q @ (np.swapaxes(q, 1, 2) @ jt)).reshape(-1, jt.shape[-1])
@@ -352,23 +351,47 @@ def analyse(problem: Problem, sol: Solution, Y, U) -> Identified:
         steps=int(sol.steps), converged=bool(sol.successful))
 
 
+def _solve_many(problem: Problem, Y, U, max_steps: int) -> Solution:
+    return jax.vmap(lambda y_, u_: solve(problem, y_, u_, max_steps=max_steps))(Y, U)
+
+
+# Module-level jits keyed on the (hashable, static) Problem: every fit of one problem and data shape in a
+# process shares one compiled program.
+_solve_jit = jax.jit(solve, static_argnums=0, static_argnames="max_steps")
+_solve_many_jit = jax.jit(_solve_many, static_argnums=(0, 3))
+_jacobians_jit = jax.jit(jacobians, static_argnums=0)
+
+
 def fit(nominal: PhysParams, dt: float, data: Data, *, horizon: int, fixed: Mapping[str, float] = (),
         max_steps: int = 200) -> Identified:
     """Identify the scales from one plant's :class:`Data` (module docstring). ``nominal``: the observer's
     nominal parameters (scales are relative to them); ``fixed``: ``{name: scale}`` held, not fitted."""
     problem = make_problem(nominal, dt, fixed)
     Y, U = windows(data.y, data.u, horizon)
-    sol = jax.jit(solve, static_argnums=0, static_argnames="max_steps")(problem, Y, U, max_steps=max_steps)
+    sol = _solve_jit(problem, Y, U, max_steps=max_steps)
     return analyse(problem, sol, Y, U)
+
+
+def solve_many(nominal: PhysParams, dt: float, data: Data, *, horizon: int, fixed: Mapping[str, float] = (),
+               max_steps: int = 200) -> tuple[PhysParams, Solution]:
+    """The Levenberg-Marquardt fit of G plants at once (``data`` with a leading axis G, e.g. from
+    :func:`collect` with ``in_axes``), without :func:`analyse`: ``(phys, solution)`` with every field of the
+    identified ``phys`` and of the :class:`Solution` of shape ``(G, ...)`` (traced arrays). Along a
+    direction the data cannot identify the fit keeps the nominal value (module docstring), so ``phys`` is
+    the model whose dynamics fit the data."""
+    problem = make_problem(nominal, dt, fixed)
+    Y, U = windows(data.y, data.u, horizon)
+    sols = _solve_many_jit(problem, Y, U, max_steps)
+    return jax.vmap(problem.phys)(sols.log_scales), sols
 
 
 def fit_many(nominal: PhysParams, dt: float, data: Data, *, horizon: int, fixed: Mapping[str, float] = (),
              max_steps: int = 200) -> list[Identified]:
     """:func:`fit` for G plants at once (``data`` with a leading axis G, e.g. from :func:`collect` with
-    ``in_axes``): one compiled, vmapped solve."""
+    ``in_axes``): one compiled, vmapped solve (:func:`solve_many`), then :func:`analyse` of each."""
     problem = make_problem(nominal, dt, fixed)
     Y, U = windows(data.y, data.u, horizon)
-    sols = jax.jit(jax.vmap(lambda y_, u_: solve(problem, y_, u_, max_steps=max_steps)))(Y, U)
+    sols = _solve_many_jit(problem, Y, U, max_steps)
     return [analyse(problem, jax.tree.map(lambda a: a[g], sols), Y[g], U[g]) for g in range(Y.shape[0])]
 
 
@@ -462,6 +485,6 @@ def linearization_error(phys: PhysParams, true_phys: PhysParams) -> float:
     return float(max(np.max(np.abs(A - At)), np.max(np.abs(B - Bt))) / max(np.max(np.abs(At)), np.max(np.abs(Bt))))
 
 
-__all__ = ["Experiment", "Data", "Identified", "collect", "windows", "fit", "fit_many", "analyse", "solve",
+__all__ = ["Experiment", "Data", "Identified", "collect", "windows", "fit", "fit_many", "solve_many", "analyse", "solve",
            "make_problem", "predict", "prediction_error", "identified_mjcf", "check_mjcf_text",
            "linearization_error", "multisine", "inputs", "RCOND"]
