@@ -1,7 +1,10 @@
 """Model-mismatch studies: trained policies on true MJX plants that differ from the observer's model.
 
 The Youla observer and the gain ``K`` keep the *nominal* analytic model of the MJCF (``Problem.ctx``); only
-the true plant changes. A variant is a set of scale factors of the nominal ``pole_mass``, ``pole_length``,
+the true plant changes. With identification (:func:`sweep`'s ``identify``) every point is evaluated a second
+time with the model identified from that plant's own data in the observer and K = LQR of it (Theorem 1's
+guarantee is exact when the observer's model is the plant's: the error obeys e_dot = s(e), eq.
+(CL_e_proof)); the trained parameters stay as they are. A variant is a set of scale factors of the nominal ``pole_mass``, ``pole_length``,
 ``cart_mass``, ``damping`` (slider) and ``gear`` (actuator) applied by :func:`youla_mjx.plant.mjx_variants`
 (MuJoCo's ``mj_setConst`` recomputes every derived field, so a variant equals a re-compiled edited MJCF),
 or another MJCF altogether (the structural variant ``models/cartpole_rigid_pole.xml``).
@@ -58,9 +61,10 @@ import mujoco
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
-from youla_mjx import aot, certificate, model as model_lib, plant as plant_lib
+from youla_mjx import aot, certificate, dynamics, identify as identify_lib, model as model_lib, plant as plant_lib
 from youla_mjx._mjx import mjx
-from youla_mjx.model import CartPole
+from youla_mjx.model import CartPole, PhysParams
+from youla_mjx.policies import Context
 from youla_mjx.plant import PARAM_NAMES, MjxPlant
 from youla_mjx.trainer import Problem, TrainConfig
 
@@ -241,15 +245,16 @@ class Sweep:
         return jax.tree.map(lambda leaf, ax: jax.device_put(leaf, rep if ax is None else split), tree, in_axes,
                             is_leaf=lambda x: x is None)
 
-    def _point(self, params, pp, n_seeds: int):
-        """Every class and seed at one true plant ``pp``: ``{policy: {output: (S, ...)}}``."""
+    def _point(self, params, pp, observer, n_seeds: int):
+        """Every class and seed at one true plant ``pp``: ``{policy: {output: (S, ...)}}``; ``observer``:
+        ``(K, phys)`` of the loop's Context, or None for the nominal ``problem.ctx``."""
         names = list(self.statics)
+        ctx = self.problem.ctx if observer is None else Context(observer[0], observer[1], self.problem.ctx.dt)
 
         def seed(ps, s):
             policies = [eqx.combine(ps[n], self.statics[n]) for n in names]
-            jacs = certificate.jacobians_many(policies, self.problem.ctx, self.plant, pp,
-                                              [self.forms[n] for n in names])
-            evals = self.problem.evaluate(policies, pparams=pp, n_show=0)
+            jacs = certificate.jacobians_many(policies, ctx, self.plant, pp, [self.forms[n] for n in names])
+            evals = self.problem.evaluate(policies, pparams=pp, n_show=0, ctx=ctx)
             return {n: {"jacobian": J, "residual": res, "eval_cost": m["cost"],
                         **{k: m[k] for k in ("collision_rate", "time_inside", "max_penetration", "goal_rate",
                                              "diverged_rate")}}
@@ -258,14 +263,20 @@ class Sweep:
         in_axes = ({n: 0 if jax.tree.leaves(params[n]) else None for n in names}, 0)
         return jax.vmap(seed, in_axes=in_axes)(params, jnp.arange(n_seeds))
 
-    def _fn(self, in_axes, n_seeds: int, args: tuple):
-        """The compiled program for ``in_axes``; ``args``: an example of its arguments (for the store's key)."""
+    def _fn(self, in_axes, n_seeds: int, args: tuple, observer: bool = False):
+        """The compiled program for ``in_axes`` (``observer``: with a ``(K, phys)`` argument batched along the
+        points); ``args``: an example of its arguments (for the store's key)."""
         flat = jax.tree.flatten(in_axes, is_leaf=lambda x: x is None)
-        key = (tuple(flat[0]), flat[1], n_seeds)
+        key = (tuple(flat[0]), flat[1], n_seeds) + (("observer",) if observer else ())
         if key not in self._fns:
-            one = lambda p, pp: self._point(p, pp, n_seeds)
+            one = lambda p, pp, ob: self._point(p, pp, ob, n_seeds)
             batched = any(a == 0 for a in flat[0])
-            points = jax.vmap(one, in_axes=(None, in_axes)) if batched else lambda p, pp: _add_axis(one(p, pp))
+            if observer:
+                points = jax.vmap(one, in_axes=(None, in_axes, 0))
+            elif batched:
+                points = jax.vmap(lambda p, pp: one(p, pp, None), in_axes=(None, in_axes))
+            else:
+                points = lambda p, pp: _add_axis(one(p, pp, None))
             fn = jax.jit(points)
             if self.store is not None:
                 fn, self.programs[str(key)] = aot.load_or_export(
@@ -282,7 +293,7 @@ class Sweep:
         return {**trainer.describe(self.problem), "classes": list(self.statics),
                 "plant_mjb_sha256": model_lib.mjb_sha256(self.plant.cartpole.mj),
                 "plant_continuous": self.plant.continuous,
-                "in_axes": [list(key[0]), aot.tree_key(key[1]), key[2]],
+                "in_axes": [list(key[0]), aot.tree_key(key[1]), *key[2:]],
                 "mesh": None if self.mesh is None else [str(d) for d in self.mesh.devices.flat]}
 
     def _metrics(self, out) -> dict[str, dict[str, np.ndarray]]:
@@ -296,7 +307,10 @@ class Sweep:
                       **{k: np.asarray(o[k], np.float64) for k in METRICS[2:]}}
         return res
 
-    def __call__(self, params: Mapping, models, in_axes, *, chunk: int | None = None) -> dict:
+    def __call__(self, params: Mapping, models, in_axes, *, chunk: int | None = None, observer=None) -> dict:
+        """``observer``: None (every point with the nominal ``problem.ctx``) or ``(K, phys)`` with leading axis
+        G, K ``(G, 1, 4)`` and every ``PhysParams`` field ``(G,)``: point g's loop has
+        ``Context(K[g], phys[g], dt)`` (its observer's model and gain), in the same compiled program."""
         params = {n: params[n] for n in self.statics}
         fixed = {n for n, p in params.items() if not jax.tree.leaves(p)}
         sizes = {int(jax.tree.leaves(p)[0].shape[0]) for p in params.values() if jax.tree.leaves(p)}
@@ -305,10 +319,17 @@ class Sweep:
         S = sizes.pop() if sizes else 1
         batched = [(lf, ax) for lf, ax in zip(jax.tree.leaves(models), jax.tree.leaves(
             in_axes, is_leaf=lambda x: x is None)) if ax == 0]
-        if not batched:  # a single model: evaluate once
+        if observer is not None:
+            observer = (jnp.asarray(observer[0], self.problem.ctx.K.dtype),
+                        PhysParams(*(jnp.asarray(v, self.problem.ctx.K.dtype) for v in observer[1])))
+            G = int(observer[0].shape[0])
+            if batched and int(batched[0][0].shape[0]) != G:
+                raise ValueError(f"mismatch: {G} observer models for {int(batched[0][0].shape[0])} plants")
+        elif not batched:  # a single model: evaluate once
             out = self._fn(in_axes, S, (params, models))(params, models)
             return self._finish(self._metrics(out), fixed)
-        G = int(batched[0][0].shape[0])
+        else:
+            G = int(batched[0][0].shape[0])
         B = int(self.problem.eval_x0.shape[0])
         chunk = points_per_call(G, S, B, len(params), chunk)
         if self.mesh is not None:
@@ -317,8 +338,13 @@ class Sweep:
         parts = []
         for start in range(0, G, chunk):
             idx = np.minimum(np.arange(start, start + chunk), G - 1)  # pad the last chunk: no recompile
-            sub = self._place(plant_lib.index_variants(models, in_axes, jnp.asarray(idx)), in_axes)
-            out = self._fn(in_axes, S, (params, sub))(params, sub)
+            sub = (self._place(plant_lib.index_variants(models, in_axes, jnp.asarray(idx)), in_axes) if batched
+                   else self._place(models))
+            if observer is None:
+                out = self._fn(in_axes, S, (params, sub))(params, sub)
+            else:
+                ob = self._place(jax.tree.map(lambda a: a[idx], observer), jax.tree.map(lambda _: 0, observer))
+                out = self._fn(in_axes, S, (params, sub, ob), observer=True)(params, sub, ob)
             self.last_devices = len(jax.tree.leaves(out)[0].sharding.device_set)
             n = min(chunk, G - start)
             parts.append(self._metrics(jax.tree.map(lambda a: np.asarray(a)[:n], out)))
@@ -392,6 +418,72 @@ def stack_models(cartpole: CartPole, scales: Mapping[str, np.ndarray], others: S
     return models, axes, G + len(others)
 
 
+@dataclasses.dataclass
+class Observers:
+    """Identified observer models of G true plants (:func:`identify_observers`): ``K`` shape ``(G, 1, 4)``
+    (LQR of Section 4 on each identified linearization), ``phys`` a ``PhysParams`` of ``(G,)`` arrays,
+    ``scales`` ``{name: (G,)}`` relative to the nominal model, ``converged`` and ``ok`` ``(G,)`` bool (``ok``:
+    finite fit and an LQR gain exists; where not, that point's K and model are the nominal ones and its rows
+    say so), ``steps`` ``(G,)`` LM steps, ``max_theta`` ``(G,)`` the largest |theta| of the data [rad]."""
+
+    K: np.ndarray
+    phys: PhysParams
+    scales: dict
+    converged: np.ndarray
+    ok: np.ndarray
+    steps: np.ndarray
+    max_theta: np.ndarray
+
+    def info(self, g: int, true_phys: PhysParams | None) -> dict:
+        """The ``identification`` entry of point g's rows; ``true_phys``: the plant's model when known (then
+        ``linearization_error``, :func:`youla_mjx.identify.linearization_error`)."""
+        phys = PhysParams(*(float(v[g]) for v in self.phys))
+        return {"ok": bool(self.ok[g]), "converged": bool(self.converged[g]), "steps": int(self.steps[g]),
+                "scales": {n: float(v[g]) for n, v in self.scales.items()}, "max_abs_theta": float(self.max_theta[g]),
+                "linearization_error": (identify_lib.linearization_error(phys, true_phys)
+                                        if true_phys is not None and self.ok[g] else None)}
+
+
+def identify_observers(nominal: CartPole, plant: MjxPlant, models, in_axes, experiment, *,
+                       max_steps: int = 200) -> Observers:
+    """Identify each true plant of ``models`` (stacked along ``in_axes`` as :func:`stack_models` makes them,
+    or one model with ``in_axes`` None) from its own data (:func:`youla_mjx.identify.collect`: the nominal LQR
+    loop of ``nominal`` with the ``experiment``'s multi-sine, on ``plant``), all five scales free, one vmapped
+    Levenberg-Marquardt solve (:func:`youla_mjx.identify.solve_many`), in float64. Along the direction the
+    data cannot identify (the common scaling of cart mass, pole mass, damping and gear) the fit keeps the
+    nominal value, which gives the plant's dynamics. K is recomputed by LQR on each identified linearization
+    (Section 4); the learned part of a policy is left as it is."""
+    with dynamics.x64():
+        f64 = lambda a: a.astype(jnp.float64) if jnp.issubdtype(a.dtype, jnp.floating) else a
+        models = jax.tree.map(f64, models)
+        K0 = jnp.asarray(dynamics.lqr_gain(nominal.phys))
+        data = identify_lib.collect(plant, models, K0, experiment, in_axes=in_axes)
+        if in_axes is None or not any(a == 0 for a in jax.tree.leaves(in_axes)):
+            data = jax.tree.map(lambda a: a[None], data) if data.y.ndim == 3 else data
+        phys, sol = identify_lib.solve_many(nominal.phys, nominal.dt, data, horizon=experiment.horizon,
+                                            max_steps=max_steps)
+        phys = PhysParams(*(np.asarray(v, np.float64) for v in phys))
+        log_s = np.asarray(sol.log_scales, np.float64)
+        steps, conv = np.asarray(sol.steps), np.asarray(sol.successful)
+        max_theta = np.max(np.abs(np.asarray(data.x[..., 2], np.float64)), axis=(1, 2))
+    G = log_s.shape[0]
+    ok = np.isfinite(log_s).all(axis=1) & np.isfinite(max_theta)
+    Ks = np.repeat(np.asarray(dynamics.lqr_gain(nominal.phys), np.float64)[None], G, axis=0)
+    nominal_phys = np.asarray(nominal.phys, np.float64)
+    out_phys = np.array([np.asarray(phys)[:, g] if ok[g] else nominal_phys for g in range(G)]).T
+    for g in range(G):
+        if ok[g]:
+            try:
+                Ks[g] = dynamics.lqr_gain(PhysParams(*(float(v) for v in out_phys[:, g])))
+            except (model_lib.ModelError, ValueError, np.linalg.LinAlgError):
+                ok[g] = False
+                out_phys[:, g] = nominal_phys
+    free = identify_lib.make_problem(nominal.phys, nominal.dt).free
+    scales = {n: np.exp(log_s[:, i]) for i, n in enumerate(free)}
+    return Observers(K=Ks, phys=PhysParams(*out_phys), scales=scales, converged=conv, ok=ok, steps=steps,
+                     max_theta=max_theta)
+
+
 def certified(margin, residual) -> np.ndarray:
     """The verdict of the certificate: finite margin < 0 and residual <= ``EQUILIBRIUM_TOL``."""
     margin, residual = np.asarray(margin), np.asarray(residual)
@@ -425,17 +517,23 @@ def to_rows(policy: str, scales: Mapping[str, np.ndarray], metrics: Mapping[str,
 
 def sweep(problem: Problem, statics: Mapping[str, object], params: Mapping, scales: Mapping[str, np.ndarray], *,
           others: Sequence[CartPole] = (), include_nominal: bool = True, chunk: int | None = None,
-          runner: Sweep | None = None, store=None) -> list[dict]:
+          runner: Sweep | None = None, store=None, identify: "identify_lib.Experiment | None" = None) -> list[dict]:
     """Rows (:func:`to_rows`) of every class of ``statics``/``params`` (``{policy: ...}``) on true MJX
     plants: the grid ``scales`` ``{name: (G,)}`` of the run's MJCF, then (``include_nominal``) the nominal
     point if the grid lacks it, then each MJCF in ``others`` as it is (e.g. the rigid-pole model; ``params``
     of its rows: every name at 1). Rows come class by class, in the order of ``statics``.
 
-    Rows carry ``in_grid`` (False for the appended nominal point and for ``others``). Every variant of every
-    class goes through one compiled program; an MJCF of ``others`` that cannot be stacked with the run's
-    (:func:`as_variant_of`) gets a program of its own (``MjxPlant`` of that MJCF). ``runner``: a
-    :class:`Sweep` of these classes on the run's MJCF to reuse (saves a compile). ``store``: the
-    :class:`Sweep` program store (``youla_mjx.aot``) of the runners made here.
+    Rows carry ``in_grid`` (False for the appended nominal point and for ``others``) and ``observer``:
+    ``"nominal"`` (K and the observer's model of the run's MJCF). With ``identify`` (an
+    :class:`youla_mjx.identify.Experiment`) every point is evaluated a second time with the model identified
+    from its own data (:func:`identify_observers`, vmapped over the points) in the observer and K by LQR on
+    it, the trained parameters unchanged: those rows have ``observer`` ``"identified"`` and
+    ``identification`` (:meth:`Observers.info`), and follow all nominal-observer rows.
+
+    Every variant of every class goes through one compiled program per observer kind; an MJCF of ``others``
+    that cannot be stacked with the run's (:func:`as_variant_of`) gets a program of its own (``MjxPlant`` of
+    that MJCF). ``runner``: a :class:`Sweep` of these classes on the run's MJCF to reuse (saves a compile).
+    ``store``: the :class:`Sweep` program store (``youla_mjx.aot``) of the runners made here.
     """
     cp = problem.cartpole
     runner = runner or Sweep(problem, statics, store=store)
@@ -448,28 +546,49 @@ def sweep(problem: Problem, statics: Mapping[str, object], params: Mapping, scal
         mx = as_variant_of(cp, other)
         (stackable if mx is not None else separate).append((other, mx))
     models, axes, n_models = stack_models(cp, all_scales, [mx for _, mx in stackable])
+    own_runners = {other.path.name: Sweep(problem, statics, MjxPlant(other), store=store) for other, _ in separate}
+    own_models = {other.path.name: stack_models(other, {})[:2] for other, _ in separate}
+
+    def rows_of(by_class, own, observer, infos=None, own_infos=None):
+        ones = {n: np.ones(1) for n in scales}
+        rows = []
+        for policy, metrics in by_class.items():
+            if metrics["stability_margin"].shape[0] != n_models:  # one unbatched model stands for every point
+                metrics = {k: np.repeat(v, n_models, axis=0) for k, v in metrics.items()}
+            S = metrics["stability_margin"].shape[1]
+            grid_rows = to_rows(policy, all_scales, {k: v[:n_points] for k, v in metrics.items()}, cp.path.name,
+                                observer=observer)
+            for i, r in enumerate(grid_rows):
+                r["in_grid"] = i < G * S
+                if infos is not None:
+                    r["identification"] = infos[i // S]
+            rows += grid_rows
+            for j, (other, _) in enumerate(stackable):
+                k = n_points + j
+                rows += to_rows(policy, ones, {m: v[k:k + 1] for m, v in metrics.items()}, other.path.name,
+                                in_grid=False, observer=observer,
+                                **({} if infos is None else {"identification": infos[k]}))
+            for name, res in own.items():
+                rows += to_rows(policy, ones, res[policy], name, in_grid=False, observer=observer,
+                                **({} if own_infos is None else {"identification": own_infos[name]}))
+        return rows
+
     by_class = runner(params, models, axes, chunk=chunk)
-    own = {}
+    own = {name: own_runners[name](params, *own_models[name]) for name in own_runners}
+    rows = rows_of(by_class, own, "nominal")
+    if identify is None:
+        return rows
+    obs = identify_observers(cp, MjxPlant(cp), models, axes, identify)
+    truths = [plant_lib.scale_phys(cp.phys, {n: float(v[g]) for n, v in all_scales.items()}) for g in range(n_points)]
+    infos = [obs.info(g, truths[g] if g < n_points else None) for g in range(n_models)]
+    by_class = runner(params, models, axes, chunk=chunk, observer=(obs.K, obs.phys))
+    own, own_infos = {}, {}
     for other, _ in separate:
-        mo, ao, _ = stack_models(other, {})
-        own[other.path.name] = Sweep(problem, statics, MjxPlant(other), store=store)(params, mo, ao)
-    ones = {n: np.ones(1) for n in scales}
-    rows = []
-    for policy, metrics in by_class.items():
-        if metrics["stability_margin"].shape[0] != n_models:  # one unbatched model stands for every point
-            metrics = {k: np.repeat(v, n_models, axis=0) for k, v in metrics.items()}
-        S = metrics["stability_margin"].shape[1]
-        grid_rows = to_rows(policy, all_scales, {k: v[:n_points] for k, v in metrics.items()}, cp.path.name)
-        for i, r in enumerate(grid_rows):
-            r["in_grid"] = i < G * S
-        rows += grid_rows
-        for j, (other, _) in enumerate(stackable):
-            k = n_points + j
-            rows += to_rows(policy, ones, {m: v[k:k + 1] for m, v in metrics.items()}, other.path.name,
-                            in_grid=False)
-        for name, res in own.items():
-            rows += to_rows(policy, ones, res[policy], name, in_grid=False)
-    return rows
+        name = other.path.name
+        o = identify_observers(cp, MjxPlant(other), *own_models[name], identify)
+        own[name] = own_runners[name](params, *own_models[name], observer=(o.K, o.phys))
+        own_infos[name] = o.info(0, None)
+    return rows + rows_of(by_class, own, "identified", infos, own_infos)
 
 
 # ---------------------------------------------------------------------------------------------- verdicts
@@ -478,8 +597,11 @@ def sweep(problem: Problem, statics: Mapping[str, object], params: Mapping, scal
 def holds(row: dict, nominal: dict, slack: tuple[float, float] = (TIME_INSIDE_RTOL, TIME_INSIDE_ATOL)
           ) -> tuple[bool, str | None]:
     """Whether one (grid point, seed) row holds up against that seed's ``nominal`` row (module docstring);
-    returns ``(ok, reason)`` with ``reason`` one of ``"not certified"``, ``"diverged"``, ``"inside
-    obstacles"``. ``slack``: ``(rtol, atol)`` of criterion 3."""
+    returns ``(ok, reason)`` with ``reason`` one of ``"identification failed"`` (an identified-observer row
+    whose fit failed), ``"not certified"``, ``"diverged"``, ``"inside obstacles"``. ``slack``: ``(rtol,
+    atol)`` of criterion 3."""
+    if row.get("identification", {}).get("ok") is False:
+        return False, "identification failed"
     if not row["certified"]:
         return False, "not certified"
     return safe(row, nominal, slack)
@@ -489,6 +611,8 @@ def safe(row: dict, nominal: dict, slack: tuple[float, float] = (TIME_INSIDE_RTO
          ) -> tuple[bool, str | None]:
     """Criteria 2-3 only (no divergence, time inside obstacles within ``slack`` of nominal): the verdict used
     for classes that are not certified by construction (a biased residual moves the equilibrium)."""
+    if row.get("identification", {}).get("ok") is False:
+        return False, "identification failed"
     if row["diverged"]:
         return False, "diverged"
     rtol, atol = slack
@@ -519,7 +643,7 @@ def _stats(rs: Sequence[dict]) -> dict:
             "goal_rate": mean("goal_rate")}
 
 
-_REASONS = ("not certified", "diverged", "inside obstacles")
+_REASONS = ("identification failed", "not certified", "diverged", "inside obstacles")
 
 
 def _verdict(rs, nominal, check, slack):
@@ -542,8 +666,10 @@ def _interval(values, verdicts, anchor):
 
 def summarize(rows: Sequence[dict], swept: Sequence[str], *,
               slack: tuple[float, float] = (TIME_INSIDE_RTOL, TIME_INSIDE_ATOL),
-              plant_model: str = "cartpole.xml") -> dict:
-    """Per class and swept parameter, the range of scales over which the class holds up.
+              plant_model: str = "cartpole.xml", observer: str | None = None) -> dict:
+    """Per class and swept parameter, the range of scales over which the class holds up; ``observer``
+    (``"nominal"`` or ``"identified"``): only the rows of that observer kind (a row without ``observer`` is
+    a nominal-observer one), each judged against the nominal point of the same kind.
 
     For each parameter the slice through the grid point nearest nominal (the other swept parameters at
     their grid value nearest 1) is scanned outward from the value nearest 1. Returns ``{policy: {"params":
@@ -557,6 +683,8 @@ def summarize(rows: Sequence[dict], swept: Sequence[str], *,
     cost, collision rate, goal rate, diverged seeds). Requires the nominal point's rows (all scales 1 on
     ``plant_model``).
     """
+    if observer is not None:
+        rows = [r for r in rows if r.get("observer", "nominal") == observer]
     nominal = nominal_rows(rows, plant_model)
     grid_rows = [r for r in rows if r["plant_model"] == plant_model]
     out: dict = {}
@@ -613,4 +741,4 @@ def summarize(rows: Sequence[dict], swept: Sequence[str], *,
 
 
 __all__ = ["TIME_INSIDE_RTOL", "TIME_INSIDE_ATOL", "Sweep", "check_specs", "grid", "star", "with_nominal", "mjx_problem", "sweep",
-           "stack_models", "as_variant_of", "to_rows", "certified", "holds", "safe", "nominal_rows", "summarize"]
+           "stack_models", "as_variant_of", "Observers", "identify_observers", "to_rows", "certified", "holds", "safe", "nominal_rows", "summarize"]

@@ -252,12 +252,13 @@ class Problem:
         return plant_lib.index_variants(self.pool, self.pool_axes, idx), self.pool_axes
 
     # cost --------------------------------------------------------------------------------------------
-    def _joint(self, policies, x0s, pparams, p_axes, n_steps, **kw):
+    def _joint(self, policies, x0s, pparams, p_axes, n_steps, ctx=None, **kw):
         """Rollouts of every policy from the same ``x0s`` (B, 4) in one loop, each rollout b on plant
-        ``pparams`` (batched over B along ``p_axes``, or shared); returns ``(trajectories, tip lengths)``."""
+        ``pparams`` (batched over B along ``p_axes``, or shared), with ``ctx`` (default ``self.ctx``);
+        returns ``(trajectories, tip lengths)``."""
         C = len(policies)
         joint = pparams if p_axes is None else plant_lib.concat_variants([pparams] * C, p_axes)
-        trs = rollouts([(p, x0s) for p in policies], self.ctx, self.plant, joint, n_steps, p_axes=p_axes,
+        trs = rollouts([(p, x0s) for p in policies], self.ctx if ctx is None else ctx, self.plant, joint, n_steps, p_axes=p_axes,
                        bound=self.config.divergence_bound, unroll=self.config.unroll, **kw)
         L = (self.plant.tip_length(pparams) if p_axes is None
              else jax.vmap(self.plant.tip_length, in_axes=(p_axes,))(pparams))
@@ -274,7 +275,7 @@ class Problem:
         """:meth:`batch_losses` of one policy (a scalar)."""
         return self.batch_losses([policy], x0s, pparams, p_axes)[0]
 
-    def evaluate(self, policies, x0s=None, pparams=None, p_axes=None, n_show=4):
+    def evaluate(self, policies, x0s=None, pparams=None, p_axes=None, n_show=4, ctx=None):
         """Held-out metrics of every policy on ``x0s`` (default: the fixed eval set) over goal_factor x the
         horizon, all rollouts in one loop.
 
@@ -283,12 +284,13 @@ class Problem:
         ``start_inside_rate`` (the fraction that start inside one), ``time_inside`` (mean time inside after
         t = 0 [s]), ``max_penetration`` (the deepest R - d of any rollout [m]), ``goal_rate``,
         ``diverged_rate`` (:func:`youla_mjx.cost.collision_metrics`); ``show``: the first ``n_show``
-        trajectories (x, u, xhat).
+        trajectories (x, u, xhat). ``ctx``: K and the observer's model (default ``self.ctx``, the nominal
+        one; traceable, e.g. an identified model per grid point of a mismatch sweep).
         """
         x0s = self.eval_x0 if x0s is None else x0s
         pparams = self.nominal_params if pparams is None else pparams
         N = self.n_steps
-        trs, L = self._joint(policies, x0s, pparams, p_axes, self.n_eval_steps)
+        trs, L = self._joint(policies, x0s, pparams, p_axes, self.n_eval_steps, ctx=ctx)
         l_ax = None if p_axes is None else 0
         dt = self.plant.dt
 
