@@ -23,7 +23,7 @@ import scipy.optimize
 from mujoco import mjx
 
 from youla_mjx import certificate, dynamics, plant as plant_lib
-from youla_mjx.model import PhysParams
+from youla_mjx.model import RIGID_POLE_MODEL, PhysParams
 from youla_mjx.plant import MjxPlant
 from youla_mjx.policies import make_policy
 from youla_mjx.rollout import closed_loop_step
@@ -546,13 +546,13 @@ def test_certify_app_youla_mad_wild_weights(capsys):
     assert printed == out
     assert set(out) == {"policy", "plant", "form", "n", "scale", "fraction_certified", "worst_margin",
                         "median_margin", "worst_map_margin", "median_map_margin", "max_equilibrium_residual",
-                        "n_params"}
+                        "n_params", "observer_model"}
     assert out["fraction_certified"] == 1.0
     assert out["worst_map_margin"] < 0 and out["median_map_margin"] <= out["worst_map_margin"]
     assert out["policy"] == "youla_mad" and out["plant"] == "analytic" and out["form"] == "continuous"
     assert out["n"] == 20 and out["scale"] == 10.0 and out["n_params"] > 7000
     assert out["worst_margin"] < 0 and out["median_margin"] <= out["worst_margin"]
-    assert out["max_equilibrium_residual"] == 0.0
+    assert out["max_equilibrium_residual"] == 0.0 and out["observer_model"] is None
 
 
 def test_certify_app_residual_mlp_wild_weights(capsys):
@@ -585,8 +585,61 @@ def test_certify_app_lqr_both_forms(capsys, lqr_margin):
     ({"policy": "youla", "scale": float("inf")}, "scale"),
     ({"policy": "youla", "seed": -1}, "seed"),
     ({"policy": "youla", "model": "/nonexistent.xml"}, "model"),
+    ({"policy": "youla", "observer_model": "/nonexistent.xml"}, "observer_model"),
+    ({"policy": "youla", "observer_model": RIGID_POLE_MODEL}, "observer_model"),
 ])
 def test_certify_app_bad_input(kwargs, field):
     with pytest.raises(ValueError, match=f"^{field}: ") as err:
         run(CertifyArgs(**kwargs))
     assert "\n" not in str(err.value)
+
+
+# --------------------------------------------------------------------------------------------------------------
+# the identified model in the observer (issue 21)
+
+TRUE_SCALES = dict(cart_mass=2.0, gear=0.5, pole_length=0.8)
+
+
+@pytest.mark.parametrize("common", [1.0, 1.7])
+def test_an_exactly_identified_observer_restores_the_nominal_block_triangular_spectrum(common, cartpole,
+                                                                                         analytic_plants):
+    """Theorem 1 on a mismatched true plant: with the observer's model equal to the plant's and K = LQR of
+    it, the closed loop's eigenvalues are spec(A + B K_id) with Lambda_x and Lambda_q (eq. (CL_e_proof): the
+    error obeys e_dot = s(e) again). ``common``: the identified model off the truth by a common factor of
+    cart mass, pole mass, damping and gear (the direction no data identify): the same dynamics, the same
+    spectrum. With the nominal observer the spectrum is another one."""
+    from youla_mjx.policies import Context
+
+    true_phys = plant_lib.scale_phys(cartpole.phys, TRUE_SCALES)
+    ident = plant_lib.scale_phys(cartpole.phys, {**TRUE_SCALES, "cart_mass": 2.0 * common, "gear": 0.5 * common,
+                                                 "pole_mass": common, "damping": common})
+    K_id = np.asarray(dynamics.lqr_gain(ident))
+    ctx_id = Context(jnp.asarray(K_id), PhysParams(*(jnp.asarray(v) for v in ident)), float(cartpole.dt))
+    A, B = dynamics.linearize(true_phys)
+    pl = analytic_plants["continuous"]
+    pol = make_policy("youla", key=jax.random.PRNGKey(3))
+    J, _, _, form = certificate.linearize(pol, ctx_id, pl, true_phys, form="continuous")
+    want = youla_spectrum(pol, np.asarray(A), np.asarray(B), K_id, cartpole.dt)
+    assert match_spectra(np.linalg.eigvals(J), want) < 1e-8
+    K_nom = np.asarray(dynamics.lqr_gain(cartpole.phys))
+    ctx_nom = Context(jnp.asarray(K_nom), PhysParams(*(jnp.asarray(v) for v in cartpole.phys)), float(cartpole.dt))
+    J_nom, _, _, _ = certificate.linearize(pol, ctx_nom, pl, true_phys, form="continuous")
+    assert match_spectra(np.linalg.eigvals(J_nom), youla_spectrum(pol, np.asarray(A), np.asarray(B), K_nom,
+                                                                  cartpole.dt)) > 1e-2
+
+
+def test_certify_app_observer_model_is_the_observers_and_ks_model(cartpole, tmp_path, capsys):
+    """True plant gear x0.5 (its MJCF written as `youla identify` writes an identified model): Youla draws
+    with the nominal model in the observer are not all certified there, with the plant's own model
+    (--observer-model) they all are."""
+    from youla_mjx import identify
+
+    true_xml = tmp_path / "gear_half.xml"
+    true_xml.write_text(identify.identified_mjcf(cartpole, {"gear": 0.5}))
+    common = dict(policy="youla", random=8, model=true_xml)
+    nominal = run(CertifyArgs(**common, observer_model=cartpole.path))
+    exact = run(CertifyArgs(**common, observer_model=true_xml))
+    assert nominal["observer_model"] == str(cartpole.path) and exact["observer_model"] == str(true_xml)
+    assert nominal["fraction_certified"] < 1.0 and nominal["worst_margin"] > 0
+    assert exact["fraction_certified"] == 1.0 and exact["worst_margin"] < 0
+    assert exact == {**run(CertifyArgs(**common)), "observer_model": str(true_xml)}  # default: --model's

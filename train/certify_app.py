@@ -6,7 +6,7 @@ S > 1 includes wild weights), linearizes each closed loop at the origin (``youla
 one JSON object to stdout::
 
     {"policy", "plant", "form", "n", "scale", "fraction_certified", "worst_margin", "median_margin",
-     "worst_map_margin", "median_map_margin", "max_equilibrium_residual", "n_params"}
+     "worst_map_margin", "median_map_margin", "max_equilibrium_residual", "n_params", "observer_model"}
 
 ``margin`` is the continuous-time rate of the certificate [1/s]: max Re(lambda) of the closed-loop Jacobian
 (continuous form) or log(spectral radius)/dt of the one-step map (sampled form); negative is stable, and
@@ -16,8 +16,10 @@ same as ``margin``. A draw is certified when both are < 0 and the origin is an e
 (``equilibrium_residual <= certificate.EQUILIBRIUM_TOL``). Non-finite numbers are written as ``null`` (a
 worst or median margin is ``null`` when some margin is not finite).
 
-The observer of the Youla classes always keeps the nominal analytic model of the MJCF; the true plant is
-the analytic model (``--plant analytic``) or MJX (``--plant mjx``) of the same MJCF. ``--form sampled`` on
+The observer of the Youla classes and K (LQR of Section 4) use the analytic model of the MJCF, or with
+``--observer-model PATH`` that of another point-mass MJCF of the same timestep (e.g. the ``identified.xml``
+of ``youla identify``; ``observer_model`` in the output, else null); the true plant is the analytic model
+(``--plant analytic``) or MJX (``--plant mjx``) of ``--model``. ``--form sampled`` on
 the analytic plant is the sampled-data loop (analytic RK4 step with u held, controller advanced over dt,
 as with MJX), not the one-step map of the RK4 neural ODE.
 
@@ -62,7 +64,10 @@ class CertifyArgs:
     seed: int = 0
     """Draw i is initialized from fold_in(PRNGKey(seed), i)."""
     model: Path | None = None
-    """MJCF of the cart-pole (default models/cartpole.xml); the observer uses its nominal parameters."""
+    """MJCF of the cart-pole, the true plant (default models/cartpole.xml); the observer uses its nominal
+    parameters unless --observer-model is given."""
+    observer_model: Path | None = None
+    """MJCF whose analytic model the observer and K use (e.g. an identified.xml); default: --model's."""
 
     def validate(self) -> "CertifyArgs":
         """Raise ``ValueError`` naming the field and the allowed values for bad input."""
@@ -116,7 +121,20 @@ def run(args: CertifyArgs) -> dict:
             cp = model.load(args.model)
         except model.ModelError as err:
             raise ValueError(f"model: {err}") from None
-        ctx = make_context(cp)
+        observer = cp
+        if args.observer_model is not None:
+            try:
+                observer = model.load(args.observer_model)
+                plant_lib.analytic_plant(observer)
+            except model.ModelError as err:
+                raise ValueError(f"observer_model: {err}") from None
+            if observer.dt != cp.dt:
+                raise ValueError(f"observer_model: timestep {observer.dt:g} s of {observer.path} differs from "
+                                 f"the plant's {cp.dt:g} s ({cp.path})")
+        try:
+            ctx = make_context(observer)
+        except model.ModelError as err:
+            raise ValueError(f"observer_model: {err}") from None
         try:
             true_plant, params = plant_lib.make_plant(args.plant, cp)
         except model.ModelError as err:
@@ -161,6 +179,7 @@ def run(args: CertifyArgs) -> dict:
         "median_map_margin": median_map,
         "max_equilibrium_residual": _json_number(np.max(residual)),
         "n_params": count_params(one),
+        "observer_model": None if args.observer_model is None else str(observer.path),
     }
     print(json.dumps(result, allow_nan=False), flush=True)
     return result

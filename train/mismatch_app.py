@@ -1,20 +1,25 @@
 """``youla mismatch``: trained classes of a run on true MJX plants that differ from the observer's model.
 
-    youla mismatch --runs DIR --out DIR2 --param NAME=LO:HI:N [--param ...] [--star] [--no-rigid-pole]
+    youla mismatch --runs DIR --out DIR2 --param NAME=LO:HI:N [--param ...] [--star] [--no-rigid-pole] [--identify]
 
 ``DIR`` is a ``youla train``/``youla compare`` folder (``config.json``, ``checkpoints/{policy}.ckpt``).
 Every class and seed is evaluated on the run's held-out initial states on the full product grid of the
 ``--param`` scale factors (1 = the MJCF value; ``LO:HI:N`` = N values from LO to HI inclusive; with
 ``--star`` each parameter alone, the others at 1), on the
 nominal point, and (unless ``--no-rigid-pole``) on the structural variant ``models/cartpole_rigid_pole.xml``
-(a uniform rod of the same mass and length). The observer and K keep the nominal model throughout. See
-``youla_mjx.mismatch`` for what is computed and for the criterion of the range table.
+(a uniform rod of the same mass and length). The observer and K keep the nominal model; with
+``--identify`` every point is evaluated once more with the model identified from that plant's own data
+(``youla_mjx.identify``'s experiment, ``--identify-episodes`` x ``--identify-duration-s``, all five scales
+free) in the observer and K = LQR of it, the trained parameters unchanged. See ``youla_mjx.mismatch`` for
+what is computed and for the criterion of the range table.
 
 Writes into ``DIR2``: ``config.json`` (the sweep's resolved configuration; a folder holding another sweep or
 anything else is refused), ``mismatch.json`` (``{"config", "versions", "wall_s", "swept", "grid_points",
-"rows", "nominal", "reproduces_run", "summary"}``; ``rows``: one per grid point x class x seed with
-``in_grid`` true, then the nominal point if the grid lacks it and the structural variant's, ``in_grid``
-false; ``reproduces_run``: whether the nominal point gives the run's own held-out figures of summary.json),
+"rows", "nominal", "reproduces_run", "summary", "summary_identified"}``; ``rows``: one per grid point x class
+x seed with ``in_grid`` true, then the nominal point if the grid lacks it and the structural variant's,
+``in_grid`` false, each with ``observer`` ``nominal``, and with ``--identify`` all of them again with
+``observer`` ``identified`` and ``identification`` (the fit of that point); ``summary_identified``: the
+ranges of the identified-observer rows, or null; ``reproduces_run``: whether the nominal point gives the run's own held-out figures of summary.json),
 ``mismatch.md`` (the range table), ``figures/mismatch_*.png`` and ``recording.rrd`` (both need the ``viz``
 extra and are skipped with a message without it).
 
@@ -74,6 +79,13 @@ class Args:
     """Size limit (MiB) of the compilation cache and, separately, of its traced programs; 0: no limit."""
     matmul_precision: str = "highest"
     """highest, high or default (as the run used: see its config.json)."""
+    identify: bool = False
+    """Also evaluate every point with the observer's model identified from that plant's data and K = LQR
+    of it (rows with observer 'identified')."""
+    identify_episodes: int = 8
+    """Episodes of the identification experiment at every point (youla_mjx.identify.Experiment)."""
+    identify_duration_s: float = 4.0
+    """Length of each identification episode [s]."""
 
 
 # ------------------------------------------------------------------------------------------- validation
@@ -124,6 +136,7 @@ class Plan:
     model_path: Path
     eval_batch: int
     config: dict          # the sweep's resolved configuration (DIR2/config.json)
+    experiment: object = None  # youla_mjx.identify.Experiment of --identify, or None
 
 
 def plan(args: Args) -> Plan:
@@ -167,6 +180,19 @@ def plan(args: Args) -> Plan:
     if not model_path.is_file():
         raise ValueError(f"runs: the run's model '{run_cfg.get('model')}' is not a file")
     eval_batch = args.eval_batch or base.eval_batch
+    experiment = None
+    if args.identify:
+        from youla_mjx import identify, model as model_lib
+
+        try:
+            dt = model_lib.load(model_path).dt
+        except model_lib.ModelError as err:
+            raise ValueError(f"model: {err}") from None
+        try:
+            experiment = identify.Experiment(episodes=args.identify_episodes,
+                                             duration_s=args.identify_duration_s).validate(dt)
+        except ValueError as err:
+            raise ValueError(f"identify_{err}") from None
     out = Path(args.out)
     if out.resolve() == runs.resolve():
         raise ValueError("out: must differ from --runs (the sweep gets its own folder)")
@@ -175,8 +201,9 @@ def plan(args: Args) -> Plan:
         "design": "star" if args.star else "grid", "rigid_pole": bool(args.rigid_pole), "policies": policies, "eval_batch": eval_batch,
         "time_inside_slack": {"rtol": mismatch.TIME_INSIDE_RTOL, "atol_s": mismatch.TIME_INSIDE_ATOL},
         "matmul_precision": args.matmul_precision,
+        "identify": None if experiment is None else dataclasses.asdict(experiment),
         "model": str(model_path), "run_config": run_cfg}
-    return Plan(specs, policies, run_cfg, base, model_path, eval_batch, config)
+    return Plan(specs, policies, run_cfg, base, model_path, eval_batch, config, experiment)
 
 
 # ----------------------------------------------------------------------------------------------- the run
@@ -243,23 +270,27 @@ def run(args: Args) -> dict:
         G = len(next(iter(scales.values()))) if scales else 1
         others = [rigid] if rigid is not None else []
         t0 = time.perf_counter()
-        rows_all = mismatch.sweep(problem, statics, params, scales, others=others, chunk=args.chunk, store=store)
+        rows_all = mismatch.sweep(problem, statics, params, scales, others=others, chunk=args.chunk, store=store,
+                                  identify=p.experiment)
         n_seeds = len({r["seed"] for r in rows_all})
         print(f"youla mismatch: {', '.join(p.policies)}: {n_seeds} seed(s) x {G} grid point(s)"
               f"{' + ' + ', '.join(o.path.name for o in others) if others else ''} x "
               f"{int(problem.eval_x0.shape[0])} initial states in {time.perf_counter() - t0:.1f} s (one program)",
               file=sys.stderr, flush=True)
         wall = time.perf_counter() - t0
-        grid_rows = [r for r in rows_all if r["in_grid"]]
-        nominal = list(mismatch.nominal_rows(rows_all, cp.path.name).values())
-        summary = mismatch.summarize(rows_all, swept, plant_model=cp.path.name)
+        grid_rows = [r for r in rows_all if r["in_grid"] and r["observer"] == "nominal"]
+        nominal_obs = [r for r in rows_all if r["observer"] == "nominal"]
+        nominal = list(mismatch.nominal_rows(nominal_obs, cp.path.name).values())
+        summary = mismatch.summarize(nominal_obs, swept, plant_model=cp.path.name)
+        summary_id = (mismatch.summarize(rows_all, swept, plant_model=cp.path.name, observer="identified")
+                      if p.experiment is not None else None)
         check = reproduces_run(nominal, runs, p)
         if check["ok"] is False:
             print(f"youla mismatch: warning: the nominal point does not reproduce the run's held-out figures "
                   f"({check['note']})", file=sys.stderr)
         result = {"config": p.config, "versions": versions(), "wall_s": wall, "swept": swept,
                   "grid_points": G, "rows": rows_all, "nominal": nominal, "reproduces_run": check,
-                  "summary": summary}
+                  "summary": summary, "summary_identified": summary_id}
         runio.write_json(out / "mismatch.json", result)
         runio.atomic_write(out / "mismatch.md", report(result).encode())
         write_viz(out, result, grid_rows, swept, cp, args)
@@ -395,7 +426,9 @@ def report(result: dict) -> str:
         f"{cfg['eval_batch']} held-out initial states each, rollouts of "
         f"{rc.get('goal_factor', 4) * rc.get('horizon_s', 5.0):g} s.",
         "",
-        "True plant: MJX of the MJCF with the scaled parameters; the observer and K keep the nominal model. "
+        "True plant: MJX of the MJCF with the scaled parameters; the observer and K keep the nominal model"
+        + (" (and, in the columns marked so, the identified one)" if result.get("summary_identified") else "")
+        + ". "
         "*Margin*: log(spectral radius)/dt of the true closed loop's one-step map at the origin [1/s], "
         "negative = certified decay; it rises toward 0 as the guarantee weakens (worst seed shown). "
         "*Holds*: every seed certified (margin < 0 and the origin an equilibrium), no diverged rollout, and a "
@@ -421,16 +454,28 @@ def report(result: dict) -> str:
                      f"{mean('eval_cost'):.3f} | {mean('collision_rate'):.2f} | {mean('time_inside'):.3f} | "
                      f"{mean('goal_rate'):.2f} | "
                      f"{sum(r['diverged'] for r in rs)} |")
+    ident = result.get("summary_identified")
     if swept:
-        lines += ["", "## Range of each parameter over which the class holds", "",
-                  "| policy | parameter | swept | certified and collision-free | breaks below | breaks above | "
-                  "collision-free (no certificate) |", "|---|---|---|---|---|---|---|"]
+        lines += ["", "## Range of each parameter over which the class holds", ""]
+        head = ("| policy | parameter | swept | certified and collision-free | breaks below | breaks above | "
+                "collision-free (no certificate) |")
+        if ident is not None:
+            lines += ["*Nominal observer*: the observer and K on the MJCF's model; *identified observer*: the "
+                      "model identified from each point's own data (all five scales free, "
+                      f"{cfg['identify']['episodes']} episodes of {cfg['identify']['duration_s']:g} s) in the "
+                      "observer and K = LQR of it, the trained parameters unchanged.", ""]
+            head += " holds, identified observer | collision-free, identified observer |"
+        lines += [head, "|---|---|---|---|---|---|---|" + ("---|---|" if ident is not None else "")]
         for pol, s in summary.items():
             for name, e in s["params"].items():
                 v, (lo, hi, n) = e["values"], e["swept"]
-                lines.append(f"| {pol} | {name} | {_f(lo)} – {_f(hi)} ({n}) | {_range(e, 'range', v)} | "
-                             f"{_break(e['below']) if e['range'] else '—'} | "
-                             f"{_break(e['above']) if e['range'] else '—'} | {_range(e, 'safe_range', v)} |")
+                row = (f"| {pol} | {name} | {_f(lo)} – {_f(hi)} ({n}) | {_range(e, 'range', v)} | "
+                       f"{_break(e['below']) if e['range'] else '—'} | "
+                       f"{_break(e['above']) if e['range'] else '—'} | {_range(e, 'safe_range', v)} |")
+                if ident is not None:
+                    ei = ident[pol]["params"][name]
+                    row += f" {_range(ei, 'range', ei['values'])} | {_range(ei, 'safe_range', ei['values'])} |"
+                lines.append(row)
         lines += ["", "## What happens at the ends of each sweep", "",
                   "| policy | parameter | scale | seeds certified | worst margin [1/s] (change vs nominal) | "
                   "eval cost | collision rate | time inside [s] | goal rate | diverged seeds |",
@@ -455,11 +500,12 @@ def report(result: dict) -> str:
                   "| policy | holds | collision-free | seeds certified | worst margin [1/s] | eval cost | "
                   "collision rate | time inside [s] | goal rate | diverged seeds |",
                   "|---|---|---|---|---|---|---|---|---|---|"]
-        for pol, s in summary.items():
+        for pol, s, tag in [(pol, s, "") for pol, s in summary.items()] + [
+                (pol, s, " (identified observer)") for pol, s in (ident or {}).items()]:
             st = s["other_models"].get(m)
             if st is None:
                 continue
-            lines.append(f"| {pol} | {'yes' if st['holds'] else 'no (' + str(st['reason']) + ')'} | "
+            lines.append(f"| {pol}{tag} | {'yes' if st['holds'] else 'no (' + str(st['reason']) + ')'} | "
                          f"{'yes' if st['safe'] else 'no (' + str(st['safe_reason']) + ')'} | "
                          f"{st['certified']}/{st['n_seeds']} | {_f(st['worst_margin'], '.3f')} | "
                          f"{_f(st['eval_cost'], '.3f')} | {_f(st['collision_rate'], '.2f')} | "
