@@ -23,7 +23,7 @@ import pytest
 from mujoco import mjx
 
 from train import cli, mismatch_app, runio
-from youla_mjx import certificate, dynamics, mismatch, model, plant
+from youla_mjx import certificate, dynamics, identify, mismatch, model, plant
 from youla_mjx.policies import make_policy
 from youla_mjx.trainer import TrainConfig
 
@@ -151,9 +151,9 @@ def test_rows_follow_the_schema(setup):
     *_, scales, rows = setup
     assert len(rows) == (4 + 1) * 2  # (grid points + rigid pole) x seeds
     keys = {"policy", "seed", "params", "plant_model", "certified", "stability_margin", "eval_cost",
-            "collision_rate", "time_inside", "max_penetration", "goal_rate", "diverged"}
+            "collision_rate", "time_inside", "max_penetration", "goal_rate", "diverged", "observer"}
     for r in rows:
-        assert keys <= set(r) and r["policy"] == "youla"
+        assert keys <= set(r) and r["policy"] == "youla" and r["observer"] == "nominal"
         assert set(r["params"]) == {"pole_mass", "gear"}
         json.dumps(r)  # plain Python values
     assert [r["plant_model"] for r in rows] == ["cartpole.xml"] * 8 + ["cartpole_rigid_pole.xml"] * 2
@@ -262,11 +262,28 @@ def test_classes_swept_together_equal_each_swept_alone(setup, cartpole, rigid_ca
 # -------------------------------------------------------------------------------------------- verdicts
 
 
-def _fake(policy, seed, scale, *, cert=True, inside=0.5, div=False, model_name="cartpole.xml"):
+def _fake(policy, seed, scale, *, cert=True, inside=0.5, div=False, model_name="cartpole.xml", **extra):
     return {"policy": policy, "seed": seed, "params": {"gear": scale}, "plant_model": model_name,
             "certified": cert, "stability_margin": -1.0 if cert else 0.5, "eval_cost": 1.0,
             "collision_rate": 1.0, "time_inside": inside, "max_penetration": 0.05, "goal_rate": 1.0,
-            "diverged": div}
+            "diverged": div, **extra}
+
+
+def test_summary_of_each_observer_kind_is_judged_against_its_own_nominal_point():
+    """Nominal-observer rows fail below gear 1 (not certified), identified-observer rows hold except where
+    the identification failed; each kind's time inside is compared with its own nominal point's (the
+    identified kind's is larger here, so pooling the kinds would fail the nominal ones at 1.5)."""
+    gears = (0.5, 0.75, 1.0, 1.5)
+    rows = [_fake("a", s, g, cert=g >= 1.0, inside=0.5, observer="nominal") for g in gears for s in (0, 1)]
+    rows += [_fake("a", s, g, inside=0.54 if g != 1.0 else 0.5, observer="identified",
+                   identification={"ok": g != 0.5}) for g in gears for s in (0, 1)]
+    nominal = mismatch.summarize(rows, ["gear"], observer="nominal")["a"]["params"]["gear"]
+    ident = mismatch.summarize(rows, ["gear"], observer="identified")["a"]["params"]["gear"]
+    assert nominal["range"] == [1.0, 1.5] and nominal["below"] == {"scale": 0.75, "reason": "not certified"}
+    assert ident["range"] == [0.75, 1.5] and ident["below"] == {"scale": 0.5, "reason": "identification failed"}
+    assert ident["safe_range"] == [0.75, 1.5]
+    with pytest.raises(ValueError, match="summarize: no nominal row"):
+        mismatch.summarize([r for r in rows if r["params"]["gear"] != 1.0], ["gear"], observer="identified")
 
 
 def test_a_second_sweep_reads_its_traced_program_from_the_store(setup, rigid_cartpole):
@@ -354,6 +371,43 @@ def test_cli_rejects_runs_without_config_or_checkpoints(tmp_path, capsys):
     assert not out.exists()
 
 
+@pytest.mark.parametrize("flags, match", [
+    (["--identify-episodes", "0"], "identify_episodes: must be an integer >= 1"),
+    (["--identify-duration-s", "0.1"], "identify_duration_s: 0.1 s is 4 steps"),
+    (["--identify-duration-s", "nan"], "identify_duration_s: must be a finite number"),
+])
+def test_cli_rejects_bad_identification_settings_before_anything_runs(tmp_path, capsys, flags, match):
+    runs = _fake_run(tmp_path, checkpoints=("youla_mad",))
+    out = tmp_path / "sweep"
+    rc = cli.main(["mismatch", "--runs", str(runs), "--out", str(out), "--param", "gear=0.5:1:2", "--identify",
+                   *flags, "--no-cache"])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and len(err.splitlines()) == 1 and err.startswith("youla: error: ") and match in err, err
+    assert not out.exists()
+
+
+@pytest.mark.slow
+def test_an_identified_observer_is_certified_where_the_nominal_one_is_not(setup, cartpole):
+    """Gear x0.5 breaks the nominal-observer Youla loop of the setup's policies (margin > 0); with the model
+    identified from the point's own MJX data in the observer and K = LQR of it, every seed is certified and
+    the identified linearization is the plant's; both kinds of row for every point."""
+    problem, params, static, runner, *_ = setup
+    exp = identify.Experiment(episodes=2, duration_s=1.0, horizon=10)
+    rows = mismatch.sweep(problem, {"youla": static}, {"youla": params}, {"gear": np.array([0.5, 1.0])},
+                          runner=runner, identify=exp)
+    assert [r["observer"] for r in rows] == ["nominal"] * 4 + ["identified"] * 4
+    assert [(r["params"]["gear"], r["seed"]) for r in rows[:4]] == [(r["params"]["gear"], r["seed"]) for r in rows[4:]]
+    half = {r["observer"]: r for r in rows if r["params"]["gear"] == 0.5 and r["seed"] == 0}
+    assert not half["nominal"]["certified"] and half["nominal"]["stability_margin"] > 0
+    for r in rows[4:]:
+        info = r["identification"]
+        assert r["certified"] and info["ok"] and info["converged"] and info["linearization_error"] < 1e-9, info
+        assert set(info["scales"]) == set(plant.PARAM_NAMES)
+        json.dumps(r)
+    nominal_point = [r for r in rows[4:] if r["params"]["gear"] == 1.0]
+    assert all(r["identification"]["linearization_error"] < 1e-9 for r in nominal_point)
+
+
 def test_cli_refuses_a_folder_holding_something_else(tmp_path, capsys):
     """A foreign --out is refused only after loading, but before anything is computed or written."""
     runs = _fake_run(tmp_path, policies=("lqr",))
@@ -386,6 +440,19 @@ def test_nominal_point_reproduces_a_real_run(tmp_path):
             assert r[k] == s[k], (r["policy"], k)
     assert result["reproduces_run"]["ok"] is True, result["reproduces_run"]
     assert {r["plant_model"] for r in result["rows"]} == {"cartpole.xml", "cartpole_rigid_pole.xml"}
+    assert {r["observer"] for r in result["rows"]} == {"nominal"} and result["summary_identified"] is None
+    # --identify: every row twice, once per observer kind, and the identified ranges in the table
+    out_id = tmp_path / "sweep_id"
+    assert cli.main(["mismatch", "--runs", str(runs), "--out", str(out_id), "--param", "pole_mass=0.5:1.5:3",
+                     "--identify", "--identify-episodes", "2", "--identify-duration-s", "1", "--no-recording",
+                     "--no-cache"]) == 0
+    res_id = json.loads((out_id / "mismatch.json").read_text())
+    kinds = [r["observer"] for r in res_id["rows"]]
+    assert kinds == ["nominal"] * len(result["rows"]) + ["identified"] * len(result["rows"])
+    assert res_id["rows"][:len(result["rows"])] == result["rows"]
+    assert all(r["identification"]["ok"] for r in res_id["rows"] if r["observer"] == "identified")
+    assert set(res_id["summary_identified"]) == set(res_id["summary"])
+    assert "identified observer" in (out_id / "mismatch.md").read_text()
     # Same sweep again: allowed (recomputed); another sweep into the same folder: refused.
     assert cli.main(["mismatch", "--runs", str(runs), "--out", str(out), "--param", "gear=0.5:1.5:3",
                      "--no-recording", "--no-cache"]) == 2
