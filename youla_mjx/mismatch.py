@@ -457,9 +457,10 @@ def identify_observers(nominal: CartPole, plant: MjxPlant, models, in_axes, expe
         f64 = lambda a: a.astype(jnp.float64) if jnp.issubdtype(a.dtype, jnp.floating) else a
         models = jax.tree.map(f64, models)
         K0 = jnp.asarray(dynamics.lqr_gain(nominal.phys))
-        data = identify_lib.collect(plant, models, K0, experiment, in_axes=in_axes)
-        if in_axes is None or not any(a == 0 for a in jax.tree.leaves(in_axes)):
-            data = jax.tree.map(lambda a: a[None], data) if data.y.ndim == 3 else data
+        batched = in_axes is not None and any(a == 0 for a in jax.tree.leaves(in_axes))
+        data = identify_lib.collect(plant, models, K0, experiment, in_axes=in_axes if batched else None)
+        if not batched:  # one model: one plant
+            data = jax.tree.map(lambda a: a[None], data)
         phys, sol = identify_lib.solve_many(nominal.phys, nominal.dt, data, horizon=experiment.horizon,
                                             max_steps=max_steps)
         phys = PhysParams(*(np.asarray(v, np.float64) for v in phys))
