@@ -449,24 +449,23 @@ def identify_observers(nominal: CartPole, plant: MjxPlant, models, in_axes, expe
     """Identify each true plant of ``models`` (stacked along ``in_axes`` as :func:`stack_models` makes them,
     or one model with ``in_axes`` None) from its own data (:func:`youla_mjx.identify.collect`: the nominal LQR
     loop of ``nominal`` with the ``experiment``'s multi-sine, on ``plant``), all five scales free, one vmapped
-    Levenberg-Marquardt solve (:func:`youla_mjx.identify.solve_many`), in float64. Along the direction the
+    Levenberg-Marquardt solve (:func:`youla_mjx.identify.solve_many`), in the process's precision (float64
+    resolves the scales far below float32's; a float32 process stays in float32, since MJX programs traced in
+    float32 cannot be reused inside a float64 context of the same process). Along the direction the
     data cannot identify (the common scaling of cart mass, pole mass, damping and gear) the fit keeps the
     nominal value, which gives the plant's dynamics. K is recomputed by LQR on each identified linearization
     (Section 4); the learned part of a policy is left as it is."""
-    with dynamics.x64():
-        f64 = lambda a: a.astype(jnp.float64) if jnp.issubdtype(a.dtype, jnp.floating) else a
-        models = jax.tree.map(f64, models)
-        K0 = jnp.asarray(dynamics.lqr_gain(nominal.phys))
-        batched = in_axes is not None and any(a == 0 for a in jax.tree.leaves(in_axes))
-        data = identify_lib.collect(plant, models, K0, experiment, in_axes=in_axes if batched else None)
-        if not batched:  # one model: one plant
-            data = jax.tree.map(lambda a: a[None], data)
-        phys, sol = identify_lib.solve_many(nominal.phys, nominal.dt, data, horizon=experiment.horizon,
-                                            max_steps=max_steps)
-        phys = PhysParams(*(np.asarray(v, np.float64) for v in phys))
-        log_s = np.asarray(sol.log_scales, np.float64)
-        steps, conv = np.asarray(sol.steps), np.asarray(sol.successful)
-        max_theta = np.max(np.abs(np.asarray(data.x[..., 2], np.float64)), axis=(1, 2))
+    K0 = jnp.asarray(dynamics.lqr_gain(nominal.phys))
+    batched = in_axes is not None and any(a == 0 for a in jax.tree.leaves(in_axes))
+    data = identify_lib.collect(plant, models, K0, experiment, in_axes=in_axes if batched else None)
+    if not batched:  # one model: one plant
+        data = jax.tree.map(lambda a: a[None], data)
+    phys, sol = identify_lib.solve_many(nominal.phys, nominal.dt, data, horizon=experiment.horizon,
+                                        max_steps=max_steps)
+    phys = PhysParams(*(np.asarray(v, np.float64) for v in phys))
+    log_s = np.asarray(sol.log_scales, np.float64)
+    steps, conv = np.asarray(sol.steps), np.asarray(sol.successful)
+    max_theta = np.max(np.abs(np.asarray(data.x[..., 2], np.float64)), axis=(1, 2))
     G = log_s.shape[0]
     ok = np.isfinite(log_s).all(axis=1) & np.isfinite(max_theta)
     Ks = np.repeat(np.asarray(dynamics.lqr_gain(nominal.phys), np.float64)[None], G, axis=0)
