@@ -492,7 +492,7 @@ def test_a_full_disk_while_writing_figures_names_the_file_and_keeps_the_old_ones
         out.mkdir()
         app.make_figures(out, summary([[4.0, 2.0, 1.0]]), {}, cartpole)  # the first run's figure
         before = snapshot(out / "figures")
-        assert list(before) == ["training_curves.png"]
+        assert sorted(before) == ["seed_distributions.png", "training_curves.png"]
 
         def results_on_a_full_disk(configs, cartpole_, out_, **kwargs):
             fill(fs)
