@@ -14,7 +14,7 @@ from youla_mjx import trainer
 ROW_KEYS = {"plant", "policy", "batch", "seeds", "epoch_s", "compile_s", "steps_per_s", "peak_mem_mb", "device"}
 
 
-@pytest.mark.parametrize("plant", ["analytic", "mjx"])
+@pytest.mark.parametrize("plant", ["analytic", pytest.param("mjx", marks=pytest.mark.slow)])  # mjx: ~45 s
 def test_epochs_after_the_first_reuse_the_compiled_chunk(cartpole, plant):
     cfg = trainer.TrainConfig(policy="residual_mlp", plant=plant, seeds=1, batch=2, epochs=6, chunk=2,
                               horizon_s=0.25, eval_batch=4, policy_kwargs=(("width", 8),))

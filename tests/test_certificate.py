@@ -114,14 +114,14 @@ def youla_draws():
     return out
 
 
-def margins(static, ctx, plant, form, batched=True, simulated=False):
-    """``(arrays, params) -> (margin, residual)``: ``jit([vmap](certificate.jacobian_fn))`` on the device, then
-    ``certificate.verdict`` on the host (numpy arrays; 0-d for one draw); ``simulated``: the margin of the
-    simulated map (``map_margin``) instead of the form's."""
+def margins(static, ctx, plant, form, batched=True):
+    """``(arrays, params, simulated=False) -> (margin, residual)``: ``jit([vmap](certificate.jacobian_fn))`` on
+    the device, then ``certificate.verdict`` on the host (numpy arrays; 0-d for one draw); ``simulated``: the
+    margin of the simulated map (``map_margin``) instead of the form's."""
     f = certificate.jacobian_fn(static, ctx, plant, form=form)
     f = jax.jit(jax.vmap(f, in_axes=(0, None)) if batched else f)
 
-    def g(arrays, params):
+    def g(arrays, params, simulated=False):
         _, margin, map_margin, residual = certificate.verdict(static, *f(arrays, params), form, plant.dt)
         return (map_margin if simulated else margin), residual
 
@@ -147,18 +147,19 @@ def analytic_margins(cartpole, analytic_margin_fns, youla_draws):
 
 
 @pytest.fixture(scope="module")
-def analytic_map_margins(cartpole, ctx, analytic_plants, youla_draws):
+def analytic_map_margins(cartpole, ctx, analytic_plants, youla_draws, analytic_margin_fns):
     """``{(name, how, bounded): (map_margin, residual)}``: the margin of the RK4 one-step map of the continuous
-    loop over the N_DRAWS draws, with the policy's mode bound at the loop's dt (``bounded``) and loosened 100x
-    (a context of dt / 100: the modes as Proposition 1 alone gives them)."""
+    loop over the N_DRAWS draws, with the policy's mode bound at the loop's dt (``bounded``: the compiled
+    functions of ``analytic_margin_fns``) and, for the extreme draws, loosened 100x (a context of dt / 100:
+    the modes as Proposition 1 alone gives them)."""
     out = {}
     for name in YOULA:
-        for bounded, c in ((True, ctx), (False, ctx._replace(dt=ctx.dt / 100))):
-            f = margins(youla_draws[name, WILD[0]][1], c, analytic_plants["continuous"], "continuous",
-                        simulated=True)
-            for how in WILD:
-                m, r = f(youla_draws[name, how][0], cartpole.phys)
-                out[name, how, bounded] = (np.asarray(m), np.asarray(r))
+        for how in WILD:
+            out[name, how, True] = analytic_margin_fns[name, "continuous"](youla_draws[name, how][0], cartpole.phys,
+                                                                             simulated=True)
+        loose = margins(youla_draws[name, WILD[0]][1], ctx._replace(dt=ctx.dt / 100), analytic_plants["continuous"],
+                        "continuous")
+        out[name, "extreme", False] = loose(youla_draws[name, "extreme"][0], cartpole.phys, simulated=True)
     return out
 
 
@@ -522,7 +523,7 @@ def test_empirical_decay_matches_margin_analytic(name, cartpole, ctx, analytic_p
     assert rate == pytest.approx(cert.decay_rate, rel=0.07)
 
 
-@pytest.mark.parametrize("name", ["youla_mad"] + [pytest.param(n, marks=pytest.mark.slow) for n in ("youla", "lqr")])
+@pytest.mark.parametrize("name", [pytest.param(n, marks=pytest.mark.slow) for n in ("youla_mad", "youla", "lqr")])
 def test_empirical_decay_matches_margin_mjx(name, cartpole, ctx, mjx_plant, mjx_margin_fns):
     """The same on the MJX true plant (sampled data)."""
     pl, params = mjx_plant

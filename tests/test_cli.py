@@ -252,6 +252,7 @@ def test_non_empty_folder_without_a_run_is_refused(tmp_path, capsys):
     assert snapshot(out) == {"notes.txt": hashlib.sha256(b"my thesis").hexdigest()}
 
 
+@pytest.mark.slow  # ~40 s; the trainer's own equality of one program and each class alone is in test_trainer
 def test_compare_in_one_program_gives_the_results_of_each_class_trained_alone(tmp_path, capsys):
     """`youla compare` trains its classes together (one program, the plant stepped once for all of them);
     every class's loss curves, evaluation and certificate are those of `youla train` of that class alone."""

@@ -66,6 +66,7 @@ def _final_losses(out):
     return [s["final_loss"] for s in summary["policies"]["residual_mlp"]["seeds"]]
 
 
+@pytest.mark.slow  # ~75 s; two processes coordinating a stop stay in the default suite
 def test_two_processes_train_like_one_and_only_process_0_writes(tmp_path):
     args = ARGS + ["--epochs", "4", "--eval-every", "2"]
     single = subprocess.run([sys.executable, "-m", "train.cli", *args, "--out", str(tmp_path / "single")],

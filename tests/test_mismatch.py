@@ -169,6 +169,7 @@ def sampled_lqr_margin(phys, dt, K):
     return float(np.log(np.max(np.abs(np.linalg.eigvals(J)))) / dt)
 
 
+@pytest.mark.slow  # ~45 s; the nominal point reproducing a run's own figures is checked by the mismatch CLI tests
 def test_all_scales_one_is_the_nominal_closed_loop(setup, cartpole):
     """At the nominal point the true loop is the Problem's nominal one (its certificate and held-out
     figures on ``Problem.nominal_params``), and for a Youla class it has the separation structure of the
@@ -286,6 +287,7 @@ def test_summary_of_each_observer_kind_is_judged_against_its_own_nominal_point()
         mismatch.summarize([r for r in rows if r["params"]["gear"] != 1.0], ["gear"], observer="identified")
 
 
+@pytest.mark.slow  # ~30 s; reading traced programs back is in the default suite in test_aot and test_cli
 def test_a_second_sweep_reads_its_traced_program_from_the_store(setup, rigid_cartpole):
     """A new runner of the same class on the setup's program store reads the traced sweep back instead of
     tracing it (most of a warm sweep), with the same rows; the key holds although ``mjx.Model`` puts memory

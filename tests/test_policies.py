@@ -325,7 +325,10 @@ def _fd_check(values, arrays, grads, rng, label):
 
 
 # residual_lstm_memoryless leaves some of its parameters unused by design (its own test below)
-VMAP_GRAD_CASES = [(name, "continuous") for name in LEARNABLE if name != "residual_lstm_memoryless"] + [
+# the default suite checks one class of each kind (Youla + MAD, MLP, LSTM); the others in the slow suite
+VMAP_GRAD_CASES = [(name, "continuous") if name in ("youla_mad", "mlp", "residual_lstm")
+                   else pytest.param(name, "continuous", marks=pytest.mark.slow)
+                   for name in LEARNABLE if name != "residual_lstm_memoryless"] + [
     ("youla_mad", "sampled"), pytest.param("youla", "sampled", marks=pytest.mark.slow)]
 
 
