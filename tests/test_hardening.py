@@ -98,15 +98,20 @@ def spawn(argv, out: Path, log: Path) -> subprocess.Popen:
         return subprocess.Popen(cmd, cwd=REPO, env=ENV, stdout=subprocess.DEVNULL, stderr=fh)
 
 
-def wait_for_file(path: Path, proc: subprocess.Popen, timeout=300.0):
+def _wait_until(done, what: str, proc: subprocess.Popen, timeout: float, detail=lambda: ""):
+    """Poll ``done()`` until it holds; fail when ``proc`` ends first or after ``timeout`` s (killing it)."""
     t0 = time.monotonic()
-    while not path.exists():
+    while not done():
         if proc.poll() is not None:
-            raise AssertionError(f"the run ended (rc {proc.returncode}) before {path} appeared")
+            raise AssertionError(f"the run ended (rc {proc.returncode}) before {what}{detail()}")
         if time.monotonic() - t0 > timeout:
             proc.kill()
-            raise AssertionError(f"{path} did not appear within {timeout} s")
+            raise AssertionError(f"no {what} within {timeout} s")
         time.sleep(0.02)
+
+
+def wait_for_file(path: Path, proc: subprocess.Popen, timeout=300.0):
+    _wait_until(path.exists, f"{path}", proc, timeout)
 
 
 def loss_rows(rrd: Path, policy="mlp", seed=0) -> int:
@@ -254,14 +259,7 @@ def test_a_signal_that_ends_the_run_does_so_at_once_inside_a_long_compiled_call(
 
 
 def wait_for_line(log: Path, text: str, proc: subprocess.Popen, timeout=300.0):
-    t0 = time.monotonic()
-    while text not in log.read_text():
-        if proc.poll() is not None:
-            raise AssertionError(f"the run ended (rc {proc.returncode}) before '{text}':\n{log.read_text()}")
-        if time.monotonic() - t0 > timeout:
-            proc.kill()
-            raise AssertionError(f"no '{text}' within {timeout} s")
-        time.sleep(0.02)
+    _wait_until(lambda: text in log.read_text(), f"'{text}'", proc, timeout, lambda: f":\n{log.read_text()}")
 
 
 @pytest.mark.slow  # a process start and a compile; the default suite has the case through a compiled loop above
