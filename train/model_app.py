@@ -6,8 +6,8 @@ LQR gain K (u = K (x - x*)) and the eigenvalues of A + B K, and x_dot = f(x) + g
 
     {"model", "state", "x", "u", "xdot", "A", "B", "K", "eig"}      # eig: [[re, im], ...]
 
-Bad input (an unsupported MJCF, a wrong number of values) raises ``ValueError`` with one line naming the
-field; the CLI exits with code 2.
+Bad input (an unsupported MJCF, one without a ``tip`` site, a wrong number of values) raises ``ValueError``
+with one line naming the field; the CLI exits with code 2.
 """
 
 from __future__ import annotations
@@ -18,6 +18,7 @@ import math
 from pathlib import Path
 
 import jax.numpy as jnp
+import mujoco
 import numpy as np
 
 from youla_mjx import derived, dynamics, model
@@ -28,7 +29,7 @@ class Args:
     """The model an MJCF defines: state layout, equilibrium, linearization, LQR gain, and f(x) + g(x) u."""
 
     model: Path | None = None
-    """MJCF file (default models/cartpole.xml): hinge and slide joints, motor actuators."""
+    """MJCF file (default models/cartpole.xml): hinge and slide joints, motor actuators, a site named tip."""
     x: str | None = None
     """State at which to evaluate x_dot, comma-separated in the printed layout (default: the equilibrium)."""
     u: str | None = None
@@ -65,6 +66,9 @@ def run(args: Args) -> dict:
         model.check_numbers(mj, path)
         with dynamics.x64():
             d = derived.derive(mj, path, keyframe=args.keyframe)
+            if mujoco.mj_name2id(mj, mujoco.mjtObj.mjOBJ_SITE, model.TIP_SITE) < 0:  # the task's tip
+                raise model.ModelError(f"{path}: missing site named '{model.TIP_SITE}' (the point whose path "
+                                       "the task's cost scores)")
             x = _values(args.x, len(d.state_names), "x", d.x_star)  # checked before anything compiles
             u = _values(args.u, d.nu, "u", np.zeros(d.nu))
             A, B = derived.linearize(d)
