@@ -109,14 +109,14 @@ def test_linearization_against_finite_differences(dp):
 
     A, B = derived.linearize(d)
     fd = _richardson(field, np.zeros(7), 1e-3)
-    np.testing.assert_allclose(A, fd[:, :6], rtol=1e-8, atol=1e-8)
-    np.testing.assert_allclose(B, fd[:, 6:], rtol=1e-8, atol=1e-8)
+    np.testing.assert_allclose(A, fd[:, :6], rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(B, fd[:, 6:], rtol=1e-9, atol=1e-9)
     xs, us = _states(4, seed=1)
     for x, u in zip(xs, us):
         jx, ju = (np.asarray(j) for j in d.jacobians(jnp.asarray(x), jnp.asarray(u)))  # compiled by linearize
         fd = _richardson(field, np.concatenate([x, u]), 1e-3)
-        np.testing.assert_allclose(jx, fd[:, :6], rtol=1e-8, atol=1e-8)
-        np.testing.assert_allclose(ju, fd[:, 6:], rtol=1e-8, atol=1e-8)
+        np.testing.assert_allclose(jx, fd[:, :6], rtol=1e-9, atol=1e-9)
+        np.testing.assert_allclose(ju, fd[:, 6:], rtol=1e-9, atol=1e-9)
 
 
 def test_youla_model_json_is_a_stable_loop(dp, capsys):
