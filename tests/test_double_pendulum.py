@@ -53,8 +53,9 @@ def _moment(mj):
 
 
 def test_layout_and_geometry(dp):
-    """The state layout, and the task geometry the README states: at the equilibrium (qpos0, both links up)
-    the tip site is the goal site, and the tip coincides with the second link's point mass."""
+    """The state layout, and the geometry models/README.md states: at the equilibrium (qpos0, both links up)
+    the tip site is the goal site and coincides with the second link's point mass; the tip's position in
+    the state; two obstacles of one radius."""
     mj, d = dp
     assert d.state_names == ("slider", "hinge1", "hinge2", "slider_dot", "hinge1_dot", "hinge2_dot")
     assert d.joint_kinds == ("slide", "hinge", "hinge") and d.nu == 1
@@ -67,6 +68,13 @@ def test_layout_and_geometry(dp):
     np.testing.assert_allclose(data.site_xpos[tip], data.site_xpos[goal], atol=1e-15)
     np.testing.assert_allclose(data.xipos[link2], data.site_xpos[tip], atol=1e-15)
     assert data.site_xpos[tip][2] > 0  # both links up
+    # hinge2 is relative to link1: tip = (p + L1 sin th1 + L2 sin(th1 + th2), L1 cos th1 + L2 cos(th1 + th2))
+    L1, L2 = float(mj.body_pos[link2][2]), float(mj.site_pos[tip][2])
+    for p, th1, th2 in _states(8, seed=2)[0][:, :3]:
+        data.qpos[:] = p, th1, th2
+        mujoco.mj_kinematics(mj, data)
+        want = [p + L1 * np.sin(th1) + L2 * np.sin(th1 + th2), 0.0, L1 * np.cos(th1) + L2 * np.cos(th1 + th2)]
+        np.testing.assert_allclose(data.site_xpos[tip], want, atol=1e-14)
     obstacles = [i for i in range(mj.nsite) if model.OBSTACLE_SITE_PATTERN.match(mj.site(i).name)]
     assert len(obstacles) == 2 and len({float(mj.site_size[i][0]) for i in obstacles}) == 1
 
