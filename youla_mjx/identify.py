@@ -63,23 +63,32 @@ RCOND = 1e-8  # a singular value of J_perp below RCOND x the largest: a directio
 LSMR_STEPS = 1000  # iterations of each inner linear solve
 MJMINVAL = 1e-15  # MuJoCo's smallest mass or inertia of a moving body
 NULL_TOL = 1e-6  # a parameter whose unit vector has a larger component in such a direction is not identified
+MAX_STEPS = 200  # Levenberg-Marquardt steps of a fit at most
 
 
 @dataclasses.dataclass(frozen=True)
 class Experiment:
-    """The identification experiment (module docstring). Times in s, frequencies in Hz, ``amplitude`` the
-    RMS of the multi-sine in units of u, ``x0_std`` the spread of (p, p_dot, th, th_dot) at t = 0 in SI
-    units, ``noise`` the standard deviation of the measurement noise on every state component."""
+    """The identification experiment (module docstring): closed-loop episodes of the nominal LQR loop with a
+    multi-sine excitation, measured with noise."""
 
     episodes: int = 8
+    """Closed-loop episodes, each from its own initial state with its own multi-sine."""
     duration_s: float = 4.0
+    """Length of each episode [s]."""
     horizon: int = 20
+    """Steps of each prediction window."""
     amplitude: float = 1.0
+    """RMS of the multi-sine excitation (units of u)."""
     band_hz: tuple[float, float] = (0.1, 3.0)
+    """Frequency band (LO, HI) [Hz] of the multi-sine; HI below the Nyquist frequency."""
     n_sines: int = 8
+    """Sines of the multi-sine, their frequencies log-spaced over the band."""
     x0_std: tuple[float, float, float, float] = (0.1, 0.1, 0.05, 0.1)
+    """Spread of (p, p_dot, theta, theta_dot) at t = 0 (SI units)."""
     noise: float = 0.0
+    """Standard deviation of the measurement noise on every state component (SI units)."""
     seed: int = 0
+    """Seed of the initial states, the multi-sines' phases and the noise."""
 
     def n_steps(self, dt: float) -> int:
         return int(round(self.duration_s / dt))
@@ -251,7 +260,7 @@ class Solution(NamedTuple):
     successful: jnp.ndarray  # bool: optimistix reported success (not max_steps, not a failed solve)
 
 
-def solve(problem: Problem, Y, U, *, max_steps: int = 200, rtol: float = 1e-10, atol: float = 1e-12) -> Solution:
+def solve(problem: Problem, Y, U, *, max_steps: int = MAX_STEPS, rtol: float = 1e-10, atol: float = 1e-12) -> Solution:
     """Levenberg-Marquardt from the nominal scales and the measured window starts (traceable, vmaps).
 
     Each step's damped linear least-squares problem is solved matrix-free by LSMR (``lineax``), through the
@@ -363,7 +372,7 @@ _jacobians_jit = jax.jit(jacobians, static_argnums=0)
 
 
 def fit(nominal: PhysParams, dt: float, data: Data, *, horizon: int, fixed: Mapping[str, float] = (),
-        max_steps: int = 200) -> Identified:
+        max_steps: int = MAX_STEPS) -> Identified:
     """Identify the scales from one plant's :class:`Data` (module docstring). ``nominal``: the observer's
     nominal parameters (scales are relative to them); ``fixed``: ``{name: scale}`` held, not fitted."""
     problem = make_problem(nominal, dt, fixed)
@@ -373,7 +382,7 @@ def fit(nominal: PhysParams, dt: float, data: Data, *, horizon: int, fixed: Mapp
 
 
 def solve_many(nominal: PhysParams, dt: float, data: Data, *, horizon: int, fixed: Mapping[str, float] = (),
-               max_steps: int = 200) -> tuple[PhysParams, Solution]:
+               max_steps: int = MAX_STEPS) -> tuple[PhysParams, Solution]:
     """The Levenberg-Marquardt fit of G plants at once (``data`` with a leading axis G, e.g. from
     :func:`collect` with ``in_axes``), without :func:`analyse`: ``(phys, solution)`` with every field of the
     identified ``phys`` and of the :class:`Solution` of shape ``(G, ...)`` (traced arrays). Along a
@@ -386,7 +395,7 @@ def solve_many(nominal: PhysParams, dt: float, data: Data, *, horizon: int, fixe
 
 
 def fit_many(nominal: PhysParams, dt: float, data: Data, *, horizon: int, fixed: Mapping[str, float] = (),
-             max_steps: int = 200) -> list[Identified]:
+             max_steps: int = MAX_STEPS) -> list[Identified]:
     """:func:`fit` for G plants at once (``data`` with a leading axis G, e.g. from :func:`collect` with
     ``in_axes``): one compiled, vmapped solve (:func:`solve_many`), then :func:`analyse` of each."""
     problem = make_problem(nominal, dt, fixed)

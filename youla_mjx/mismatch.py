@@ -445,7 +445,7 @@ class Observers:
 
 
 def identify_observers(nominal: CartPole, plant: MjxPlant, models, in_axes, experiment, *,
-                       max_steps: int = 200) -> Observers:
+                       max_steps: int = identify_lib.MAX_STEPS) -> Observers:
     """Identify each true plant of ``models`` (stacked along ``in_axes`` as :func:`stack_models` makes them,
     or one model with ``in_axes`` None) from its own data (:func:`youla_mjx.identify.collect`: the nominal LQR
     loop of ``nominal`` with the ``experiment``'s multi-sine, on ``plant``), all five scales free, one vmapped

@@ -53,29 +53,53 @@ class TrainConfig:
     """Everything that determines a training run (the resolved config is written beside checkpoints)."""
 
     policy: str = "youla_mad"
-    plant: str = "analytic"           # analytic | mjx
-    preset: str = "paper"             # paper | reference
+    """Policy class (youla_mjx.policies.POLICIES)."""
+    plant: str = "analytic"
+    """analytic (RK4 neural ODE, the paper's setup) or mjx (MuJoCo MJX true plant, sampled data)."""
+    preset: str = "paper"
+    """paper (Section 4 weights, fresh initial states every epoch) or reference (the paper's public code)."""
     seeds: int = 5
+    """Independently initialized seeds, trained together (vmapped)."""
     epochs: int = 300
+    """Training epochs: one batch of rollouts and one Adam update per seed each."""
     lr: float = 5e-3
+    """Adam learning rate."""
     batch: int = 16
+    """Rollouts per seed and epoch."""
     eval_every: int = 50
+    """Epochs between held-out evaluations."""
     eval_batch: int = 256
+    """Held-out initial states (one fixed set for every class and seed)."""
     horizon_s: float = 5.0
-    goal_factor: int = 4              # goal judged on a rollout goal_factor x the training horizon
+    """Training horizon T [s] (the paper: 5 s = 200 samples); the goal is judged on goal_factor T."""
+    goal_factor: int = 4
+    """The goal is judged on a rollout goal_factor x the training horizon."""
     x0_mean: tuple[float, ...] = (-2.0, 0.0, 0.0, 0.0)
+    """Mean of the initial states (p, p_dot, theta, theta_dot)."""
     x0_std: float = 0.05
-    weights: tuple[float, float, float, float] | None = None  # (state, obstacle, control, terminal) override
+    """Standard deviation of every initial-state component."""
+    weights: tuple[float, float, float, float] | None = None
+    """Cost weights (state, obstacle, control, terminal); None: the preset's."""
     seed: int = 0
-    chunk: int = 10                   # epochs per compiled call (progress/checkpoint granularity)
+    """Base PRNG seed of initialization, batches and the held-out set."""
+    chunk: int = 10
+    """Epochs per compiled call (progress/checkpoint granularity)."""
     remat: bool = False
-    randomize: tuple[tuple[str, float, float], ...] = ()  # domain randomization: (name, lo, hi) scale ranges
+    """jax.checkpoint over rollout steps (less memory, more compute)."""
+    randomize: tuple[tuple[str, float, float], ...] = ()
+    """Domain randomization of the MJX true plant: (name, lo, hi) scale ranges, at most one per plant parameter."""
     randomize_pool: int = 256
+    """Randomized true plants drawn once; every rollout of an epoch samples one of them."""
     policy_kwargs: tuple[tuple[str, int | float], ...] = ()
+    """(name, value) keyword arguments of the policy's constructor (default: the paper's sizes)."""
     debug_nans: bool = False
-    clip_norm: float | None = None    # clip each seed's gradient to this global norm before Adam (None: off)
-    divergence_bound: float = DIVERGENCE_BOUND  # rollouts freeze once |x| leaves this bound (rollout.rollout)
-    unroll: int = 1                   # rollout steps per compiled loop iteration (lax.scan unroll; same results)
+    """Report the first time step and state at which a rollout or its gradient stopped being finite."""
+    clip_norm: float | None = None
+    """Clip each seed's gradient to this global norm before Adam (None: off; helps with randomize)."""
+    divergence_bound: float = DIVERGENCE_BOUND
+    """A rollout whose state leaves |x| <= this bound is frozen there and counted as diverged (rollout.rollout)."""
+    unroll: int = 1
+    """Rollout steps per loop iteration (lax.scan unroll): same results, longer compile; for GPUs (benchmarks.md)."""
 
     def cost_weights(self) -> CostWeights:
         return CostWeights(*self.weights) if self.weights is not None else cost.PRESETS[self.preset]
@@ -105,11 +129,16 @@ class TrainConfig:
         if self.weights is not None and (len(self.weights) != 4 or not all(
                 math.isfinite(v) and v >= 0 for v in self.weights)):
             raise ValueError(f"weights: must be 4 finite numbers >= 0, got {self.weights!r}")
-        for item in self.randomize:
+        for i, item in enumerate(self.randomize):
             if len(item) != 3:
                 raise ValueError(f"randomize: entries are (name, lo, hi), got {item!r}")
             name, lo, hi = item
-            plant_lib.check_scales({name: [lo, hi]})
+            if name in (other[0] for other in self.randomize[:i]):
+                raise ValueError(f"randomize: '{name}' is given twice")
+            try:
+                plant_lib.check_scales({name: [lo, hi]})
+            except ValueError as err:
+                raise ValueError(f"randomize: {err}") from None
             if lo > hi:
                 raise ValueError(f"randomize: {name}={lo}:{hi} has lo > hi")
         if self.clip_norm is not None and not (isinstance(self.clip_norm, (int, float))
