@@ -47,7 +47,8 @@ from pathlib import Path
 from typing import Optional
 
 from train import runio
-from train.cli import CACHE_MAX_MB
+from train.cli import MATMUL_PRECISION, Cache, CacheArgs
+from youla_mjx.trainer import TrainConfig
 
 REPO = Path(__file__).resolve().parents[1]
 SHARDING_MODES = ("auto", "none", "seeds", "batch", "replicated")
@@ -57,24 +58,28 @@ SHARDING_MODES = ("auto", "none", "seeds", "batch", "replicated")
 class Args:
     """Time one training epoch (forward + backward + update, all seeds) per batch size."""
 
-    plant: str = "analytic"
+    plant: str = TrainConfig.plant
     """analytic (RK4 neural ODE) or mjx (MuJoCo MJX true plant)."""
     policy: str = "youla"
     """Policy class, or comma-separated classes trained together in one program (as `youla compare` does)."""
     batch: str = "16"
     """Batch sizes (rollouts per seed), comma-separated: 16,256,4096."""
     seeds: int = 1
+    """Seeds trained together (vmapped)."""
     epochs: int = 10
     """Timed epochs per batch size (after one warm-up epoch)."""
     out: Optional[Path] = None
     """JSON file for the rows (default: print the table only)."""
-    remat: bool = False
+    remat: bool = TrainConfig.remat
     """jax.checkpoint over rollout steps."""
-    unroll: int = 1
+    unroll: int = TrainConfig.unroll
     """Rollout steps per compiled loop iteration (lax.scan unroll)."""
-    horizon_s: float = 5.0
-    preset: str = "paper"
-    matmul_precision: str = "highest"
+    horizon_s: float = TrainConfig.horizon_s
+    """Rollout horizon T [s] of the timed epochs."""
+    preset: str = TrainConfig.preset
+    """Cost weights and initial-state sampling of youla_mjx.trainer.TrainConfig (paper or reference)."""
+    matmul_precision: str = MATMUL_PRECISION
+    """highest, high or default."""
     x64: bool = False
     """Run in float64."""
     cache_test: bool = False
@@ -82,16 +87,31 @@ class Args:
     grad_check: bool = False
     """Also compare float32 (highest and default matmul precision) with float64 gradients."""
     grad_batch: int = 64
+    """Rollouts of the --grad-check gradients."""
     sharding: str = "auto"
     """auto (seeds, else batch, over all devices), none (one device), seeds, batch or replicated."""
     distributed: bool = False
-    """Multi-host: jax.distributed.initialize() first (SLURM/Open MPI/k8s detected; else JAX_COORDINATOR_ADDRESS,
-    YOULA_NUM_PROCESSES, YOULA_PROCESS_ID); only process 0 writes --out."""
-    cache_dir: Optional[Path] = None
-    no_cache: bool = False
-    cache_max_mb: int = CACHE_MAX_MB
-    """Size limit (MiB) of the compilation cache and, separately, of its traced programs; 0: no limit."""
+    """Multi-host: jax.distributed.initialize() first (docs/benchmarks.md, 'Several hosts'); process 0 writes --out."""
     model: Optional[Path] = None
+    """Another MJCF (default models/cartpole.xml)."""
+    cache: CacheArgs = Cache()
+
+
+def args_dict(a: Args) -> dict:
+    """The flags' values as one flat JSON object (paths as strings; the cache's fields beside the others)."""
+    flat = {**{f.name: getattr(a, f.name) for f in dataclasses.fields(Args) if f.name != "cache"},
+            **dataclasses.asdict(a.cache)}
+    return {k: (str(v) if isinstance(v, Path) else v) for k, v in flat.items()}
+
+
+def train_config(a: Args, batch: int, epochs: int):
+    """The TrainConfig of one batch size's timed program: the library's defaults but for the flags' fields,
+    ``epochs`` in all and one epoch per compiled call."""
+    from train.app import parse_policies
+
+    return TrainConfig(policy=parse_policies(a.policy, "policy")[0], plant=a.plant, preset=a.preset, seeds=a.seeds,
+                       epochs=epochs, batch=batch, horizon_s=a.horizon_s, chunk=1, remat=a.remat,
+                       unroll=a.unroll).validate()
 
 
 def parse_batches(text: str) -> list[int]:
@@ -189,10 +209,7 @@ def build(a: Args, batch: int, cartpole, epochs_total: int):
     from youla_mjx import sharding, trainer
 
     policies = parse_policies(a.policy, "policy")
-    cfg = trainer.TrainConfig(policy=policies[0], plant=a.plant, preset=a.preset, seeds=a.seeds,
-                              epochs=epochs_total, batch=batch, horizon_s=a.horizon_s, chunk=1,
-                              remat=a.remat, unroll=a.unroll).validate()
-    problem = trainer.Problem(cfg, cartpole)
+    problem = trainer.Problem(train_config(a, batch, epochs_total), cartpole)
     plan = None
     if a.sharding != "none":
         plan = sharding.plan(a.seeds, batch, mode=None if a.sharding == "auto" else a.sharding)
@@ -284,9 +301,9 @@ def _compile_child(spec: dict) -> dict:
 
     from train.cli import setup_jax
 
-    info = setup_jax(cache_dir=Path(spec["cache_dir"]), no_cache=False, matmul_precision=spec["matmul_precision"],
+    info = setup_jax(cache=Cache(cache_dir=Path(spec["cache_dir"])), matmul_precision=spec["matmul_precision"],
                      x64=spec["x64"])
-    a = Args(**{k: v for k, v in spec["args"].items() if k in {f.name for f in dataclasses.fields(Args)}})
+    a = Args(**{k: v for k, v in spec["args"].items() if k in {f.name for f in dataclasses.fields(Args)} - {"cache"}})
     a.sharding = "none"
     from youla_mjx import model as model_lib, trainer
 
@@ -310,7 +327,7 @@ def cache_test(a: Args, batch: int) -> dict:
     """Cold and warm compile of one configuration: two fresh processes, one empty persistent cache."""
     with tempfile.TemporaryDirectory(prefix="youla_cache_") as d:
         spec = {"cache_dir": d, "matmul_precision": a.matmul_precision, "x64": a.x64, "batch": batch,
-                "args": {k: (str(v) if isinstance(v, Path) else v) for k, v in dataclasses.asdict(a).items()}}
+                "args": args_dict(a)}
         cold = _run_child("_compile_child", spec)
         warm = _run_child("_compile_child", spec)
         n_files = sum(1 for _ in Path(d).rglob("*") if _.is_file())
@@ -431,8 +448,7 @@ def run(a: Args) -> None:
         from youla_mjx.sharding import initialize_distributed
 
         dist = initialize_distributed()
-    jax_info = setup_jax(cache_dir=a.cache_dir, no_cache=a.no_cache, cache_max_mb=a.cache_max_mb,
-                         matmul_precision=a.matmul_precision, x64=a.x64)
+    jax_info = setup_jax(cache=a.cache, matmul_precision=a.matmul_precision, x64=a.x64)
     jax_info["distributed"] = dist
     from train.app import versions
     from youla_mjx import model as model_lib
@@ -441,7 +457,7 @@ def run(a: Args) -> None:
 
     cartpole = model_lib.load(a.model) if a.model else model_lib.load()
     sizes.n_steps(a.horizon_s, cartpole.dt)  # bad input, refused before any row (a row's error is a measurement)
-    doc = {"args": {k: (str(v) if isinstance(v, Path) else v) for k, v in dataclasses.asdict(a).items()},
+    doc = {"args": args_dict(a),
            "jax_setup": jax_info, "versions": versions(), "rows": []}
 
     import jax

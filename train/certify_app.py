@@ -59,13 +59,11 @@ class CertifyArgs:
     plant: str = "analytic"
     """True plant: analytic (the input-affine model) or mjx (MuJoCo MJX of the MJCF)."""
     form: str | None = None
-    """continuous or sampled; default continuous on the analytic plant (sampled for an LSTM in the loop),
-    sampled on mjx."""
+    """continuous or sampled (default: continuous on the analytic plant but for an LSTM, sampled on mjx)."""
     seed: int = 0
     """Draw i is initialized from fold_in(PRNGKey(seed), i)."""
     model: Path | None = None
-    """MJCF of the cart-pole, the true plant (default models/cartpole.xml); the observer uses its nominal
-    parameters unless --observer-model is given."""
+    """MJCF of the true plant (default models/cartpole.xml), also the observer's unless --observer-model."""
     observer_model: Path | None = None
     """MJCF whose analytic model the observer and K use (e.g. an identified.xml); default: --model's."""
 

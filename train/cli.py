@@ -14,7 +14,6 @@ Bad input exits with code 2 and one line naming the field and the allowed values
 from __future__ import annotations
 
 import dataclasses
-import math
 import os
 import sys
 import tempfile
@@ -24,8 +23,26 @@ from typing import Annotated, Optional, Union
 
 import tyro
 
+from youla_mjx.trainer import TrainConfig
+
 QUICK = dict(seeds=2, epochs=30, eval_every=15, eval_batch=64)
 CACHE_MAX_MB = 2048  # default size limit of the compilation cache and, separately, of its program store
+MATMUL_PRECISION = "highest"
+
+
+@dataclasses.dataclass(frozen=True)
+class Cache:
+    """JAX's persistent compilation cache, and the traced programs kept in it."""
+
+    cache_dir: Optional[Path] = None
+    """The cache's folder (default $YOULA_CACHE_DIR, else ~/.cache/youla_mjx/jax)."""
+    cache: bool = True
+    """Use the cache (--no-cache: every program compiles anew)."""
+    cache_max_mb: int = CACHE_MAX_MB
+    """Size limit (MiB) of the compilation cache and, separately, of its traced programs (LRU); 0: no limit."""
+
+
+CacheArgs = Annotated[Cache, tyro.conf.OmitArgPrefixes]
 
 
 def usable_cache(cache_dir: Optional[Path]) -> Optional[Path]:
@@ -47,11 +64,10 @@ def usable_cache(cache_dir: Optional[Path]) -> Optional[Path]:
     return cache
 
 
-def setup_jax(*, cache_dir: Optional[Path], no_cache: bool, matmul_precision: str, x64: bool = False,
-              distributed: bool = False, cache_max_mb: int = CACHE_MAX_MB) -> dict:
+def setup_jax(*, cache: Cache, matmul_precision: str, x64: bool = False, distributed: bool = False) -> dict:
     """Process-wide JAX settings of the CLI: persistent compilation cache, matmul precision, float64.
 
-    ``cache_max_mb``: size limit of the compilation cache (JAX evicts the least recently used programs;
+    ``cache.cache_max_mb``: size limit of the compilation cache (JAX evicts the least recently used programs;
     it needs the ``filelock`` package, without which the cache is left unlimited with one warning) and,
     separately, of the traced-program store in it (``runio.program_store``); ``0``: no limit."""
     import jax
@@ -60,8 +76,8 @@ def setup_jax(*, cache_dir: Optional[Path], no_cache: bool, matmul_precision: st
 
     if matmul_precision not in ("highest", "high", "default"):
         raise ValueError(f"matmul_precision: unknown '{matmul_precision}' (allowed: highest, high, default)")
-    if cache_max_mb < 0:
-        raise ValueError(f"cache_max_mb: must be >= 0 MiB (0: no limit), got {cache_max_mb}")
+    if cache.cache_max_mb < 0:
+        raise ValueError(f"cache_max_mb: must be >= 0 MiB (0: no limit), got {cache.cache_max_mb}")
     if distributed:  # before any other JAX work; the coordinator/process settings come from the environment
         from youla_mjx.sharding import initialize_distributed
 
@@ -69,15 +85,16 @@ def setup_jax(*, cache_dir: Optional[Path], no_cache: bool, matmul_precision: st
     jax.config.update("jax_default_matmul_precision", matmul_precision)
     if x64:
         jax.config.update("jax_enable_x64", True)
-    cache = None if no_cache else usable_cache(cache_dir)
-    if cache is not None:
-        jax.config.update("jax_compilation_cache_dir", str(cache))
+    cache_max_mb = cache.cache_max_mb
+    folder = usable_cache(cache.cache_dir) if cache.cache else None
+    if folder is not None:
+        jax.config.update("jax_compilation_cache_dir", str(folder))
         # every program, the small ones of eager setup included: a warm start then reads the ~185 op
         # programs that building a problem and its initial parameters compile instead of compiling them
         # again (docs/benchmarks.md, "Compile time and warm starts")
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
         jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
-    limited = cache is not None and cache_max_mb > 0
+    limited = folder is not None and cache_max_mb > 0
     xla_limited = False
     if limited:
         try:
@@ -86,149 +103,144 @@ def setup_jax(*, cache_dir: Optional[Path], no_cache: bool, matmul_precision: st
             print("youla: the 'filelock' package is missing, so the compilation cache has no size limit "
                   "(pip install filelock); the traced-program store keeps its limit", file=sys.stderr)
         else:
-            runio.add_cache_access_times(cache)
+            runio.add_cache_access_times(folder)
             jax.config.update("jax_compilation_cache_max_size", cache_max_mb * 2**20)
             xla_limited = True
     # the limit as it applies: the program store always keeps it, XLA's cache only with filelock
-    return {"compilation_cache": str(cache) if cache else None, "matmul_precision": matmul_precision,
+    return {"compilation_cache": str(folder) if folder else None, "matmul_precision": matmul_precision,
             "x64": x64, "cache_max_mb": cache_max_mb if limited else None,
             "xla_cache_limited": xla_limited}
+
+
+def _scale_range(args: list[str]) -> tuple[str, float, float]:
+    """One ``--randomize NAME=LO:HI`` as ``(name, lo, hi)`` (its values are checked by TrainConfig.validate)."""
+    (item,) = args
+    name, sep, rng = item.partition("=")
+    lo, sep2, hi = rng.partition(":")
+    try:
+        lo_f, hi_f = float(lo), float(hi)
+    except ValueError:
+        sep2 = ""
+    if not sep or not sep2 or not name.strip():
+        raise ValueError(f"expected NAME=LO:HI (e.g. pole_mass=0.5:1.5), got '{item}'")
+    return name.strip(), lo_f, hi_f
+
+
+_SCALE_RANGE = tyro.constructors.PrimitiveConstructorSpec(
+    nargs=1, metavar="NAME=LO:HI", instance_from_str=_scale_range,
+    is_instance=lambda v: isinstance(v, tuple) and len(v) == 3,
+    str_from_instance=lambda v: [f"{v[0]}={v[1]:g}:{v[2]:g}"])
+
+
+@dataclasses.dataclass(frozen=True)
+class Training(TrainConfig):
+    """Training (youla_mjx.trainer.TrainConfig: its fields and defaults)."""
+
+    # The fields whose flags are not tyro's own reading of them (docstrings and defaults stay TrainConfig's).
+    # --randomize NAME=LO:HI, once per parameter:
+    randomize: Annotated[tuple[Annotated[tuple[str, float, float], _SCALE_RANGE], ...],
+                         tyro.conf.UseAppendAction] = TrainConfig.randomize
+    # one weight at a time, over the preset's: --w-state, --w-obstacle, --w-control, --w-terminal (RunArgs)
+    weights: tyro.conf.Suppress[Optional[tuple[float, float, float, float]]] = TrainConfig.weights
+    # no flag: every class trains at its paper size
+    policy_kwargs: tyro.conf.Suppress[tuple[tuple[str, Union[int, float]], ...]] = TrainConfig.policy_kwargs
+
+    def config(self, **changes) -> TrainConfig:
+        """The TrainConfig of these fields, with ``changes``."""
+        fields = {f.name: getattr(self, f.name) for f in dataclasses.fields(TrainConfig)}
+        return TrainConfig(**{**fields, **changes})
+
+
+@dataclasses.dataclass(frozen=True)
+class CompareTraining(Training):
+    """Training of every class (youla_mjx.trainer.TrainConfig: its fields and defaults)."""
+
+    policy: tyro.conf.Suppress[str] = TrainConfig.policy  # --policies
 
 
 @dataclasses.dataclass
 class RunArgs:
     """Options shared by `train` and `compare`."""
 
-    plant: str = "analytic"
-    """analytic (RK4 neural ODE, the paper's setup) or mjx (MuJoCo MJX true plant, sampled data)."""
-    preset: str = "paper"
-    """paper (Section 4 weights, fresh initial states every epoch) or reference (the paper's public code)."""
-    seeds: int = 5
-    epochs: int = 300
     out: Path = Path("runs/latest")
     """Output folder; re-running with the same folder resumes the run there."""
-    lr: float = 5e-3
-    batch: int = 16
-    eval_every: int = 50
-    eval_batch: int = 256
-    horizon_s: float = 5.0
-    """Training horizon T [s] (the paper: 5 s = 200 samples); the goal is judged on 4 T."""
     model: Optional[Path] = None
     """Another MJCF (default models/cartpole.xml)."""
     w_state: Optional[float] = None
-    """Cost weight gamma_1 (default: the preset's)."""
+    """Cost weight gamma_1 of the state (default: the preset's)."""
     w_obstacle: Optional[float] = None
+    """Cost weight gamma_2 of the obstacles (default: the preset's)."""
     w_control: Optional[float] = None
+    """Cost weight gamma_3 of the control (default: the preset's)."""
     w_terminal: Optional[float] = None
-    randomize: Annotated[tuple[str, ...], tyro.conf.UseAppendAction] = ()
-    """Domain randomization of the MJX true plant: NAME=LO:HI scale ranges (pole_mass, pole_length, ...)."""
-    seed: int = 0
-    chunk: int = 10
-    """Epochs per compiled call."""
-    remat: bool = False
-    """jax.checkpoint over rollout steps (less memory, more compute)."""
-    unroll: int = 1
-    """Rollout steps per compiled loop iteration (lax.scan unroll): same results, longer compile; meant for
-    the GPU's per-step launch latency (slower on the CPU; docs/benchmarks.md)."""
-    clip_norm: Optional[float] = None
-    """Clip each seed's gradient to this global norm before Adam (off by default; helps --randomize)."""
-    divergence_bound: float = 1e3
-    """A rollout whose state leaves |x| <= this bound is frozen there and counted as diverged."""
-    debug_nans: bool = False
-    """Report the first time step and state at which a rollout or its gradient stopped being finite."""
+    """Cost weight gamma_T of the terminal state (default: the preset's)."""
     quick: bool = False
     """Short run: 2 seeds x 30 epochs, eval every 15 on 64 states (overrides those four flags)."""
-    cache_dir: Optional[Path] = None
-    no_cache: bool = False
-    cache_max_mb: int = CACHE_MAX_MB
-    """Size limit (MiB) of the compilation cache and, separately, of its traced programs (least recently used
-    go first); 0: no limit."""
-    matmul_precision: str = "highest"
+    matmul_precision: str = MATMUL_PRECISION
+    """highest, high or default (recorded in every summary)."""
     distributed: bool = False
     """Multi-host: jax.distributed.initialize() first (docs/benchmarks.md, 'Several hosts')."""
+    recording: bool = True
+    """Write the Rerun recordings recording.rrd and recording_rollouts.rrd."""
     rerun_connect: Optional[str] = None
-    """Also stream the recording to a viewer at this loopback address (e.g. rerun+http://127.0.0.1:9876/proxy)."""
+    """Also stream the recording to a viewer at this loopback address (rerun+http://127.0.0.1:9876/proxy)."""
     rerun_spawn: bool = False
-    no_recording: bool = False
+    """Also spawn a Rerun viewer and stream the recording to it."""
     quiet: bool = False
+    """No progress lines."""
+    training: Annotated[Training, tyro.conf.OmitArgPrefixes] = Training()
+    cache: CacheArgs = Cache()
 
 
 @dataclasses.dataclass
 class TrainArgs(RunArgs):
-    policy: str = "youla_mad"
+    """Train one policy class over several seeds, evaluate and certify it."""
 
 
 @dataclasses.dataclass
 class CompareArgs(RunArgs):
+    """Train several policy classes in one compiled program and compare them."""
+
     policies: Optional[str] = None
-    """Comma-separated policy classes, trained together in one compiled program (default: every class of
-    youla_mjx.policies.DEFAULT_COMPARE, i.e. each that declares in_default_compare)."""
+    """Comma-separated policy classes, trained in one compiled program (default: youla_mjx.policies.DEFAULT_COMPARE)."""
+    training: Annotated[CompareTraining, tyro.conf.OmitArgPrefixes] = CompareTraining()
 
 
-def parse_randomize(items) -> tuple:
-    out = []
-    for item in items:
-        name, sep, rng = item.partition("=")
-        lo, sep2, hi = rng.partition(":")
-        try:
-            lo_f, hi_f = float(lo), float(hi)
-        except ValueError:
-            lo_f = hi_f = None
-        if not sep or not sep2 or lo_f is None:
-            raise ValueError(f"randomize: expected NAME=LO:HI, got '{item}'")
-        name = name.strip()
-        if name in (n for n, _, _ in out):
-            raise ValueError(f"randomize: '{name}' is given twice")
-        try:
-            from youla_mjx.plant import check_scales
-
-            check_scales({name: [lo_f, hi_f]})
-        except ValueError as err:
-            raise ValueError(f"randomize: {err}") from None
-        out.append((name, lo_f, hi_f))
-    return tuple(out)
-
-
-def _base_config(a: RunArgs, policy: str):
+def train_config(a: RunArgs, policy: Optional[str] = None) -> TrainConfig:
+    """The validated TrainConfig of ``a`` (``policy``: instead of the one given; compare's first class)."""
     from youla_mjx.cost import PRESETS
-    from youla_mjx.trainer import TrainConfig
 
-    q = QUICK if a.quick else {}
-    weights = None
+    t = a.training
+    changes = dict(QUICK) if a.quick else {}
     overrides = (a.w_state, a.w_obstacle, a.w_control, a.w_terminal)
     if any(w is not None for w in overrides):
-        if a.preset not in PRESETS:
-            raise ValueError(f"preset: unknown '{a.preset}' (allowed: {', '.join(PRESETS)})")
-        weights = tuple(d if w is None else float(w) for w, d in zip(overrides, PRESETS[a.preset]))
-    return TrainConfig(
-        policy=policy, plant=a.plant, preset=a.preset, seeds=q.get("seeds", a.seeds), epochs=q.get("epochs", a.epochs),
-        lr=a.lr, batch=a.batch, eval_every=q.get("eval_every", a.eval_every),
-        eval_batch=q.get("eval_batch", a.eval_batch), horizon_s=a.horizon_s, weights=weights, seed=a.seed,
-        chunk=a.chunk, remat=a.remat, unroll=a.unroll, randomize=parse_randomize(a.randomize), debug_nans=a.debug_nans,
-        clip_norm=a.clip_norm, divergence_bound=a.divergence_bound).validate()
+        if t.preset not in PRESETS:
+            raise ValueError(f"preset: unknown '{t.preset}' (allowed: {', '.join(PRESETS)})")
+        changes["weights"] = tuple(d if w is None else float(w) for w, d in zip(overrides, PRESETS[t.preset]))
+    if policy is not None:
+        changes["policy"] = policy
+    return t.config(**changes).validate()
 
 
 def run_training(a: RunArgs, policies: list[str], kind: str) -> None:
     from train import app
 
-    base = _base_config(a, policies[0])
+    base = train_config(a, policies[0])
     configs = app.class_configs(base, policies)
-    jax_info = setup_jax(cache_dir=a.cache_dir, no_cache=a.no_cache, cache_max_mb=a.cache_max_mb,
-                         matmul_precision=a.matmul_precision,
-                         distributed=a.distributed)
+    jax_info = setup_jax(cache=a.cache, matmul_precision=a.matmul_precision, distributed=a.distributed)
     cartpole = app.load_model(a.model)
     run_config = app.run_config_dict(base, policies, cartpole, {
         "matmul_precision": jax_info["matmul_precision"], "kind": kind})
     from train import runio
 
     summary = app.run_classes(configs, cartpole, a.out, run_config=run_config, quiet=a.quiet, recording_opts={
-        "disabled": a.no_recording, "connect": a.rerun_connect, "spawn": a.rerun_spawn, "kind": kind},
+        "disabled": not a.recording, "connect": a.rerun_connect, "spawn": a.rerun_spawn, "kind": kind},
         store=runio.program_store(jax_info["compilation_cache"], jax_info["cache_max_mb"]))
     print(app.table(summary))
     from youla_mjx.sharding import is_lead
 
     if is_lead():
-        rec = "" if a.no_recording else ", recording.rrd, recording_rollouts.rrd"
+        rec = ", recording.rrd, recording_rollouts.rrd" if a.recording else ""
         print(f"youla: results in {a.out}/ (summary.json, table.md, checkpoints/, figures/{rec})")
     else:
         print(f"youla: results written by process 0 in its {a.out}/")
@@ -237,9 +249,9 @@ def run_training(a: RunArgs, policies: list[str], kind: str) -> None:
 def cmd_train(a: TrainArgs) -> None:
     from train import app
 
-    policies = app.parse_policies(a.policy, field="policy")
+    policies = app.parse_policies(a.training.policy, field="policy")
     if len(policies) != 1:
-        raise ValueError(f"policy: `youla train` trains one class, got '{a.policy}' (use `youla compare "
+        raise ValueError(f"policy: `youla train` trains one class, got '{a.training.policy}' (use `youla compare "
                          "--policies a,b` for several)")
     run_training(a, policies, "train")
 
@@ -303,15 +315,20 @@ def _one_line(text: str) -> str:
     return " ".join((msg + tail).split())
 
 
-def _parse(union, argv):
-    """tyro.cli, with a parse error reported as one line on stderr; returns (args, None) or (None, code)."""
+def _union(cmds):
+    return Union[tuple(Annotated[cls, tyro.conf.subcommand(name)] for name, (cls, _) in cmds.items())]
+
+
+def parse(argv):
+    """``argv`` as the args object of its subcommand, with a parse error reported as one line on stderr;
+    returns (args, None) or (None, exit code)."""
     import contextlib
     import io
 
     err = io.StringIO()
     try:
         with contextlib.redirect_stderr(err):
-            return tyro.cli(union, args=argv, prog="youla"), None
+            return tyro.cli(_union(_commands()), args=argv, prog="youla"), None
     except SystemExit as exc:
         code = exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 2)
         if code == 0:  # --help (printed to stdout) or similar
@@ -356,12 +373,10 @@ def _main(argv) -> int:
 def _run_command(argv) -> int:
     from train.runio import RunFolderError  # noqa: F401  (a ValueError)
 
-    cmds = _commands()
-    union = Union[tuple(Annotated[cls, tyro.conf.subcommand(name)] for name, (cls, _) in cmds.items())]
-    args, code = _parse(union, argv)
+    args, code = parse(argv)
     if args is None:
         return code
-    run = next(fn for cls, fn in cmds.values() if type(args) is cls)
+    run = next(fn for cls, fn in _commands().values() if type(args) is cls)
     try:
         run(args)
     except ValueError as err:  # bad configuration, model, folder or checkpoint: one line, exit 2

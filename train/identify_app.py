@@ -36,7 +36,8 @@ import numpy as np
 import tyro
 
 from train import runio
-from train.cli import CACHE_MAX_MB
+from train.cli import MATMUL_PRECISION, Cache, CacheArgs
+from youla_mjx.identify import MAX_STEPS, Experiment
 
 KIND = "identify"
 MAX_ANGLE = 1.0  # [rad]: data whose pole leaves |theta| <= this are not "near the upright"
@@ -56,22 +57,12 @@ class Args:
     """Point-mass MJCF of the observer's nominal model (default models/cartpole.xml); scales are relative to it."""
     fix: Annotated[tuple[str, ...], tyro.conf.UseAppendAction] = ()
     """NAME=SCALE held at this scale instead of fitted, repeatable."""
-    episodes: int = 8
-    duration_s: float = 4.0
-    """Length of each episode [s]."""
-    horizon: int = 20
-    """Steps of each prediction window."""
-    amplitude: float = 1.0
-    """RMS of the multi-sine excitation (units of u)."""
-    noise: float = 0.0
-    """Standard deviation of the measurement noise on every state component (SI units)."""
-    seed: int = 0
-    max_steps: int = 200
+    max_steps: int = MAX_STEPS
     """Levenberg-Marquardt steps at most."""
-    no_recording: bool = False
-    cache_dir: Optional[Path] = None
-    no_cache: bool = False
-    cache_max_mb: int = CACHE_MAX_MB
+    recording: bool = True
+    """Write the Rerun recording DIR/recording.rrd."""
+    experiment: Annotated[Experiment, tyro.conf.OmitArgPrefixes] = Experiment()
+    cache: CacheArgs = Cache()
 
 
 def parse_scales(items, field: str) -> dict[str, float]:
@@ -111,7 +102,7 @@ class Plan:
 
 def plan(args: Args) -> Plan:
     """Check every input (no JAX work, nothing written). Raises ``ValueError``."""
-    from youla_mjx import identify, model as model_lib, plant as plant_lib
+    from youla_mjx import model as model_lib, plant as plant_lib
 
     true_scales = parse_scales(args.true, "true")
     fixed = parse_scales(args.fix, "fix")
@@ -130,8 +121,7 @@ def plan(args: Args) -> Plan:
     if true_model.dt != nominal.dt:
         raise ValueError(f"model: timestep {true_model.dt:g} s of {true_model.path} differs from the nominal "
                          f"model's {nominal.dt:g} s ({nominal.path})")
-    exp = identify.Experiment(episodes=args.episodes, duration_s=args.duration_s, horizon=args.horizon,
-                              amplitude=args.amplitude, noise=args.noise, seed=args.seed).validate(nominal.dt)
+    exp = args.experiment.validate(nominal.dt)
     true_known = model_lib.mjb_sha256(true_model.mj) == model_lib.mjb_sha256(nominal.mj)
     config = {"kind": KIND, "nominal": str(nominal.path), "model": str(true_model.path),
               "model_content": model_lib.fingerprint(true_model), "true": true_scales, "fix": fixed,
@@ -145,8 +135,7 @@ def run(args: Args) -> dict:
     from train.app import versions
     from train.cli import setup_jax
 
-    setup_jax(cache_dir=args.cache_dir, no_cache=args.no_cache, cache_max_mb=args.cache_max_mb,
-              matmul_precision="highest")
+    setup_jax(cache=args.cache, matmul_precision=MATMUL_PRECISION)
     import jax.numpy as jnp
 
     from youla_mjx import dynamics, identify, model as model_lib, plant as plant_lib
@@ -215,7 +204,7 @@ def write_viz(out: Path, result: dict, rec: tuple, p: Plan, args: Args) -> None:
         pe = result["prediction_error"]["rms_per_step"]
         figures.prediction_error_figure(np.array(pe["nominal"]), np.array(pe["identified"]), p.nominal.dt,
                                         out / "figures" / "prediction_error.png")
-    if args.no_recording:
+    if not args.recording:
         return
     try:
         from viz.identify_recording import identification_recording

@@ -39,7 +39,8 @@ from typing import Annotated, Optional
 import tyro
 
 from train import runio
-from train.cli import CACHE_MAX_MB
+from train.cli import MATMUL_PRECISION, Cache, CacheArgs
+from youla_mjx.identify import Experiment
 
 SWEEP_KIND = "mismatch"
 RUN_KINDS = ("train", "compare")
@@ -54,38 +55,35 @@ class Args:
     out: Path
     """Output folder of the sweep (new or empty, or one holding this same sweep)."""
     param: Annotated[tuple[str, ...], tyro.conf.UseAppendAction] = ()
-    """NAME=LO:HI:N scale factors of the nominal value, repeatable (full product grid); NAME one of
-    pole_mass, pole_length, cart_mass, damping, gear."""
+    """NAME=LO:HI:N scale factors of pole_mass, pole_length, cart_mass, damping or gear, repeatable (a grid)."""
     star: bool = False
-    """One parameter at a time: each --param swept with the others at 1 (the union of the axes through
-    nominal) instead of the full product grid; one compiled program for all of them."""
+    """One parameter at a time: each --param swept with the others at 1, instead of the full product grid."""
     rigid_pole: bool = True
     """Also evaluate the structural variant models/cartpole_rigid_pole.xml (distributed-mass pole)."""
     policies: Optional[str] = None
     """Comma-separated classes of the run to evaluate (default: all of the run's)."""
     eval_batch: Optional[int] = None
-    """Held-out initial states per point (default: the run's eval_batch; another value draws another set,
-    so the nominal point no longer reproduces the run's held-out figures)."""
+    """Held-out initial states per point (default: the run's eval_batch; another draws another set of them)."""
     chunk: Optional[int] = None
     """Grid points per compiled call (default: as many as keep a call under 32768 rollouts)."""
-    no_recording: bool = False
-    """Skip the Rerun recording DIR2/recording.rrd."""
+    recording: bool = True
+    """Write the Rerun recording DIR2/recording.rrd."""
     rerun_connect: Optional[str] = None
     """Also stream the recording to a viewer at this loopback address (e.g. rerun+http://127.0.0.1:9876/proxy)."""
-    cache_dir: Optional[Path] = None
-    """Persistent JAX compilation cache (default $YOULA_CACHE_DIR or ~/.cache/youla_mjx/jax)."""
-    no_cache: bool = False
-    cache_max_mb: int = CACHE_MAX_MB
-    """Size limit (MiB) of the compilation cache and, separately, of its traced programs; 0: no limit."""
-    matmul_precision: str = "highest"
+    matmul_precision: str = MATMUL_PRECISION
     """highest, high or default (as the run used: see its config.json)."""
     identify: bool = False
-    """Also evaluate every point with the observer's model identified from that plant's data and K = LQR
-    of it (rows with observer 'identified')."""
-    identify_episodes: int = 8
+    """Also evaluate every point with the observer's model identified from its data, K = LQR of it."""
+    identify_episodes: int = Experiment.episodes
     """Episodes of the identification experiment at every point (youla_mjx.identify.Experiment)."""
-    identify_duration_s: float = 4.0
+    identify_duration_s: float = Experiment.duration_s
     """Length of each identification episode [s]."""
+    cache: CacheArgs = Cache()
+
+
+def identify_experiment(args: Args) -> Experiment:
+    """The identification experiment of ``--identify``: youla_mjx.identify.Experiment with the two flags'."""
+    return Experiment(episodes=args.identify_episodes, duration_s=args.identify_duration_s)
 
 
 # ------------------------------------------------------------------------------------------- validation
@@ -182,15 +180,14 @@ def plan(args: Args) -> Plan:
     eval_batch = args.eval_batch or base.eval_batch
     experiment = None
     if args.identify:
-        from youla_mjx import identify, model as model_lib
+        from youla_mjx import model as model_lib
 
         try:
             dt = model_lib.load(model_path).dt
         except model_lib.ModelError as err:
             raise ValueError(f"model: {err}") from None
         try:
-            experiment = identify.Experiment(episodes=args.identify_episodes,
-                                             duration_s=args.identify_duration_s).validate(dt)
+            experiment = identify_experiment(args).validate(dt)
         except ValueError as err:
             raise ValueError(f"identify_{err}") from None
     out = Path(args.out)
@@ -234,8 +231,7 @@ def run(args: Args) -> dict:
     from train.app import versions
     from train.cli import setup_jax
 
-    jax_info = setup_jax(cache_dir=args.cache_dir, no_cache=args.no_cache, cache_max_mb=args.cache_max_mb,
-                         matmul_precision=args.matmul_precision)
+    jax_info = setup_jax(cache=args.cache, matmul_precision=args.matmul_precision)
     store = runio.program_store(jax_info["compilation_cache"], jax_info["cache_max_mb"])  # traced sweeps kept between runs
     from youla_mjx import mismatch, model as model_lib
 
@@ -360,7 +356,7 @@ def write_viz(out: Path, result: dict, grid_rows: list, swept: list, cartpole, a
             (out / "figures").mkdir(exist_ok=True)
             for rows, names in _views(grid_rows, swept, result["config"].get("design")):
                 figures.mismatch_figures(rows, out / "figures", swept=names)
-    if args.no_recording:
+    if not args.recording:
         return
     try:
         from viz.recording import RunRecording
