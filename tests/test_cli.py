@@ -8,8 +8,11 @@ with code 2 and one line on stderr that names the field, and writes nothing.
 from __future__ import annotations
 
 import atexit
+import dataclasses
 import hashlib
+import inspect
 import json
+import re
 import shutil
 import tempfile
 import time
@@ -21,9 +24,12 @@ import pytest
 
 from _util import CompileLog, session_compilation_cache, restore_jax_config, snapshot  # noqa: F401  (restore_jax_config is an autouse fixture)
 
-from train import app, cli, runio
-from youla_mjx import stats
+from train import app, bench_app, cli, mismatch_app, runio
+from youla_mjx import identify, stats
+from youla_mjx.cost import PRESETS
+from youla_mjx.identify import Experiment
 from youla_mjx.policies import DEFAULT_COMPARE
+from youla_mjx.trainer import TrainConfig
 
 
 session_compilation_cache()
@@ -252,6 +258,102 @@ def test_non_empty_folder_without_a_run_is_refused(tmp_path, capsys):
     assert snapshot(out) == {"notes.txt": hashlib.sha256(b"my thesis").hexdigest()}
 
 
+# --------------------------------------------------------------------------------- defaults and --help
+
+
+def _flags(args) -> dict:
+    """Every field of a parsed args object by name, nested dataclasses flattened (their flags have no prefix)."""
+    out = {}
+    for f in dataclasses.fields(args):
+        v = getattr(args, f.name)
+        out.update(_flags(v) if dataclasses.is_dataclass(v) else {f.name: v})
+    return out
+
+
+def _parsed(argv):
+    args, code = cli.parse(argv)
+    assert code is None, argv
+    return args
+
+
+# per subcommand: (the flags it needs, the library config, the prefix of the flags named after its fields,
+# the fields whose defaults are the command's own)
+LIBRARY_DEFAULTS = {
+    "train": ([], TrainConfig(), "", ()),
+    "compare": ([], TrainConfig(), "", ()),
+    "bench": ([], TrainConfig(), "", ("policy", "seeds", "epochs", "batch")),  # one short timed program
+    "mismatch": (["--runs", "r", "--out", "o"], Experiment(), "identify_", ()),
+    "identify": (["--out", "o"], Experiment(), "", ()),
+}
+
+
+@pytest.mark.parametrize("command", list(LIBRARY_DEFAULTS))
+def test_no_flag_default_differs_from_the_library_configs(command):
+    """A flag named after a field of the library's config defaults to that field's default."""
+    argv, config, prefix, own = LIBRARY_DEFAULTS[command]
+    flags = {k.removeprefix(prefix): v for k, v in _flags(_parsed([command, *argv])).items() if k.startswith(prefix)}
+    library = {f.name: getattr(config, f.name) for f in dataclasses.fields(config)}
+    shared = set(flags) & set(library) - set(own)
+    assert len(shared) >= 2, command
+    assert {k: flags[k] for k in shared} == {k: library[k] for k in shared}
+
+
+def test_the_configs_of_the_defaults_are_the_library_defaults():
+    """No flags: `train` and `compare` give TrainConfig(), bench's timed program TrainConfig() but for its own
+    fields, mismatch --identify and identify the default Experiment, identify the fit's default step limit."""
+    assert cli.train_config(_parsed(["train"])) == TrainConfig()
+    assert cli.train_config(_parsed(["compare"])) == TrainConfig()
+    bench = bench_app.train_config(_parsed(["bench"]), 16, 12)
+    own = {k: getattr(bench, k) for k in ("policy", "seeds", "epochs", "batch", "chunk")}
+    assert bench == dataclasses.replace(TrainConfig(), **own)
+    assert mismatch_app.identify_experiment(_parsed(["mismatch", "--runs", "r", "--out", "o"])) == Experiment()
+    ident = _parsed(["identify", "--out", "o"])
+    assert ident.experiment == Experiment()
+    assert ident.max_steps == inspect.signature(identify.fit).parameters["max_steps"].default
+
+
+def test_flags_set_the_library_config():
+    """The training flags reach TrainConfig, --quick and the --w-* weights on top of them."""
+    a = _parsed(["train", "--policy", "mlp", "--plant", "mjx", "--randomize", "pole_mass=0.5:1.5", "--randomize",
+                 "gear=1:2", "--lr", "0.01", "--unroll", "2", "--remat", "--w-control", "0.5", "--no-recording",
+                 "--no-cache"])
+    cfg = cli.train_config(a)
+    assert (cfg.policy, cfg.plant, cfg.lr, cfg.unroll, cfg.remat) == ("mlp", "mjx", 0.01, 2, True)
+    assert cfg.randomize == (("pole_mass", 0.5, 1.5), ("gear", 1.0, 2.0))
+    assert cfg.weights == (*PRESETS["paper"][:2], 0.5, PRESETS["paper"][3])
+    assert not a.recording and not a.cache.cache
+    quick = cli.train_config(_parsed(["compare", "--quick", "--seeds", "7"]))
+    assert (quick.seeds, quick.epochs, quick.eval_every, quick.eval_batch) == (2, 30, 15, 64)
+
+
+def _help_entries(text: str) -> dict[str, str]:
+    """``{flag line: its description}`` of plain-text ``--help`` output (each flag's first line, then its
+    description, on that line after two spaces or on the more deeply indented lines below it)."""
+    entries, flag = {}, None
+    for line in text.splitlines():
+        head = re.match(r"  (-\S.*?)(?:  +(\S.*))?$", line.rstrip())
+        if head and not set(head.group(1)) <= {"-"}:
+            flag = head.group(1)
+            entries[flag] = head.group(2) or ""
+        elif flag is not None and re.match(r" {5,}\S", line):
+            entries[flag] += " " + line.strip()
+        else:
+            flag = None
+    return entries
+
+
+@pytest.mark.parametrize("command", list(cli._commands()))
+def test_help_has_no_double_negative_and_every_flag_says_what_it_does(command, capsys):
+    code, out, err = run_main(capsys, [command, "--help"])
+    assert code == 0, err
+    assert "--no-no-" not in out
+    entries = _help_entries(out)
+    assert len(entries) > 5 and "--help" in next(iter(entries)), out
+    for flag, text in entries.items():
+        said = re.sub(r"\((default: .*?|required|repeatable)\)", "", text).strip()
+        assert re.search(r"[a-z]{3}", said), f"{command} {flag}: no help text ({text!r})"
+
+
 @pytest.mark.slow  # ~40 s; the trainer's own equality of one program and each class alone is in test_trainer
 def test_compare_in_one_program_gives_the_results_of_each_class_trained_alone(tmp_path, capsys):
     """`youla compare` trains its classes together (one program, the plant stepped once for all of them);
@@ -344,8 +446,8 @@ def test_the_cache_size_limit_evicts_old_entries_of_an_unlimited_cache(tmp_path)
     user_file.write_text("not a cache entry")
     code = (
         "import sys, jax, jax.numpy as jnp\n"
-        "from train.cli import setup_jax\n"
-        "info = setup_jax(cache_dir=sys.argv[1], no_cache=False, matmul_precision='highest', cache_max_mb=1)\n"
+        "from train.cli import Cache, setup_jax\n"
+        "info = setup_jax(cache=Cache(cache_dir=sys.argv[1], cache_max_mb=1), matmul_precision='highest')\n"
         "assert info['cache_max_mb'] == 1 and info['xla_cache_limited'] is True, info\n"
         "print(float(jax.jit(lambda x: jnp.sin(x) * 3.0)(1.0)))\n")
     root = Path(__file__).resolve().parents[1]
@@ -369,8 +471,8 @@ def test_cache_limit_without_filelock_is_reported_as_it_applies(tmp_path):
     import sys
 
     code = ("import sys\nsys.modules['filelock'] = None  # as if not installed\n"
-            "from train.cli import setup_jax\n"
-            "info = setup_jax(cache_dir=sys.argv[1], no_cache=False, matmul_precision='highest', cache_max_mb=5)\n"
+            "from train.cli import Cache, setup_jax\n"
+            "info = setup_jax(cache=Cache(cache_dir=sys.argv[1], cache_max_mb=5), matmul_precision='highest')\n"
             "assert info['cache_max_mb'] == 5 and info['xla_cache_limited'] is False, info\n")
     root = Path(__file__).resolve().parents[1]
     env = {**os.environ, "PYTHONPATH": str(root), "JAX_PLATFORMS": "cpu"}
