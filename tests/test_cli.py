@@ -24,7 +24,7 @@ import pytest
 
 from _util import CompileLog, session_compilation_cache, restore_jax_config, snapshot  # noqa: F401  (restore_jax_config is an autouse fixture)
 
-from train import app, bench_app, cli, mismatch_app, runio
+from train import app, bench_app, cli, flag_reference, mismatch_app, runio
 from youla_mjx import identify, stats
 from youla_mjx.cost import PRESETS
 from youla_mjx.identify import Experiment
@@ -352,6 +352,10 @@ def test_help_has_no_double_negative_and_every_flag_says_what_it_does(command, c
     for flag, text in entries.items():
         said = re.sub(r"\((default: .*?|required|repeatable)\)", "", text).strip()
         assert re.search(r"[a-z]{3}", said), f"{command} {flag}: no help text ({text!r})"
+
+
+def test_the_flag_reference_in_docs_is_the_commands_help():
+    assert flag_reference.PATH.read_text() == flag_reference.reference(), "run: python -m train.flag_reference"
 
 
 @pytest.mark.slow  # ~40 s; the trainer's own equality of one program and each class alone is in test_trainer
