@@ -8,6 +8,11 @@
     youla model    [--model PATH] [--x V,V,...] [--u V,...] [--json]
     youla bench    --plant ... --policy NAME --batch B[,B2] --seeds S --epochs E --out FILE.json
 
+The flags are generated from dataclasses: the training flags of `train` and `compare` are the fields of
+``youla_mjx.trainer.TrainConfig`` (``Training`` nests it without a prefix), those of `identify`'s experiment
+the fields of ``youla_mjx.identify.Experiment``, each with the library's default and docstring, so a field
+added there is a flag. docs/flags.md lists them all (``python -m train.flag_reference``).
+
 Bad input exits with code 2 and one line naming the field and the allowed values; nothing is written.
 """
 
