@@ -44,14 +44,19 @@ def _collect(cartpole, truths, exp):
 
 
 @pytest.fixture(scope="module")
-def grid_fits(cartpole):
-    """One vmapped fit (gear fixed at 1) over the noise-free grid and the noisy points."""
+def grid_data(cartpole):
+    """Data of the noise-free grid and the noisy points, in that order (a leading axis over the points)."""
     data = _collect(cartpole, GRID + NOISY, SMALL)
     # Measurement noise added to the recorded states of the last points (the fit takes u as recorded, so
     # whether the loop saw the noise does not matter to it; one compiled experiment serves all points).
     noise = NOISE * jax.random.normal(jax.random.PRNGKey(1), data.y[len(GRID):].shape)
-    data = data._replace(y=data.y.at[len(GRID):].add(noise))
-    fits = identify.fit_many(cartpole.phys, cartpole.dt, data, horizon=SMALL.horizon, fixed={"gear": 1.0})
+    return data._replace(y=data.y.at[len(GRID):].add(noise))
+
+
+@pytest.fixture(scope="module")
+def grid_fits(cartpole, grid_data):
+    """One vmapped fit (gear fixed at 1) over the noise-free grid and the noisy points."""
+    fits = identify.fit_many(cartpole.phys, cartpole.dt, grid_data, horizon=SMALL.horizon, fixed={"gear": 1.0})
     return fits[:len(GRID)], fits[len(GRID):]
 
 
@@ -75,6 +80,76 @@ def test_with_noise_the_truth_lies_within_the_reported_3_sigma(grid_fits):
             std = fit.std[name]
             assert 0 < std < 0.1 * s  # informative, not vacuous
             assert abs(fit.scales[name] - s) <= 3 * std, (name, fit.scales[name], s, std)
+
+
+def test_the_recording_opens_on_sim_time_with_a_legend_per_family_and_each_scale_in_its_view(
+        cartpole, grid_data, grid_fits, tmp_path):
+    """The recording of `youla identify` (its own functions, on the data and fit of the second noisy point),
+    read back: one default blueprint, every view with data on the timeline it opens on, at most one legend
+    entry per series family, each parameter's y range holding the identified scale +/- 1 std and the true one,
+    and the errors before and after on one log10 scale."""
+    pytest.importorskip("rerun")
+    from rerun.chunk import RrdReader
+
+    from _rrd import blueprint_views, entity_data, in_view
+    from train.identify_app import recording_series, report
+    from viz.identify_recording import identification_recording
+
+    data = jax.tree.map(lambda a: a[len(GRID) + 1], grid_data)
+    fit, truth = grid_fits[1][1], {**NOISY[1], "gear": 1.0}
+    result = {**fit.to_dict(), "true": truth}
+    t, measured, preds = recording_series(data, cartpole.phys, fit.phys, cartpole.dt, SMALL.horizon)
+    path = identification_recording(tmp_path / "id" / "recording.rrd", result, t, measured, preds,
+                                    report=report(result), mjcf_path=cartpole.path)
+
+    reader = RrdReader(path)
+    assert [r.application_id for r in reader.recordings()] == ["youla_identify"] and len(reader.blueprints()) == 1
+    timeline, views = blueprint_views(path)
+    ents = entity_data(path)
+    assert timeline == "sim_time"
+    kinds = {}
+    for view in views:
+        selected = in_view(view, ents)
+        kinds.setdefault(view["class"], []).append(view)
+        if view["class"] == "TextDocument":
+            assert any(ents[e]["static"] for e in selected), view
+            continue
+        assert any("sim_time" in ents[e]["timelines"] for e in selected), view["origin"]
+        names = set().union(*(ents[e]["names"] for e in selected))
+        family, leaf = view["origin"].split("/")[2], view["origin"].rsplit("/", 1)[1]
+        fixed = {"identified ± 1 std"} if leaf in fit.fixed else set()  # std 0: no band
+        assert names == {"scales": {"identified", "identified ± 1 std", "true"} - fixed,
+                         "states": {"measured", "nominal model", "identified model"},
+                         "log10_error": {"nominal model", "identified model"}}[family], (view["origin"], names)
+    assert len(kinds["TimeSeries"]) == 5 + 4 + 4 and len(kinds["TextDocument"]) == 3
+    # the five scale views share one legend: the first's (pole_mass, free here)
+    assert [v["origin"] for v in kinds["TimeSeries"] if v["legend"] and "/scales/" in v["origin"]] == \
+        ["/identify/scales/pole_mass"]
+
+    for view in kinds["TimeSeries"]:
+        if not view["origin"].startswith("/identify/scales/"):
+            continue
+        name = view["origin"].rsplit("/", 1)[1]
+        s, std, lo, hi = fit.scales[name], fit.std[name], *view["y_range"]
+        assert lo < min(s - std, truth[name]) and max(s + std, truth[name]) < hi, (name, view["y_range"])
+        # tight enough to tell them apart: at most 1.5 x their spread plus 0.2 % of the scale
+        assert hi - lo <= 1.5 * (max(s + std, truth[name]) - min(s - std, truth[name])) + 2e-3 * s + 1e-12
+        assert view["name"] == (f"{name}: {s:.4g}" if name != "gear" else "gear: fixed at 1")
+
+    def series(entity):
+        return np.concatenate([np.ravel(v) for ch in RrdReader(path).stream() if ch.entity_path == entity
+                               and not ch.is_static for v in ch.to_record_batch().column("Scalars:scalars").to_pylist()])
+
+    for k, state in enumerate(("p", "p_dot", "theta", "theta_dot")):
+        before = series(f"/identify/log10_error/{state}/nominal")
+        after = series(f"/identify/log10_error/{state}/identified")
+        with np.errstate(divide="ignore"):
+            want = np.log10(np.abs(preds["identified"][:, k] - measured[:, k]))
+        ok = np.isfinite(want)  # a window's first sample (error 0) and its last (no prediction) are gaps
+        np.testing.assert_allclose(after[ok], want[ok])
+        assert np.isnan(after[~ok]).all() and ok.mean() > 0.85
+        # the identified model predicts the measured states better than the nominal one, typically and at worst
+        assert np.nanmedian(after) < np.nanmedian(before) and np.nanmax(after) < np.nanmax(before), state
 
 
 COMMON = dict(pole_mass=1.5, cart_mass=2.0, pole_length=0.8, damping=3.0, gear=0.75)

@@ -17,6 +17,8 @@ pytest.importorskip("matplotlib")
 
 from rerun.chunk import RrdReader  # noqa: E402
 
+from _rrd import blueprint_views, entity_data, in_view  # noqa: E402
+
 from viz import figures  # noqa: E402
 from viz.recording import RunRecording  # noqa: E402
 from youla_mjx.model import load  # noqa: E402
@@ -382,63 +384,6 @@ def compare_like_recording(path, cartpole, policies=("youla_mad", "lstm", "lqr")
         rec.log_rollouts(policy, t, x, u, xhat=x + 0.01 if policy.startswith("youla") else None)
     rec.close()
     return rec
-
-
-def entity_data(path):
-    """Entity path -> {"timelines": timelines of its temporal rows, "static": bool, "names": SeriesLines names}."""
-    out = {}
-    for ch in RrdReader(path).stream():
-        e = out.setdefault(ch.entity_path, {"timelines": set(), "static": False, "names": set()})
-        if ch.is_static:
-            e["static"] = True
-            batch = ch.to_record_batch()
-            if "SeriesLines:names" in batch.schema.names:
-                e["names"].update(v for cell in batch.column("SeriesLines:names").to_pylist() if cell for v in cell)
-        else:
-            e["timelines"].update(ch.timeline_names)
-    return out
-
-
-def blueprint_views(path):
-    """The one blueprint of the file: ``(timeline it opens on, [view dicts])``; each view has its class,
-    origin, contents queries and whether its legend is shown."""
-    reader = RrdReader(path)
-    (store,) = reader.blueprints()
-    views, timeline = {}, None
-    for ch in reader.stream(store=store):
-        batch = ch.to_record_batch()
-        cols = batch.schema.names
-
-        def last(col, whole=False):  # the last row's value (components are lists)
-            value = [v for v in batch.column(col).to_pylist() if v is not None][-1]
-            return value if whole else value[0]
-
-        parts = ch.entity_path.strip("/").split("/")
-        if parts[0] == "time_panel" and "TimePanelBlueprint:timeline" in cols:
-            timeline = last("TimePanelBlueprint:timeline")
-        if parts[0] != "view":
-            continue
-        v = views.setdefault(parts[1], {"legend": True, "queries": ["$origin/**"]})
-        if "ViewBlueprint:class_identifier" in cols:
-            v["class"] = last("ViewBlueprint:class_identifier")
-            v["origin"] = last("ViewBlueprint:space_origin")
-        if "ViewContents:query" in cols:
-            v["queries"] = last("ViewContents:query", whole=True)
-        if "PlotLegend:visible" in cols:
-            v["legend"] = last("PlotLegend:visible")
-    return timeline, list(views.values())
-
-
-def _matches(path, rule):
-    return path == rule[:-3] or path.startswith(rule[:-2]) if rule.endswith("/**") else path == rule
-
-
-def in_view(view, entities):
-    """The entities a view's contents select (``+``/``-`` rules, ``$origin`` expanded, exclusions win)."""
-    rules = [q.replace("$origin", view["origin"]).strip() for q in view["queries"]]
-    plus = [r.lstrip("+ ") for r in rules if not r.startswith("-")]
-    minus = [r[1:].strip() for r in rules if r.startswith("-")]
-    return [e for e in entities if any(_matches(e, r) for r in plus) and not any(_matches(e, r) for r in minus)]
 
 
 def test_every_view_has_data_on_the_timeline_it_opens_with(tmp_path, cartpole):

@@ -190,7 +190,7 @@ def run(args: Args) -> dict:
                      "u_rms": float(np.sqrt(np.mean(np.asarray(data.u) ** 2))), "model": str(p.true_model.path),
                      "nominal": str(p.nominal.path)},
             "wall_s": {"data": t_data, "fit": t_fit}, "config": p.config, "versions": versions()}
-        rec = recording_series(data, ident, p)
+        rec = recording_series(data, p.nominal.phys, ident.phys, p.nominal.dt, p.experiment.horizon)
     out = Path(args.out)
     with runio.FolderLock(out) as lock:
         if runio.claim_folder(out, p.config, lock):
@@ -222,22 +222,24 @@ def write_viz(out: Path, result: dict, rec: tuple, p: Plan, args: Args) -> None:
     except ImportError as err:
         print(f"youla identify: no Rerun recording ({err}); install the 'viz' extra", file=sys.stderr)
         return
-    identification_recording(out / "recording.rrd", {k: v for k, v in result.items() if k != "versions"}, *rec)
+    identification_recording(out / "recording.rrd", {k: v for k, v in result.items() if k != "versions"}, *rec,
+                             report=report(result), mjcf_path=out / "identified.xml")
 
 
-def recording_series(data, ident, p: Plan):
-    """``(t, measured, {model: prediction})`` of episode 0 for the recording: each window predicted from its
-    measured first sample, NaN at each window's last sample so that windows are not joined."""
+def recording_series(data, nominal, identified, dt: float, horizon: int):
+    """``(t, measured, {"nominal": prediction, "identified": prediction})`` of episode 0 of ``data`` for the
+    recording; ``nominal``/``identified``: the two models' ``PhysParams``. Each window of ``horizon`` steps is
+    predicted from its measured first sample, NaN at each window's last sample so that windows are not joined."""
     from youla_mjx import identify
 
-    H = p.experiment.horizon
+    H = horizon
     Y, U = identify.windows(data.y[:1], data.u[:1], H)
     n = Y.shape[0] * (H + 1)
     preds = {}
-    for name, phys in (("nominal", p.nominal.phys), ("identified", ident.phys)):
-        pr = np.asarray(identify.predict(phys, p.nominal.dt, Y[:, 0], U)).reshape(n, 4)
+    for name, phys in (("nominal", nominal), ("identified", identified)):
+        pr = np.asarray(identify.predict(phys, dt, Y[:, 0], U)).reshape(n, 4)
         preds[name] = np.where((np.arange(n) % (H + 1) == H)[:, None], np.nan, pr)
-    return np.arange(n) * p.nominal.dt, np.asarray(data.y[0, :n]), preds
+    return np.arange(n) * dt, np.asarray(data.y[0, :n]), preds
 
 
 def _f(v, spec=".4g"):

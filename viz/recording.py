@@ -150,6 +150,29 @@ def software_versions() -> dict[str, str]:
     return {"python": sys.version.split()[0], **{k: v or "absent" for k, v in found.items()}}
 
 
+def run_tab(first: str, origin: str) -> rrb.Horizontal:
+    """The "Run" tab: the text at ``origin`` (named ``first``) beside the software versions and the MJCF
+    (``/run/versions``, ``/run/mjcf``: :func:`log_versions_and_mjcf`)."""
+    return rrb.Horizontal(rrb.TextDocumentView(name=first, origin=origin),
+                          rrb.Vertical(rrb.TextDocumentView(name="versions", origin="/run/versions"),
+                                       rrb.TextDocumentView(name="MJCF", origin="/run/mjcf")),
+                          name="Run")
+
+
+def log_versions_and_mjcf(log, mjcf_path) -> None:
+    """Log the software versions and the MJCF source at ``mjcf_path`` as static TextDocuments
+    ``run/versions`` and ``run/mjcf``; ``log``: a ``(path, archetype, static=)`` callable."""
+    versions = software_versions()
+    table = "\n".join(f"| {k} | {v} |" for k, v in versions.items())
+    log("run/versions", rr.TextDocument(f"# Software\n\n| package | version |\n|---|---|\n{table}\n\n"
+                                        f"MJCF: `{mjcf_path}`", media_type=rr.MediaType.MARKDOWN), static=True)
+    try:
+        xml = Path(mjcf_path).read_text()
+    except OSError:
+        xml = f"(MJCF source {mjcf_path} not readable)"
+    log("run/mjcf", rr.TextDocument(xml, media_type=rr.MediaType.TEXT), static=True)
+
+
 # Quaternions (w, x, y, z) as MuJoCo stores them, batched over leading axes.
 def _qmul(a, b):
     aw, ax, ay, az = np.moveaxis(a, -1, 0)
@@ -393,10 +416,7 @@ class RunRecording:
             tabs.append(rrb.Grid(*[self._curve_view(q, f"/mismatch/{_part(_plotted(q))}/{_part(param)}",
                                                     title=f"{_plotted(q)} vs {param} ({tl})")
                                    for q, param in self._mismatch_views], name="Mismatch"))
-        tabs.append(rrb.Horizontal(rrb.TextDocumentView(name="config", origin="/run/config"),
-                                   rrb.Vertical(rrb.TextDocumentView(name="versions", origin="/run/versions"),
-                                                rrb.TextDocumentView(name="MJCF", origin="/run/mjcf")),
-                                   name="Run"))
+        tabs.append(run_tab("config", "/run/config"))
         timeline = self._mismatch_timeline if self.kind == "mismatch" else "epoch"
         return rrb.Blueprint(rrb.Tabs(*tabs, active_tab=active_tab), rrb.TimePanel(timeline=timeline),
                              rrb.SelectionPanel(state="collapsed"), auto_views=False)
@@ -525,15 +545,7 @@ class RunRecording:
         text = json.dumps(config, indent=2, default=str)
         log("run/config", rr.TextDocument(f"# {self.kind} run: resolved configuration\n\n```json\n{text}\n```",
                                           media_type=rr.MediaType.MARKDOWN), static=True)
-        versions = software_versions()
-        table = "\n".join(f"| {k} | {v} |" for k, v in versions.items())
-        log("run/versions", rr.TextDocument(f"# Software\n\n| package | version |\n|---|---|\n{table}\n\n"
-                                            f"MJCF: `{cp.path}`", media_type=rr.MediaType.MARKDOWN), static=True)
-        try:
-            xml = Path(cp.path).read_text()
-        except OSError:
-            xml = f"(MJCF source {cp.path} not readable)"
-        log("run/mjcf", rr.TextDocument(xml, media_type=rr.MediaType.TEXT), static=True)
+        log_versions_and_mjcf(log, cp.path)
 
     def _log_scene(self, rec: _Recording) -> None:
         """The world geoms and sites of the MJCF, the safety rings and the goal, static."""
