@@ -1,13 +1,17 @@
-"""Shared test set-up: float64 everywhere, and the cart-pole models loaded once per session.
+"""Shared test set-up: float64 everywhere, implicit rank promotion an error, and the cart-pole models loaded
+once per session.
 
 float64 is switched on at import, before any test module builds an ``mjx.Model`` or traces a function:
 the agreement checks (MuJoCo C vs MJX vs the analytic model to 1e-10, ~1e-14 measured) fail in float32,
-which is what tests that float64 is on.
+which is what tests that float64 is on. Implicit rank promotion (``(n,)`` against ``(m, n)``) raises, so
+that every broadcast in the library is written out; MuJoCo MJX promotes ranks internally, and the library
+allows it around its calls into MJX only (``youla_mjx._mjx.allow_rank_promotion``).
 """
 
 import jax
 
 jax.config.update("jax_enable_x64", True)
+jax.config.update("jax_numpy_rank_promotion", "raise")
 
 import pytest  # noqa: E402
 

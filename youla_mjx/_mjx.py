@@ -1,4 +1,4 @@
-"""The one place ``mujoco.mjx`` is imported.
+"""The one place ``mujoco.mjx`` is imported, and the context the library's calls into it run in.
 
 MJX prints ``Failed to import warp`` (and ``... mujoco_warp``) on stdout when its optional Warp backend is
 not installed. This project uses MJX's JAX backend only, and a command's stdout carries that command's own
@@ -12,6 +12,8 @@ import io
 import logging
 import sys
 
+import jax
+
 if "mujoco.mjx" in sys.modules:
     from mujoco import mjx
 else:
@@ -22,4 +24,14 @@ else:
         logging.getLogger(__name__).debug("import mujoco.mjx printed: %s", _printed.getvalue().strip())
     del _printed
 
-__all__ = ["mjx"]
+
+
+def allow_rank_promotion():
+    """Context around a call into MJX: MJX broadcasts arrays of different rank internally (``ximat * inert``
+    in ``smooth.com_pos``, (3, 3) by (3,)), and a caller's ``jax_numpy_rank_promotion="raise"`` (the
+    tests') must hold for this project's code, not fail inside MuJoCo's. It acts while tracing, so it
+    wraps the call inside jitted code."""
+    return jax.numpy_rank_promotion("allow")
+
+
+__all__ = ["mjx", "allow_rank_promotion"]

@@ -51,7 +51,8 @@ def obstacle_penalty(d, task: Task):
 def obstacle_distances(x, task: Task, tip_length):
     """d_i = ||p_tip(x) - c_i||, shape ``x.shape[:-1] + (n_obs,)``."""
     tip = dynamics.tip_position(x, tip_length)
-    return safe_norm(tip[..., None, :] - jnp.asarray(task.obstacles), axis=-1)
+    obstacles = jnp.asarray(task.obstacles)
+    return safe_norm(tip[..., None, :] - obstacles.reshape((1,) * (tip.ndim - 1) + obstacles.shape), axis=-1)
 
 
 def stage_cost(x, u, task: Task, tip_length, w: CostWeights):

@@ -33,7 +33,7 @@ import mujoco
 import numpy as np
 
 from youla_mjx import dynamics
-from youla_mjx._mjx import mjx
+from youla_mjx._mjx import allow_rank_promotion, mjx
 from youla_mjx.model import ModelError
 
 _JOINTS = {int(mujoco.mjtJoint.mjJNT_SLIDE): "slide", int(mujoco.mjtJoint.mjJNT_HINGE): "hinge"}
@@ -142,7 +142,8 @@ def derive(mj: mujoco.MjModel, path: str | Path = "<MjModel>", keyframe: str | N
 def vector_field(d: Derived, x, u):
     """x_dot = f(x) + g(x) u from MJX's ``forward``: (q_dot, q_ddot), shape (2 nv,)."""
     data = mjx.make_data(d.m).replace(qpos=x[:d.nq], qvel=x[d.nq:], ctrl=u)
-    data = mjx.forward(d.m, data)
+    with allow_rank_promotion():
+        data = mjx.forward(d.m, data)
     return jnp.concatenate([data.qvel, data.qacc])
 
 

@@ -140,7 +140,7 @@ def inputs(exp: Experiment, dt: float, dtype=None):
     dtype = dtype or jnp.zeros(()).dtype
     k_x0, k_w, k_n = jax.random.split(jax.random.PRNGKey(exp.seed), 3)
     n = exp.n_steps(dt)
-    x0 = jax.random.normal(k_x0, (exp.episodes, 4), dtype) * jnp.asarray(exp.x0_std, dtype)
+    x0 = jax.random.normal(k_x0, (exp.episodes, 4), dtype) * jnp.asarray(exp.x0_std, dtype)[None, :]
     w = multisine(k_w, n, dt, exp).astype(dtype)
     noise = exp.noise * jax.random.normal(k_n, (exp.episodes, n + 1, 4), dtype)
     return x0, w, noise

@@ -30,7 +30,7 @@ import mujoco
 import numpy as np
 
 from youla_mjx import dynamics
-from youla_mjx._mjx import mjx
+from youla_mjx._mjx import allow_rank_promotion, mjx
 from youla_mjx.model import CartPole, ModelError, PhysParams
 
 PARAM_NAMES = ("pole_mass", "pole_length", "cart_mass", "damping", "gear")
@@ -173,7 +173,8 @@ class MjxPlant:
         qpos = data.qpos.at[cp.qpos_adr[0]].set(x[0]).at[cp.qpos_adr[1]].set(x[2])
         qvel = data.qvel.at[cp.qvel_adr[0]].set(x[1]).at[cp.qvel_adr[1]].set(x[3])
         ctrl = data.ctrl.at[cp.actuator_id].set(jnp.reshape(u, ()))
-        data = mjx.step(params, data.replace(qpos=qpos, qvel=qvel, ctrl=ctrl))
+        with allow_rank_promotion():
+            data = mjx.step(params, data.replace(qpos=qpos, qvel=qvel, ctrl=ctrl))
         # Read qpos/qvel, never derived positions: after mjx.step those belong to an RK stage.
         return jnp.stack([data.qpos[cp.qpos_adr[0]], data.qvel[cp.qvel_adr[0]],
                           data.qpos[cp.qpos_adr[1]], data.qvel[cp.qvel_adr[1]]]).astype(dtype)

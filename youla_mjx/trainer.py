@@ -231,7 +231,7 @@ class Problem:
     # initial states ---------------------------------------------------------------------------------
     def sample_x0(self, key, n):
         """x0 ~ N(x0_mean, x0_std^2 I), shape (n, 4)."""
-        return self.x0_mean + self.config.x0_std * jax.random.normal(key, (n, 4), self.dtype)
+        return self.x0_mean[None, :] + self.config.x0_std * jax.random.normal(key, (n, 4), self.dtype)
 
     def seed_key(self, seed):
         return jax.random.fold_in(jax.random.PRNGKey(self.config.seed), seed)
