@@ -225,6 +225,25 @@ def test_lqr_closed_loop_agrees_and_converges(cartpole, mjx_step, analytic_step,
 # pytree parameter edits == re-compiled edited MJCF
 
 
+def test_both_plants_satisfy_the_plant_interface(cartpole, mjx_step, analytic_step):
+    """``plant.Plant`` on both plants as ``make_plant`` builds them (what the trainer uses): its attributes,
+    a hashable plant (jit-static), one step of shape (4,) and the tip length of the MJCF; only the analytic
+    plant has a vector field (``plant.ContinuousPlant``)."""
+    x, u = jnp.array([0.1, -0.2, 0.05, 0.3]), jnp.array([0.7])
+    steps = {"analytic": analytic_step, "mjx": mjx_step}
+    nxt = {}
+    for name in ("analytic", "mjx"):
+        p, params = plant.make_plant(name, cartpole)
+        assert isinstance(p, plant.Plant) and p.name == name and p.dt == cartpole.dt, name
+        assert isinstance(p.continuous, bool) and isinstance(p.runs_model_code, bool) and hash(p) == hash(p)
+        assert isinstance(p, plant.ContinuousPlant) == p.continuous == (name == "analytic")
+        assert float(p.tip_length(params)) == pytest.approx(cartpole.task.tip_length, rel=1e-12)
+        nxt[name] = np.asarray(steps[name](params, x, u))
+        assert nxt[name].shape == (4,) and nxt[name].dtype == x.dtype
+    np.testing.assert_allclose(nxt["mjx"], nxt["analytic"], atol=1e-10)
+    assert not isinstance(object(), plant.Plant)
+
+
 @pytest.mark.parametrize("which", ["point_mass", "rigid_pole"])
 @pytest.mark.parametrize("case", list(VARIANTS))
 def test_scaled_model_equals_edited_mjcf(case, which, cartpole, rigid_cartpole):

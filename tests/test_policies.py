@@ -97,6 +97,27 @@ def test_declared_capabilities_agree_with_the_classes(cartpole):
     assert policies.REFERENCE is policies.LQR
 
 
+def test_every_class_is_abstract_or_final():
+    """Equinox's abstract-or-final pattern: each class of the registry is final and subclasses no other class
+    of it; every other class of the hierarchy is an abstract base, which cannot be built."""
+    import inspect
+
+    final = set(POLICIES.values())
+    hierarchy = {c for c in vars(policies).values() if inspect.isclass(c) and issubclass(c, policies.Policy)}
+    assert final < hierarchy
+    def abstract(cls):  # what Equinox refuses to build
+        return bool(cls.__abstractmethods__ or cls.__abstractclassvars__ or cls.__abstractvars__)
+
+    for cls in final:
+        assert cls.__final__ and not abstract(cls) and not final & set(cls.__mro__[1:]), cls
+    for cls in hierarchy - final:
+        assert abstract(cls) and (cls is policies.Policy or cls.__name__.startswith("Abstract")), cls
+        with pytest.raises(TypeError, match="abstract"):
+            cls(key=jax.random.PRNGKey(0))
+    with pytest.raises(TypeError, match="MAD gate"):
+        make_policy("youla", key=jax.random.PRNGKey(0), lstm_hidden=8)
+
+
 def test_make_policy_rejects_unknown_names():
     with pytest.raises(ValueError, match="unknown policy 'nope'.*youla_mad"):
         make_policy("nope", key=jax.random.PRNGKey(0))

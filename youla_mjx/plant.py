@@ -1,4 +1,4 @@
-"""Plants with one interface: the analytic RK4 model and the MuJoCo MJX true plant.
+"""Plants with one interface (:class:`Plant`): the analytic RK4 model and the MuJoCo MJX true plant.
 
 A plant is a frozen (hashable, jit-static) object; its *physical parameters* travel separately as a pytree
 (``PhysParams`` for the analytic plant, ``mjx.Model`` for MJX), so that many parameter variants vmap in one
@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
-from typing import Mapping
+from typing import Mapping, Protocol, runtime_checkable
 
 import jax
 import jax.numpy as jnp
@@ -122,6 +122,45 @@ def concat_variants(models, in_axes):
                         *models, is_leaf=lambda x: x is None)
 
 
+@runtime_checkable
+class Plant(Protocol):
+    """What the rollout, trainer, certificate and mismatch sweep ask of a plant (module docstring); both
+    :class:`AnalyticPlant` and :class:`MjxPlant` satisfy it. Plants are frozen and hashable (jit-static)."""
+
+    @property
+    def dt(self) -> float:
+        """Sample time [s]: one :meth:`step`."""
+
+    @property
+    def continuous(self) -> bool:
+        """True: the rollout integrates plant and controller together by RK4 (:class:`ContinuousPlant`'s
+        ``vector_field``); False: sampled data, the controller advances over ``dt`` with u held."""
+
+    @property
+    def name(self) -> str:
+        """The plant's name in configurations and messages (``analytic``, ``mjx``)."""
+
+    @property
+    def runs_model_code(self) -> bool:
+        """True: the plant runs the observer model's own code (``dynamics.rk4_step``, ``vector_field``), and
+        the certificate differentiates the whole loop as it is (x - x_hat then cancels to the last bit);
+        False: the certificate goes through one linearization of :meth:`step`."""
+
+    def step(self, params, x, u):
+        """x_next, shape ``(4,)``: one step of ``dt`` from ``x`` (4,) with ``u`` (1,) held."""
+
+    def tip_length(self, params):
+        """Hinge-to-tip distance of this plant with ``params`` [m]."""
+
+
+@runtime_checkable
+class ContinuousPlant(Plant, Protocol):
+    """A plant with a vector field (``continuous`` True): x_dot = vector_field(params, x, u)."""
+
+    def vector_field(self, params, x, u):
+        """x_dot, shape ``(4,)``."""
+
+
 @dataclasses.dataclass(frozen=True)
 class AnalyticPlant:
     """The analytic input-affine model stepped by RK4 (``params``: ``PhysParams``).
@@ -193,7 +232,7 @@ def analytic_plant(cartpole: CartPole, continuous: bool = True) -> AnalyticPlant
     return AnalyticPlant(dt=cartpole.dt, continuous=continuous)
 
 
-def make_plant(name: str, cartpole: CartPole):
+def make_plant(name: str, cartpole: CartPole) -> tuple[Plant, object]:
     """``(plant, nominal_params)`` for ``name`` in ``{"analytic", "mjx"}``."""
     if name == "analytic":
         return analytic_plant(cartpole), cartpole.phys

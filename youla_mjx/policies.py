@@ -27,11 +27,10 @@ so that e_{k+1} = exp(Lambda_x dt) e_k exactly whenever the plant equals the mod
 Theorem 1 holds step by step), and the diagonal q-modes are the exact ZOH discretization of eq. (LRU_b).
 """
 
-from __future__ import annotations
-
+import abc
 import dataclasses
 import math
-from typing import Callable, ClassVar, NamedTuple
+from typing import Callable, ClassVar, NamedTuple, final
 
 import equinox as eqx
 import jax
@@ -91,14 +90,17 @@ def softplus(x):
 
 
 class Policy(eqx.Module):
-    """Abstract policy. Subclasses set the class attributes and override what they use.
+    """Abstract base of every policy class. Equinox's abstract-or-final pattern: a class is abstract (this one
+    and the ``Abstract...`` classes below, which hold the code a family shares) or final (one entry of
+    :data:`POLICIES`, never subclassed); a final class sets the abstract class attributes.
 
     The class attributes are what the trainer, certificate, mismatch sweep and figures ask of a class; no
-    code outside this module branches on a class's ``name``."""
+    code outside this module branches on a class's ``name``. The methods' defaults are those of a class
+    without controller state."""
 
-    name: ClassVar[str] = "abstract"     # the CLI's and the checkpoints' name
-    label: ClassVar[str] = "abstract"    # the name in tables, legends and recordings
-    colour: ClassVar[str] = "#000000"    # one fixed colour per class in every figure and recording
+    name: eqx.AbstractClassVar[str]      # the CLI's and the checkpoints' name
+    label: eqx.AbstractClassVar[str]     # the name in tables, legends and recordings
+    colour: eqx.AbstractClassVar[str]    # one fixed colour per class in every figure and recording
     learnable: ClassVar[bool] = True     # has parameters to train (False: evaluated once, never trained)
     in_default_compare: ClassVar[bool] = True  # one of `youla compare`'s classes when none are named
     has_observer: ClassVar[bool] = False  # cont[:4] is x_hat
@@ -119,9 +121,9 @@ class Policy(eqx.Module):
     def update_disc(self, disc, x):
         return disc
 
+    @abc.abstractmethod
     def action(self, cont, disc, x, ctx: Context):
         """u, shape ``(1,)``."""
-        raise NotImplementedError
 
     def cont_field(self, cont, disc, x, u, ctx: Context):
         return jnp.zeros_like(cont)
@@ -175,20 +177,22 @@ def _mlp(in_size, out_size, width, depth, *, key, bias, last_scale=1.0):
 # --------------------------------------------------------------------------------------------------- Youla (+MAD)
 
 
-class Youla(Policy):
-    """Residual Youla policy of Proposition 1, eqs. (LRU_a)-(LRU_c), with D = I (no MAD term).
+class AbstractYoula(Policy):
+    """Residual Youla policy of Proposition 1, eqs. (LRU_a)-(LRU_c): u = K x_hat + D * h_q, with D = I
+    (``mad_gate`` False) or the MAD direction D = tanh(LSTM(x)) (``mad_gate`` True).
 
     Parameters: ``mu_x`` (4,), ``mu_re``/``mu_im`` (n_q,), ``B_q`` (n_q, 4), the bias-free MLP ``h``
-    ([Re q; x - x_hat] -> u, tanh, so h(0) = 0 exactly), and the bias-free initial-state map ``r``
+    ([Re q; x - x_hat] -> u, tanh, so h(0) = 0 exactly), the bias-free initial-state map ``r``
     (x0 -> (dx_hat0, Re q0, Im q0)) with x_hat(0) = x0 + dx_hat0(x0) and q(0) = q0(x0), so r(0) = 0 and a loop
-    started at the origin stays there (eq. (param_Youla)).
+    started at the origin stays there (eq. (param_Youla)), and ``mad``, the gate's LSTM (None without it).
+    ``width`` defaults to the class's ``default_width``, ``lstm_hidden`` to 16 and ``gate_bias`` to 1 (the
+    last two only with the gate).
     """
 
-    name: ClassVar[str] = "youla"
-    label: ClassVar[str] = "Youla"
-    colour: ClassVar[str] = "#ff7f0e"
     has_observer: ClassVar[bool] = True
     disc_in_loop: ClassVar[bool] = False
+    mad_gate: eqx.AbstractClassVar[bool]
+    default_width: eqx.AbstractClassVar[int]  # h's width: ~TARGET_PARAMS parameters in all
 
     mu_x: jnp.ndarray
     mu_re: jnp.ndarray
@@ -198,9 +202,21 @@ class Youla(Policy):
     r: eqx.nn.MLP
     eps: float = eqx.field(static=True)
     u_scale: float = eqx.field(static=True)
+    mad: LSTM | None
 
-    def __init__(self, *, key, n_q=32, width=61, depth=2, r_width=16, eps=0.05, rates=(1.0, 10.0),
-                 q_rates=(0.5, 10.0), q_freq=6.0, last_scale=0.1, r_q_scale=1.0, u_scale=U_SCALE):
+    def __init__(self, *, key, n_q=32, width=None, depth=2, r_width=16, lstm_hidden=None, gate_bias=None,
+                 eps=0.05, rates=(1.0, 10.0), q_rates=(0.5, 10.0), q_freq=6.0, last_scale=0.1, r_q_scale=1.0,
+                 u_scale=U_SCALE):
+        if self.mad_gate:
+            key, k_mad = jax.random.split(key)
+            # Start the gate O(1): tanh(1) ~ 0.76, so neither factor of D * h is near zero.
+            self.mad = LSTM(N_X, 16 if lstm_hidden is None else lstm_hidden, 1, key=k_mad, readout_scale=0.1,
+                            readout_bias=1.0 if gate_bias is None else gate_bias)
+        elif lstm_hidden is not None or gate_bias is not None:
+            raise TypeError(f"{self.name}: lstm_hidden and gate_bias size the MAD gate, which this class has not")
+        else:
+            self.mad = None
+        width = self.default_width if width is None else width
         keys = jax.random.split(key, 6)
         self.eps = float(eps)
         self.u_scale = float(u_scale)
@@ -228,6 +244,17 @@ class Youla(Policy):
     @property
     def n_cont(self) -> int:
         return N_X + 2 * self.n_q
+
+    @property
+    def n_disc(self) -> int:
+        return 0 if self.mad is None else 2 * self.mad.hidden
+
+    def update_disc(self, disc, x):
+        return disc if self.mad is None else self.mad.step(disc, x)
+
+    def gate(self, disc):
+        """D: tanh(LSTM(x)) in (-1, 1) (``||D|| <= 1``, Theorem 1), or 1 without the gate."""
+        return jnp.ones((1,), disc.dtype) if self.mad is None else jnp.tanh(self.mad.out(disc))
 
     # Proposition 1 matrices -----------------------------------------------------------------------------
     # With a sample time dt, every mode is also kept inside RK4's stability region (mode_bound(dt): Re lambda
@@ -295,39 +322,36 @@ class Youla(Policy):
         return jnp.concatenate([xh_next, jnp.real(q_next), jnp.imag(q_next)]).astype(cont.dtype)
 
 
-class YoulaMAD(Youla):
+@final
+class Youla(AbstractYoula):
+    """Proposition 1 with D = I (no MAD term)."""
+
+    name: ClassVar[str] = "youla"
+    label: ClassVar[str] = "Youla"
+    colour: ClassVar[str] = "#ff7f0e"
+    mad_gate: ClassVar[bool] = False
+    default_width: ClassVar[int] = 61
+
+
+@final
+class YoulaMAD(AbstractYoula):
     """Proposition 1 as written: u = K x_hat + tanh(LSTM(x)) * MLP_nb([Re q; x - x_hat]) (eq. (LRU_c)).
 
-    The MAD direction D = tanh(LSTM(x)) is in (-1, 1) (``||D|| <= 1``, Theorem 1). Its LSTM state is
-    exogenous to the stability verdict: since h_q(0) = 0 it does not move (x, x_hat, q) at the origin.
+    The gate's LSTM state is exogenous to the stability verdict: since h_q(0) = 0 it does not move
+    (x, x_hat, q) at the origin.
     """
 
     name: ClassVar[str] = "youla_mad"
     label: ClassVar[str] = "Youla + MAD"
     colour: ClassVar[str] = "#d62728"  # red: the paper's method
-    mad: LSTM
-
-    def __init__(self, *, key, n_q=32, width=52, depth=2, r_width=16, lstm_hidden=16, eps=0.05,
-                 gate_bias=1.0, **kw):
-        k1, k2 = jax.random.split(key)
-        super().__init__(key=k1, n_q=n_q, width=width, depth=depth, r_width=r_width, eps=eps, **kw)
-        # Start the gate O(1): tanh(1) ~ 0.76, so neither factor of D * h is near zero.
-        self.mad = LSTM(N_X, lstm_hidden, 1, key=k2, readout_scale=0.1, readout_bias=gate_bias)
-
-    @property
-    def n_disc(self) -> int:
-        return 2 * self.mad.hidden
-
-    def update_disc(self, disc, x):
-        return self.mad.step(disc, x)
-
-    def gate(self, disc):
-        return jnp.tanh(self.mad.out(disc))
+    mad_gate: ClassVar[bool] = True
+    default_width: ClassVar[int] = 52
 
 
 # ------------------------------------------------------------------------------------------------------ baselines
 
 
+@final
 class LQR(Policy):
     """u = K x (no parameters)."""
 
@@ -344,14 +368,25 @@ class LQR(Policy):
         return ctx.K @ x
 
 
-class MLPPolicy(Policy):
-    """u = MLP(x) (``residual=False``) or u = K x + MLP(x) (``residual_mlp``); tanh MLP with biases."""
+class AbstractNetPolicy(Policy):
+    """u = u_scale * net output, alone or added to K x (``residual_k``)."""
 
-    name: ClassVar[str] = "mlp"
-    label: ClassVar[str] = "MLP"
-    colour: ClassVar[str] = "#2ca02c"
+    residual_k: eqx.AbstractClassVar[bool]
+    u_scale: eqx.AbstractVar[float]
+
+    @abc.abstractmethod
+    def net_output(self, disc, x):
+        """The network's output, shape ``(1,)``."""
+
+    def action(self, cont, disc, x, ctx):
+        u = self.u_scale * self.net_output(disc, x)
+        return ctx.K @ x + u if self.residual_k else u
+
+
+class AbstractMLPPolicy(AbstractNetPolicy):
+    """u = MLP(x) or u = K x + MLP(x); tanh MLP with biases."""
+
     disc_in_loop: ClassVar[bool] = False
-    residual_k: ClassVar[bool] = False
     net: eqx.nn.MLP
     u_scale: float = eqx.field(static=True)
 
@@ -359,26 +394,31 @@ class MLPPolicy(Policy):
         self.net = _mlp(N_X, 1, width, depth, key=key, bias=True, last_scale=last_scale)
         self.u_scale = float(u_scale)
 
-    def action(self, cont, disc, x, ctx):
-        u = self.u_scale * self.net(x)
-        return ctx.K @ x + u if self.residual_k else u
+    def net_output(self, disc, x):
+        return self.net(x)
 
 
-class ResidualMLP(MLPPolicy):
+@final
+class MLPPolicy(AbstractMLPPolicy):
+    name: ClassVar[str] = "mlp"
+    label: ClassVar[str] = "MLP"
+    colour: ClassVar[str] = "#2ca02c"
+    residual_k: ClassVar[bool] = False
+
+
+@final
+class ResidualMLP(AbstractMLPPolicy):
     name: ClassVar[str] = "residual_mlp"
     label: ClassVar[str] = "residual MLP"
     colour: ClassVar[str] = "#1f77b4"
     residual_k: ClassVar[bool] = True
 
 
-class LSTMPolicy(Policy):
-    """u = LSTM(x) (``lstm``) or u = K x + LSTM(x) (``residual_lstm``); the recurrent state is carried
-    through the rollout (one cell update per control step)."""
+class AbstractLSTMPolicy(AbstractNetPolicy):
+    """u = LSTM(x) or u = K x + LSTM(x); the recurrent state is carried through the rollout (one cell update
+    per control step), or reset to zero before every update (``memoryless``)."""
 
-    name: ClassVar[str] = "lstm"
-    label: ClassVar[str] = "LSTM"
-    colour: ClassVar[str] = "#9467bd"
-    residual_k: ClassVar[bool] = False
+    memoryless: eqx.AbstractClassVar[bool]
     net: LSTM
     u_scale: float = eqx.field(static=True)
 
@@ -391,21 +431,32 @@ class LSTMPolicy(Policy):
         return 2 * self.net.hidden
 
     def update_disc(self, disc, x):
-        return self.net.step(disc, x)
+        return self.net.step(jnp.zeros_like(disc) if self.memoryless else disc, x)
 
-    def action(self, cont, disc, x, ctx):
-        u = self.u_scale * self.net.out(disc)
-        return ctx.K @ x + u if self.residual_k else u
+    def net_output(self, disc, x):
+        return self.net.out(disc)
 
 
-class ResidualLSTM(LSTMPolicy):
+@final
+class LSTMPolicy(AbstractLSTMPolicy):
+    name: ClassVar[str] = "lstm"
+    label: ClassVar[str] = "LSTM"
+    colour: ClassVar[str] = "#9467bd"
+    residual_k: ClassVar[bool] = False
+    memoryless: ClassVar[bool] = False
+
+
+@final
+class ResidualLSTM(AbstractLSTMPolicy):
     name: ClassVar[str] = "residual_lstm"
     label: ClassVar[str] = "residual LSTM"
     colour: ClassVar[str] = "#17becf"
     residual_k: ClassVar[bool] = True
+    memoryless: ClassVar[bool] = False
 
 
-class ResidualLSTMMemoryless(ResidualLSTM):
+@final
+class ResidualLSTMMemoryless(AbstractLSTMPolicy):
     """u = K x + LSTM(x) with the cell's state reset at every control step: the residual LSTM of the paper's
     public code, which calls the cell on each input from a zero state, so the policy is a static map of x
     (an LSTM cell used as a gated feed-forward layer). Its parameters are ``residual_lstm``'s (7,241 by
@@ -417,9 +468,8 @@ class ResidualLSTMMemoryless(ResidualLSTM):
     label: ClassVar[str] = "residual LSTM (memoryless)"
     colour: ClassVar[str] = "#bcbd22"
     in_default_compare: ClassVar[bool] = False
-
-    def update_disc(self, disc, x):
-        return self.net.step(jnp.zeros_like(disc), x)
+    residual_k: ClassVar[bool] = True
+    memoryless: ClassVar[bool] = True
 
 
 # The registry of every class, in the order of tables and legends.
