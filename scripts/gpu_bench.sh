@@ -73,7 +73,7 @@ part() {
   (( limit > left )) && limit=$left
   local t0=$(date +%s%N)
   local envs=(); while [[ $1 == *=* ]]; do envs+=("$1"); shift; done
-  [[ $1 == youla ]] && set -- "$PY" -m train.cli "${@:2}"   # the CLI of this checkout
+  [[ $1 == youla ]] && set -- "$PY" -m youla_train.cli "${@:2}"   # the CLI of this checkout
   timeout -k 10 "$limit" env "${envs[@]}" "$@" > "$WORK/$name.log" 2>&1
   local rc=$? ms=$(( ($(date +%s%N) - t0) / 1000000 ))
   log "$name: rc=$rc wall=$(( ms / 1000 )).$(printf '%03d' $(( ms % 1000 )))s (limit ${limit}s)$( (( rc == 124 || rc == 137 )) && echo ' TIMED OUT')"

@@ -39,7 +39,7 @@ for run in $RUNS; do
   (( left < 60 )) && { log "$name: skipped (budget spent)"; continue; }
   U=(); [[ $plant == analytic ]] && U=(--unroll "${AUNROLL:-4}")
   t0=$(date +%s)
-  timeout -s INT -k 45 "$left" "$PY" -m train.cli compare --plant "$plant" --preset "$preset" --seeds "$SEEDS" \
+  timeout -s INT -k 45 "$left" "$PY" -m youla_train.cli compare --plant "$plant" --preset "$preset" --seeds "$SEEDS" \
     --epochs "$EPOCHS" --no-recording "${U[@]}" "${EXTRA[@]}" --out "$dir" > "$OUT/study/$name.log" 2>&1
   rc=$?
   log "$name: rc=$rc wall=$(( $(date +%s) - t0 ))s$( (( rc == 124 || rc == 130 )) && echo ' (stopped at the budget; resumable)')"

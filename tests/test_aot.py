@@ -14,7 +14,7 @@ import pytest
 
 from _util import CompileLog, restore_jax_config  # noqa: F401  (restore_jax_config: autouse)
 
-from train import runio
+from youla_train import runio
 from youla_mjx import aot, trainer
 from youla_mjx.trainer import TrainConfig
 

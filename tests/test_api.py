@@ -42,7 +42,7 @@ def test_every_public_name_is_the_library_object():
 
 
 def test_the_package_imports_neither_the_applications_nor_the_viewers():
-    code = ("import sys, youla_mjx; bad = [m for m in ('train', 'viz', 'rerun', 'matplotlib', 'tyro') "
+    code = ("import sys, youla_mjx; bad = [m for m in ('youla_train', 'youla_viz', 'rerun', 'matplotlib', 'tyro') "
             "if m in sys.modules]; assert not bad, bad")
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT)
     assert res.returncode == 0, res.stderr

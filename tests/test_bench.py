@@ -76,7 +76,7 @@ def test_unroll_must_be_a_positive_integer():
 
 
 def test_bench_writes_rows_and_table(tmp_path, capsys):
-    from train.cli import main
+    from youla_train.cli import main
 
     out = tmp_path / "bench.json"
     t0 = time.perf_counter()
@@ -107,7 +107,7 @@ def test_bench_writes_rows_and_table(tmp_path, capsys):
     (["--plant", "brax"], "plant"),
 ])
 def test_bench_bad_input_exits_2_with_one_line(tmp_path, capsys, argv, field):
-    from train.cli import main
+    from youla_train.cli import main
 
     out = tmp_path / "b.json"
     assert main(["bench", "--out", str(out), "--no-cache", *argv]) == 2

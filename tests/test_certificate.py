@@ -28,7 +28,7 @@ from youla_mjx.plant import MjxPlant
 from youla_mjx.policies import make_policy
 from youla_mjx.rollout import closed_loop_step
 
-from train.certify_app import CertifyArgs, run
+from youla_train.certify_app import CertifyArgs, run
 
 YOULA = ("youla_mad", "youla")
 N_DRAWS = 200

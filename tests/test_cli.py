@@ -1,4 +1,4 @@
-"""`youla train` / `youla compare` through ``train.cli.main`` (issue 4's user-facing contract).
+"""`youla train` / `youla compare` through ``youla_train.cli.main`` (issue 4's user-facing contract).
 
 Tiny runs (MLP, 2 seeds x 4 epochs, 0.5 s horizon, batch 4) write summary.json (schema), table.md,
 checkpoints/ and config.json; re-running the same command resumes without training again; bad input exits
@@ -24,7 +24,7 @@ import pytest
 
 from _util import CompileLog, session_compilation_cache, restore_jax_config, snapshot  # noqa: F401  (restore_jax_config is an autouse fixture)
 
-from train import app, bench_app, cli, flag_reference, mismatch_app, runio
+from youla_train import app, bench_app, cli, flag_reference, mismatch_app, runio
 from youla_mjx import identify, stats
 from youla_mjx.cost import PRESETS
 from youla_mjx.identify import Experiment
@@ -355,7 +355,7 @@ def test_help_has_no_double_negative_and_every_flag_says_what_it_does(command, c
 
 
 def test_the_flag_reference_in_docs_is_the_commands_help():
-    assert flag_reference.PATH.read_text() == flag_reference.reference(), "run: python -m train.flag_reference"
+    assert flag_reference.PATH.read_text() == flag_reference.reference(), "run: python -m youla_train.flag_reference"
 
 
 @pytest.mark.slow  # ~40 s; the trainer's own equality of one program and each class alone is in test_trainer
@@ -450,7 +450,7 @@ def test_the_cache_size_limit_evicts_old_entries_of_an_unlimited_cache(tmp_path)
     user_file.write_text("not a cache entry")
     code = (
         "import sys, jax, jax.numpy as jnp\n"
-        "from train.cli import Cache, setup_jax\n"
+        "from youla_train.cli import Cache, setup_jax\n"
         "info = setup_jax(cache=Cache(cache_dir=sys.argv[1], cache_max_mb=1), matmul_precision='highest')\n"
         "assert info['cache_max_mb'] == 1 and info['xla_cache_limited'] is True, info\n"
         "print(float(jax.jit(lambda x: jnp.sin(x) * 3.0)(1.0)))\n")
@@ -475,7 +475,7 @@ def test_cache_limit_without_filelock_is_reported_as_it_applies(tmp_path):
     import sys
 
     code = ("import sys\nsys.modules['filelock'] = None  # as if not installed\n"
-            "from train.cli import Cache, setup_jax\n"
+            "from youla_train.cli import Cache, setup_jax\n"
             "info = setup_jax(cache=Cache(cache_dir=sys.argv[1], cache_max_mb=5), matmul_precision='highest')\n"
             "assert info['cache_max_mb'] == 5 and info['xla_cache_limited'] is False, info\n")
     root = Path(__file__).resolve().parents[1]
@@ -496,7 +496,7 @@ def test_the_readme_main_job_finishes(tmp_path):
 
     root = Path(__file__).resolve().parents[1]
     env = {**os.environ, "PYTHONPATH": str(root), "JAX_PLATFORMS": "cpu"}
-    res = subprocess.run([sys.executable, "-m", "train.cli", "compare", "--plant", "mjx", "--quick", "--no-recording",
+    res = subprocess.run([sys.executable, "-m", "youla_train.cli", "compare", "--plant", "mjx", "--quick", "--no-recording",
                           "--quiet", "--no-cache", "--out", str(tmp_path / "run")], cwd=root, env=env,
                          capture_output=True, text=True, timeout=3000)
     assert res.returncode == 0, res.stderr[-2000:]

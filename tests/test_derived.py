@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from _util import session_compilation_cache
-from train import cli
+from youla_train import cli
 from youla_mjx import derived, dynamics, model
 
 session_compilation_cache()  # `youla model` compiles what the tests above it compiled: read from the cache

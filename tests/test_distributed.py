@@ -43,7 +43,7 @@ def _start(outs, args, logs, extra_env=lambda i: {}):
         env = _env(JAX_COORDINATOR_ADDRESS=f"localhost:{port}", YOULA_NUM_PROCESSES=str(len(outs)),
                    YOULA_PROCESS_ID=str(i), **extra_env(i))
         log = open(logs / f"p{i}.log", "w")
-        procs.append(subprocess.Popen([sys.executable, "-m", "train.cli", *args, "--distributed", "--out", str(out)],
+        procs.append(subprocess.Popen([sys.executable, "-m", "youla_train.cli", *args, "--distributed", "--out", str(out)],
                                       cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT))
     return procs
 
@@ -69,7 +69,7 @@ def _final_losses(out):
 @pytest.mark.slow  # ~75 s; two processes coordinating a stop stay in the default suite
 def test_two_processes_train_like_one_and_only_process_0_writes(tmp_path):
     args = ARGS + ["--epochs", "4", "--eval-every", "2"]
-    single = subprocess.run([sys.executable, "-m", "train.cli", *args, "--out", str(tmp_path / "single")],
+    single = subprocess.run([sys.executable, "-m", "youla_train.cli", *args, "--out", str(tmp_path / "single")],
                             cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=300)
     assert single.returncode == 0, single.stderr[-2000:]
     a, b = tmp_path / "a", tmp_path / "b"
@@ -92,7 +92,7 @@ def test_two_processes_train_like_one_and_only_process_0_writes(tmp_path):
 
 
 def test_stop_signal_on_one_process_stops_all_and_process_0_checkpoints(tmp_path):
-    from train import runio
+    from youla_train import runio
 
     args = ARGS + ["--epochs", "20000", "--eval-every", "10000", "--chunk", "1"]
     a, b = tmp_path / "a", tmp_path / "b"

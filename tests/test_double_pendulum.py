@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from _util import session_compilation_cache
-from train import cli
+from youla_train import cli
 from youla_mjx import derived, model
 
 session_compilation_cache()

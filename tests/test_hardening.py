@@ -1,9 +1,9 @@
 """Hardening (issue 8): interrupted runs, corrupted or foreign files, unwritable output, bad models and
 numerical faults never lose work or end in a traceback.
 
-Interruptions use a real ``python -m train.cli`` subprocess and a real signal (SIGINT, SIGKILL); the
+Interruptions use a real ``python -m youla_train.cli`` subprocess and a real signal (SIGINT, SIGKILL); the
 subprocesses run in float64 (``JAX_ENABLE_X64=1``) so that their checkpoints can be compared bit for bit
-with an uninterrupted run in this process. Everything else calls ``train.cli.main`` in-process.
+with an uninterrupted run in this process. Everything else calls ``youla_train.cli.main`` in-process.
 """
 
 from __future__ import annotations
@@ -32,7 +32,7 @@ import pytest
 
 from _util import session_compilation_cache, restore_jax_config, snapshot  # noqa: F401  (restore_jax_config is an autouse fixture)
 
-from train import app, cli, runio
+from youla_train import app, cli, runio
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -93,7 +93,7 @@ def config_from_header(header: dict):
 
 
 def spawn(argv, out: Path, log: Path) -> subprocess.Popen:
-    cmd = [sys.executable, "-m", "train.cli", *argv, "--out", str(out), "--cache-dir", CACHE]
+    cmd = [sys.executable, "-m", "youla_train.cli", *argv, "--out", str(out), "--cache-dir", CACHE]
     with open(log, "w") as fh:  # the child keeps its own copy of the descriptor
         return subprocess.Popen(cmd, cwd=REPO, env=ENV, stdout=subprocess.DEVNULL, stderr=fh)
 
@@ -216,7 +216,7 @@ def test_a_first_signal_sets_the_flag_and_leaving_restores_the_handlers(monkeypa
 SPIN = """
 import sys, time
 import jax, jax.numpy as jnp
-from train import app
+from youla_train import app
 
 spin = jax.jit(lambda x, n: jax.lax.fori_loop(0, n, lambda i, y: jnp.sin(y) * 0.5 + y * 0.5, x))
 x = jnp.ones(256)
@@ -387,7 +387,7 @@ def test_a_folder_a_live_run_holds_is_refused_untouched_and_free_once_that_run_i
     """Two runs on one --out would both write its checkpoints: the second is refused while the first lives
     (``runio.FolderLock``), whichever command it is, and a killed holder leaves no stale lock behind."""
     holder = subprocess.Popen(
-        [sys.executable, "-c", "import sys, time; from train import runio; runio.FolderLock(sys.argv[1]).acquire();"
+        [sys.executable, "-c", "import sys, time; from youla_train import runio; runio.FolderLock(sys.argv[1]).acquire();"
          " print('held', flush=True); time.sleep(600)", str(finished)],
         cwd=REPO, env=ENV, stdout=subprocess.PIPE, text=True)
     try:

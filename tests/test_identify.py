@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 from _util import restore_jax_config, snapshot  # noqa: F401  (restore_jax_config is an autouse fixture)
-from train import cli
+from youla_train import cli
 from youla_mjx import dynamics, identify, model, plant as plant_lib
 from youla_mjx.model import PhysParams
 
@@ -92,8 +92,8 @@ def test_the_recording_opens_on_sim_time_with_a_legend_per_family_and_each_scale
     from rerun.chunk import RrdReader
 
     from _rrd import blueprint_views, entity_data, in_view
-    from train.identify_app import recording_series, report
-    from viz.identify_recording import identification_recording
+    from youla_train.identify_app import recording_series, report
+    from youla_viz.identify_recording import identification_recording
 
     data = jax.tree.map(lambda a: a[len(GRID) + 1], grid_data)
     fit, truth = grid_fits[1][1], {**NOISY[1], "gear": 1.0}

@@ -22,7 +22,7 @@ import numpy as np
 import pytest
 from mujoco import mjx
 
-from train import cli, mismatch_app, runio
+from youla_train import cli, mismatch_app, runio
 from youla_mjx import certificate, dynamics, identify, mismatch, model, plant
 from youla_mjx.policies import make_policy
 from youla_mjx.trainer import TrainConfig

@@ -51,6 +51,19 @@ def test_the_wheel_carries_the_mjcf_of_the_top_level_models_folder(wheel):
             assert z.read(f"youla_mjx/models/{xml.name}") == xml.read_bytes(), xml.name
 
 
+def test_the_wheel_installs_the_applications_under_names_that_cannot_collide(wheel):
+    """train/ and viz/ are the checkout's folders; installed, they are youla_train and youla_viz, and no
+    top-level ``train`` or ``viz`` package lands in site-packages."""
+    with zipfile.ZipFile(wheel) as z:
+        tops = {n.split("/", 1)[0] for n in z.namelist() if "/" in n and ".dist-info" not in n}
+        assert tops == {"youla_mjx", "youla_train", "youla_viz"}, tops
+        for folder, package in (("train", "youla_train"), ("viz", "youla_viz")):
+            for src in sorted((ROOT / folder).glob("*.py")):
+                assert z.read(f"{package}/{src.name}") == src.read_bytes(), src
+        entry = z.read(next(n for n in z.namelist() if n.endswith(".dist-info/entry_points.txt"))).decode()
+        assert "youla = youla_train.cli:main" in entry, entry
+
+
 def test_a_wheel_installed_into_a_fresh_venv_loads_its_models_from_any_folder(wheel, tmp_path):
     """``pip install <wheel>`` (not editable) into a new venv; its dependencies come from this one's
     site-packages through a .pth file, which Python reads after the venv's own packages, so the installed
@@ -86,7 +99,7 @@ def test_a_wheel_installed_into_a_fresh_venv_loads_its_models_from_any_folder(wh
 
 
 def test_importing_the_library_and_mjx_prints_nothing_on_stdout():
-    code = "import youla_mjx.plant, youla_mjx.mismatch, train.cli"
+    code = "import youla_mjx.plant, youla_mjx.mismatch, youla_train.cli"
     res = subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=_env(), capture_output=True, text=True,
                          timeout=300)
     assert res.returncode == 0, res.stderr
@@ -95,7 +108,7 @@ def test_importing_the_library_and_mjx_prints_nothing_on_stdout():
 
 @pytest.mark.parametrize("argv", [["--help"], ["train", "--help"], ["mismatch", "--help"], ["bench", "--help"]])
 def test_help_is_the_first_thing_on_stdout(argv):
-    res = subprocess.run([sys.executable, "-m", "train.cli", *argv], cwd=ROOT, env=_env(), capture_output=True,
+    res = subprocess.run([sys.executable, "-m", "youla_train.cli", *argv], cwd=ROOT, env=_env(), capture_output=True,
                          text=True, timeout=300)
     assert res.returncode == 0, res.stderr
     assert res.stdout.startswith("usage: youla"), res.stdout[:200]

@@ -18,7 +18,7 @@ import pytest
 
 from _util import session_compilation_cache, restore_jax_config, snapshot  # noqa: F401  (restore_jax_config is an autouse fixture)
 
-from train import cli
+from youla_train import cli
 from youla_mjx import model, sizes
 
 REPO = Path(__file__).resolve().parent.parent
@@ -274,7 +274,7 @@ def test_an_unusable_cache_warns_once_and_the_run_completes(tmp_path, capsys):
                                          (["certify", "--policy", "lqr", "--random", "2"], (141,))])
 def test_a_closed_stdout_ends_the_command_quietly(argv, codes):
     """A reader that closes the pipe before the command writes (``youla ... | head -0``)."""
-    proc = subprocess.Popen([sys.executable, "-m", "train.cli", *argv], cwd=REPO, stdout=subprocess.PIPE,
+    proc = subprocess.Popen([sys.executable, "-m", "youla_train.cli", *argv], cwd=REPO, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, env={**os.environ, "JAX_PLATFORMS": "cpu"})
     proc.stdout.close()
     err = proc.stderr.read().decode()

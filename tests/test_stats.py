@@ -1,4 +1,4 @@
-"""Statistics of a compare (youla_mjx.stats, train.app.add_statistics) and the per-seed figure."""
+"""Statistics of a compare (youla_mjx.stats, youla_train.app.add_statistics) and the per-seed figure."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from scipy import stats as sps
 
-from train import app
+from youla_train import app
 from youla_mjx import stats
 
 
@@ -81,7 +81,7 @@ def test_summary_statistics_are_reproducible_from_the_per_seed_numbers():
 
 
 def test_seed_distributions_figure(tmp_path):
-    from viz import figures
+    from youla_viz import figures
 
     summary = app.add_statistics(_summary())
     summary["policies"]["youla_mad"]["seeds"][0]["final_loss"] = math.nan  # a diverged seed is drawn too

@@ -24,7 +24,7 @@ import pytest
 
 from _util import CompileLog, compiled, session_compilation_cache
 
-from train import runio
+from youla_train import runio
 from youla_mjx import certificate, cost, dynamics, trainer
 from youla_mjx.policies import make_policy
 from youla_mjx.rollout import rollout

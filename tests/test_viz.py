@@ -19,8 +19,8 @@ from rerun.chunk import RrdReader  # noqa: E402
 
 from _rrd import blueprint_views, entity_data, in_view  # noqa: E402
 
-from viz import figures  # noqa: E402
-from viz.recording import RunRecording  # noqa: E402
+from youla_viz import figures  # noqa: E402
+from youla_viz.recording import RunRecording  # noqa: E402
 from youla_mjx.model import load  # noqa: E402
 
 REPO = Path(__file__).resolve().parent.parent
@@ -275,7 +275,7 @@ def test_killed_run_leaves_a_readable_recording(tmp_path):
     script = textwrap.dedent(f"""
         import os, numpy as np
         from youla_mjx.model import load
-        from viz.recording import RunRecording
+        from youla_viz.recording import RunRecording
         rec = RunRecording({str(path)!r}, config={{"epochs": 300}}, cartpole=load())
         for start in range(0, 15, 5):
             ep = np.arange(start, start + 5)
@@ -357,7 +357,7 @@ def test_figures_are_written_without_a_display(tmp_path, cartpole):
 
 
 def test_library_and_figures_do_not_import_rerun():
-    code = "import sys, youla_mjx, youla_mjx.model, viz.figures; assert 'rerun' not in sys.modules, 'rerun imported'"
+    code = "import sys, youla_mjx, youla_mjx.model, youla_viz.figures; assert 'rerun' not in sys.modules, 'rerun imported'"
     proc = subprocess.run([sys.executable, "-c", code], cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO)},
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr

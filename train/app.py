@@ -19,7 +19,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from train import runio
+from youla_train import runio
 from youla_mjx import aot
 from youla_mjx import model as model_lib
 from youla_mjx import sharding, stats
@@ -478,12 +478,12 @@ def train_all(prepared, cartpole, out: Path, recording, intr, quiet=False) -> li
 
 def check_recording_opts(opts: dict) -> None:
     """The recording's options, checked before anything is written: a ``connect`` address must name a viewer
-    on this machine where a viewer listens (``viz.recording.loopback_url``, ``probe``). Without rerun-sdk
+    on this machine where a viewer listens (``youla_viz.recording.loopback_url``, ``probe``). Without rerun-sdk
     there is no recording to check."""
     if opts.get("disabled") or not opts.get("connect"):
         return
     try:
-        from viz.recording import loopback_url, probe
+        from youla_viz.recording import loopback_url, probe
     except ImportError:
         return
     try:
@@ -496,7 +496,7 @@ def open_recording(out: Path, run_config: dict, cartpole, opts: dict):
     if opts.get("disabled"):
         return None
     try:
-        from viz.recording import RunRecording
+        from youla_viz.recording import RunRecording
     except ImportError as err:  # rerun-sdk is optional (GPU machines may lack it)
         print(f"youla: no Rerun recording ({err}); install the 'viz' extra", file=sys.stderr)
         return None
@@ -506,7 +506,7 @@ def open_recording(out: Path, run_config: dict, cartpole, opts: dict):
 
 def make_figures(out: Path, summary: dict, rollouts: dict, cartpole):
     try:
-        from viz import figures
+        from youla_viz import figures
     except ImportError as err:
         print(f"youla: no figures ({err}); install the 'viz' extra", file=sys.stderr)
         return

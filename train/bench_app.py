@@ -46,8 +46,8 @@ import time
 from pathlib import Path
 from typing import Optional
 
-from train import runio
-from train.cli import MATMUL_PRECISION, Cache, CacheArgs
+from youla_train import runio
+from youla_train.cli import MATMUL_PRECISION, Cache, CacheArgs
 from youla_mjx.trainer import TrainConfig
 
 REPO = Path(__file__).resolve().parents[1]
@@ -107,7 +107,7 @@ def args_dict(a: Args) -> dict:
 def train_config(a: Args, batch: int, epochs: int):
     """The TrainConfig of one batch size's timed program: the library's defaults but for the flags' fields,
     ``epochs`` in all and one epoch per compiled call."""
-    from train.app import parse_policies
+    from youla_train.app import parse_policies
 
     return TrainConfig(policy=parse_policies(a.policy, "policy")[0], plant=a.plant, preset=a.preset, seeds=a.seeds,
                        epochs=epochs, batch=batch, horizon_s=a.horizon_s, chunk=1, remat=a.remat,
@@ -131,7 +131,7 @@ def parse_batches(text: str) -> list[int]:
 def validate(a: Args) -> list[int]:
     from youla_mjx.policies import LEARNABLE
 
-    from train.app import parse_policies
+    from youla_train.app import parse_policies
 
     batches = parse_batches(a.batch)
     if a.plant not in ("analytic", "mjx"):
@@ -205,7 +205,7 @@ def program_mem_mb(compiled) -> float | None:
 def build(a: Args, batch: int, cartpole, epochs_total: int):
     """(problem, statics, states, chunk, plan) for one batch size: ``statics``/``states`` ``{policy: ...}``
     of the classes (one program trains them all), the states placed on the device mesh."""
-    from train.app import parse_policies
+    from youla_train.app import parse_policies
     from youla_mjx import sharding, trainer
 
     policies = parse_policies(a.policy, "policy")
@@ -282,7 +282,7 @@ def _child_env() -> dict:
 
 
 def _run_child(fn: str, spec: dict, timeout: float = 1800) -> dict:
-    code = f"import json, sys; from train.bench_app import {fn}; print('RESULT' + json.dumps({fn}(json.loads(sys.argv[1]))))"
+    code = f"import json, sys; from youla_train.bench_app import {fn}; print('RESULT' + json.dumps({fn}(json.loads(sys.argv[1]))))"
     proc = subprocess.run([sys.executable, "-c", code, json.dumps(spec)], capture_output=True, text=True,
                           env=_child_env(), timeout=timeout)
     for line in proc.stdout.splitlines():
@@ -299,7 +299,7 @@ def _compile_child(spec: dict) -> dict:
     import jax
     import jax.numpy as jnp
 
-    from train.cli import setup_jax
+    from youla_train.cli import setup_jax
 
     info = setup_jax(cache=Cache(cache_dir=Path(spec["cache_dir"])), matmul_precision=spec["matmul_precision"],
                      x64=spec["x64"])
@@ -441,7 +441,7 @@ def table(rows: list[dict]) -> str:
 
 def run(a: Args) -> None:
     batches = validate(a)
-    from train.cli import setup_jax
+    from youla_train.cli import setup_jax
 
     dist = None
     if a.distributed:  # before any other JAX work (setup_jax's own flag cannot pass the process settings)
@@ -450,7 +450,7 @@ def run(a: Args) -> None:
         dist = initialize_distributed()
     jax_info = setup_jax(cache=a.cache, matmul_precision=a.matmul_precision, x64=a.x64)
     jax_info["distributed"] = dist
-    from train.app import versions
+    from youla_train.app import versions
     from youla_mjx import model as model_lib
 
     from youla_mjx import sizes

@@ -11,7 +11,7 @@
 The flags are generated from dataclasses: the training flags of `train` and `compare` are the fields of
 ``youla_mjx.trainer.TrainConfig`` (``Training`` nests it without a prefix), those of `identify`'s experiment
 the fields of ``youla_mjx.identify.Experiment``, each with the library's default and docstring, so a field
-added there is a flag. docs/flags.md lists them all (``python -m train.flag_reference``).
+added there is a flag. docs/flags.md lists them all (``python -m youla_train.flag_reference``).
 
 Bad input exits with code 2 and one line naming the field and the allowed values; nothing is written.
 """
@@ -77,7 +77,7 @@ def setup_jax(*, cache: Cache, matmul_precision: str, x64: bool = False, distrib
     separately, of the traced-program store in it (``runio.program_store``); ``0``: no limit."""
     import jax
 
-    from train import runio
+    from youla_train import runio
 
     if matmul_precision not in ("highest", "high", "default"):
         raise ValueError(f"matmul_precision: unknown '{matmul_precision}' (allowed: highest, high, default)")
@@ -228,7 +228,7 @@ def train_config(a: RunArgs, policy: Optional[str] = None) -> TrainConfig:
 
 
 def run_training(a: RunArgs, policies: list[str], kind: str) -> None:
-    from train import app
+    from youla_train import app
 
     base = train_config(a, policies[0])
     configs = app.class_configs(base, policies)
@@ -236,7 +236,7 @@ def run_training(a: RunArgs, policies: list[str], kind: str) -> None:
     cartpole = app.load_model(a.model)
     run_config = app.run_config_dict(base, policies, cartpole, {
         "matmul_precision": jax_info["matmul_precision"], "kind": kind})
-    from train import runio
+    from youla_train import runio
 
     summary = app.run_classes(configs, cartpole, a.out, run_config=run_config, quiet=a.quiet, recording_opts={
         "disabled": not a.recording, "connect": a.rerun_connect, "spawn": a.rerun_spawn, "kind": kind},
@@ -252,7 +252,7 @@ def run_training(a: RunArgs, policies: list[str], kind: str) -> None:
 
 
 def cmd_train(a: TrainArgs) -> None:
-    from train import app
+    from youla_train import app
 
     policies = app.parse_policies(a.training.policy, field="policy")
     if len(policies) != 1:
@@ -262,13 +262,13 @@ def cmd_train(a: TrainArgs) -> None:
 
 
 def cmd_compare(a: CompareArgs) -> None:
-    from train import app
+    from youla_train import app
 
     run_training(a, app.parse_policies(a.policies), "compare")
 
 
 def _commands():
-    from train import certify_app
+    from youla_train import certify_app
 
     cmds = {
         "train": (TrainArgs, cmd_train),
@@ -276,8 +276,8 @@ def _commands():
         "certify": (certify_app.CertifyArgs, certify_app.run),
     }
     # Subcommands of other applications register here (module, args class, run function).
-    for name, module in (("mismatch", "train.mismatch_app"), ("identify", "train.identify_app"),
-                         ("model", "train.model_app"), ("bench", "train.bench_app")):
+    for name, module in (("mismatch", "youla_train.mismatch_app"), ("identify", "youla_train.identify_app"),
+                         ("model", "youla_train.model_app"), ("bench", "youla_train.bench_app")):
         try:
             mod = __import__(module, fromlist=["Args", "run"])
         except ModuleNotFoundError as err:
@@ -376,7 +376,7 @@ def _main(argv) -> int:
 
 
 def _run_command(argv) -> int:
-    from train.runio import RunFolderError  # noqa: F401  (a ValueError)
+    from youla_train.runio import RunFolderError  # noqa: F401  (a ValueError)
 
     args, code = parse(argv)
     if args is None:

@@ -35,8 +35,8 @@ from typing import Annotated, Optional
 import numpy as np
 import tyro
 
-from train import runio
-from train.cli import MATMUL_PRECISION, Cache, CacheArgs
+from youla_train import runio
+from youla_train.cli import MATMUL_PRECISION, Cache, CacheArgs
 from youla_mjx.identify import MAX_STEPS, Experiment
 
 KIND = "identify"
@@ -132,8 +132,8 @@ def plan(args: Args) -> Plan:
 def run(args: Args) -> dict:
     """Validate, record, fit, write (module docstring). Returns the ``identified.json`` object."""
     p = plan(args)
-    from train.app import versions
-    from train.cli import setup_jax
+    from youla_train.app import versions
+    from youla_train.cli import setup_jax
 
     setup_jax(cache=args.cache, matmul_precision=MATMUL_PRECISION)
     import jax.numpy as jnp
@@ -197,7 +197,7 @@ def run(args: Args) -> dict:
 
 def write_viz(out: Path, result: dict, rec: tuple, p: Plan, args: Args) -> None:
     try:
-        from viz import figures
+        from youla_viz import figures
     except ImportError as err:
         print(f"youla identify: no figure ({err}); install the 'viz' extra", file=sys.stderr)
     else:
@@ -207,7 +207,7 @@ def write_viz(out: Path, result: dict, rec: tuple, p: Plan, args: Args) -> None:
     if not args.recording:
         return
     try:
-        from viz.identify_recording import identification_recording
+        from youla_viz.identify_recording import identification_recording
     except ImportError as err:
         print(f"youla identify: no Rerun recording ({err}); install the 'viz' extra", file=sys.stderr)
         return

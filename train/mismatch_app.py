@@ -38,8 +38,8 @@ from typing import Annotated, Optional
 
 import tyro
 
-from train import runio
-from train.cli import MATMUL_PRECISION, Cache, CacheArgs
+from youla_train import runio
+from youla_train.cli import MATMUL_PRECISION, Cache, CacheArgs
 from youla_mjx.identify import Experiment
 
 SWEEP_KIND = "mismatch"
@@ -139,7 +139,7 @@ class Plan:
 
 def plan(args: Args) -> Plan:
     """Check every input (no JAX work, nothing written). Raises ``ValueError``."""
-    from train.app import parse_policies
+    from youla_train.app import parse_policies
     from youla_mjx import mismatch
     from youla_mjx.policies import LEARNABLE
 
@@ -228,8 +228,8 @@ def load_class(problem, cfg, runs: Path):
 def run(args: Args) -> dict:
     """Validate, load, sweep, write (module docstring). Returns the ``mismatch.json`` object."""
     p = plan(args)
-    from train.app import versions
-    from train.cli import setup_jax
+    from youla_train.app import versions
+    from youla_train.cli import setup_jax
 
     jax_info = setup_jax(cache=args.cache, matmul_precision=args.matmul_precision)
     store = runio.program_store(jax_info["compilation_cache"], jax_info["cache_max_mb"])  # traced sweeps kept between runs
@@ -348,7 +348,7 @@ def reproduces_run(nominal: list, runs: Path, p: Plan) -> dict:
 
 def write_viz(out: Path, result: dict, grid_rows: list, swept: list, cartpole, args: Args) -> None:
     try:
-        from viz import figures
+        from youla_viz import figures
     except ImportError as err:
         print(f"youla mismatch: no figures ({err}); install the 'viz' extra", file=sys.stderr)
     else:
@@ -359,7 +359,7 @@ def write_viz(out: Path, result: dict, grid_rows: list, swept: list, cartpole, a
     if not args.recording:
         return
     try:
-        from viz.recording import RunRecording
+        from youla_viz.recording import RunRecording
     except ImportError as err:
         print(f"youla mismatch: no Rerun recording ({err}); install the 'viz' extra", file=sys.stderr)
         return

@@ -327,7 +327,7 @@ def save_checkpoint(path: Path, state, header: dict) -> None:
     The header also records the length and SHA-256 of the leaves, so a truncated or altered file is
     recognised before anything is read into a run (:func:`check_checkpoint`).
     """
-    import equinox as eqx  # here, not at import: viz.figures writes through this module without JAX
+    import equinox as eqx  # here, not at import: youla_viz.figures writes through this module without JAX
 
     buf = io.BytesIO()
     eqx.tree_serialise_leaves(buf, state)

@@ -1,16 +1,16 @@
-"""Looking at results: Rerun recordings (``viz.recording``, needs rerun-sdk) and PNG figures (``viz.figures``).
+"""Looking at results: Rerun recordings (``youla_viz.recording``, needs rerun-sdk) and PNG figures (``youla_viz.figures``).
 
-Names are imported lazily, so that ``import viz.figures`` works on machines without rerun-sdk.
+Names are imported lazily, so that ``import youla_viz.figures`` works on machines without rerun-sdk.
 """
 
 _EXPORTS = {
-    "RunRecording": "viz.recording",
-    "software_versions": "viz.recording",
-    "tip_paths": "viz.figures",
-    "training_curves": "viz.figures",
-    "mismatch_figures": "viz.figures",
-    "prediction_error_figure": "viz.figures",
-    "identification_recording": "viz.identify_recording",
+    "RunRecording": "youla_viz.recording",
+    "software_versions": "youla_viz.recording",
+    "tip_paths": "youla_viz.figures",
+    "training_curves": "youla_viz.figures",
+    "mismatch_figures": "youla_viz.figures",
+    "prediction_error_figure": "youla_viz.figures",
+    "identification_recording": "youla_viz.identify_recording",
 }
 
 __all__ = list(_EXPORTS)

@@ -30,8 +30,8 @@ from matplotlib import colors as mcolors  # noqa: E402
 from matplotlib import ticker  # noqa: E402
 from matplotlib.patches import Circle, Rectangle  # noqa: E402
 
-from train.runio import atomic_write  # noqa: E402
-from viz._style import ordered, policy_hex, policy_label  # noqa: E402
+from youla_train.runio import atomic_write  # noqa: E402
+from youla_viz._style import ordered, policy_hex, policy_label  # noqa: E402
 
 DPI = 150
 LOSS_THRESHOLD = 3.0  # the paper's sample-efficiency threshold (epochs_to_3 in summary.json)
@@ -447,7 +447,7 @@ def prediction_error_figure(before: np.ndarray, after: np.ndarray, dt: float, ou
     """RMS multi-step prediction error of two models per state component against the prediction time
     (``youla identify``). ``before``/``after``: shape ``(H + 1, 4)``, SI units (``youla_mjx.identify.
     prediction_error``); a log y-axis, with zero errors drawn at the axis floor."""
-    from viz._style import STATE_NAMES, STATE_UNITS
+    from youla_viz._style import STATE_NAMES, STATE_UNITS
 
     before, after = np.asarray(before, float), np.asarray(after, float)
     t = np.arange(before.shape[0]) * dt

@@ -33,8 +33,8 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
-from viz._style import STATE_NAMES, STATE_UNITS
-from viz.recording import _nan_if_not_finite, _part, _Recording, _transform, log_versions_and_mjcf, run_tab
+from youla_viz._style import STATE_NAMES, STATE_UNITS
+from youla_viz.recording import _nan_if_not_finite, _part, _Recording, _transform, log_versions_and_mjcf, run_tab
 
 APPLICATION_ID = "youla_identify"
 # Name and colour (8-bit RGBA) of each series family; the measured dots light grey on the viewer's dark theme.

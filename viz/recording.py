@@ -64,7 +64,7 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
-from viz._style import STATE_NAMES, STATE_UNITS, ordered, policy_label, policy_rgba8
+from youla_viz._style import STATE_NAMES, STATE_UNITS, ordered, policy_label, policy_rgba8
 from youla_mjx import aot
 
 DEFAULT_METRICS = ("train/loss", "train/grad_norm", "eval/cost", "eval/collision_rate", "eval/goal_rate",
