@@ -14,6 +14,7 @@ import inspect
 import json
 import re
 import shutil
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -502,3 +503,19 @@ def test_the_readme_main_job_finishes(tmp_path):
     assert res.returncode == 0, res.stderr[-2000:]
     summary = json.loads((tmp_path / "run" / "summary.json").read_text())
     assert list(summary["policies"]) == list(DEFAULT_COMPARE)
+
+
+def test_a_missing_viz_extra_skips_figures_and_recordings_in_one_line(monkeypatch, capsys):
+    """Without rerun-sdk/matplotlib (the GPU machines), the applications skip what needs them, say so in one
+    line naming the command and the extra, and go on."""
+    monkeypatch.setitem(sys.modules, "youla_viz.figures", None)  # as if its imports failed
+    assert runio.optional_viz("figures", "mismatch", "figures") is None
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("youla mismatch: no figures (") and err.endswith("install the 'viz' extra"), err
+    assert "\n" not in err
+    assert runio.optional_viz("figures", "", "figures") is None
+    assert capsys.readouterr().err.startswith("youla: no figures (")
+    monkeypatch.delitem(sys.modules, "youla_viz.figures")  # importable again (the original comes back after)
+    got = runio.optional_viz("figures", "", "figures")
+    assert got is sys.modules["youla_viz.figures"] and callable(got.training_curves)
+    assert capsys.readouterr().err == ""

@@ -495,20 +495,16 @@ def check_recording_opts(opts: dict) -> None:
 def open_recording(out: Path, run_config: dict, cartpole, opts: dict):
     if opts.get("disabled"):
         return None
-    try:
-        from youla_viz.recording import RunRecording
-    except ImportError as err:  # rerun-sdk is optional (GPU machines may lack it)
-        print(f"youla: no Rerun recording ({err}); install the 'viz' extra", file=sys.stderr)
+    recording = runio.optional_viz("recording", "", "Rerun recording")
+    if recording is None:
         return None
-    return RunRecording(out / "recording.rrd", config=run_config, cartpole=cartpole, kind=opts.get("kind", "compare"),
+    return recording.RunRecording(out / "recording.rrd", config=run_config, cartpole=cartpole, kind=opts.get("kind", "compare"),
                         connect=opts.get("connect"), spawn=opts.get("spawn", False))
 
 
 def make_figures(out: Path, summary: dict, rollouts: dict, cartpole):
-    try:
-        from youla_viz import figures
-    except ImportError as err:
-        print(f"youla: no figures ({err}); install the 'viz' extra", file=sys.stderr)
+    figures = runio.optional_viz("figures", "", "figures")
+    if figures is None:
         return
     (out / "figures").mkdir(exist_ok=True)
     figures.training_curves(summary, out / "figures" / "training_curves.png")

@@ -196,23 +196,18 @@ def run(args: Args) -> dict:
 
 
 def write_viz(out: Path, result: dict, rec: tuple, p: Plan, args: Args) -> None:
-    try:
-        from youla_viz import figures
-    except ImportError as err:
-        print(f"youla identify: no figure ({err}); install the 'viz' extra", file=sys.stderr)
-    else:
+    figures = runio.optional_viz("figures", "identify", "figure")
+    if figures is not None:
         pe = result["prediction_error"]["rms_per_step"]
         figures.prediction_error_figure(np.array(pe["nominal"]), np.array(pe["identified"]), p.nominal.dt,
                                         out / "figures" / "prediction_error.png")
     if not args.recording:
         return
-    try:
-        from youla_viz.identify_recording import identification_recording
-    except ImportError as err:
-        print(f"youla identify: no Rerun recording ({err}); install the 'viz' extra", file=sys.stderr)
+    recording = runio.optional_viz("identify_recording", "identify", "Rerun recording")
+    if recording is None:
         return
-    identification_recording(out / "recording.rrd", {k: v for k, v in result.items() if k != "versions"}, *rec,
-                             report=report(result), mjcf_path=out / "identified.xml")
+    recording.identification_recording(out / "recording.rrd", {k: v for k, v in result.items() if k != "versions"},
+                                       *rec, report=report(result), mjcf_path=out / "identified.xml")
 
 
 def recording_series(data, nominal, identified, dt: float, horizon: int):

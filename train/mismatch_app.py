@@ -347,23 +347,18 @@ def reproduces_run(nominal: list, runs: Path, p: Plan) -> dict:
 
 
 def write_viz(out: Path, result: dict, grid_rows: list, swept: list, cartpole, args: Args) -> None:
-    try:
-        from youla_viz import figures
-    except ImportError as err:
-        print(f"youla mismatch: no figures ({err}); install the 'viz' extra", file=sys.stderr)
-    else:
+    figures = runio.optional_viz("figures", "mismatch", "figures")
+    if figures is not None:
         if swept:
             (out / "figures").mkdir(exist_ok=True)
             for rows, names in _views(grid_rows, swept, result["config"].get("design")):
                 figures.mismatch_figures(rows, out / "figures", swept=names)
     if not args.recording:
         return
-    try:
-        from youla_viz.recording import RunRecording
-    except ImportError as err:
-        print(f"youla mismatch: no Rerun recording ({err}); install the 'viz' extra", file=sys.stderr)
+    recording = runio.optional_viz("recording", "mismatch", "Rerun recording")
+    if recording is None:
         return
-    rec = RunRecording(out / "recording.rrd", config=result["config"], cartpole=cartpole, kind=SWEEP_KIND,
+    rec = recording.RunRecording(out / "recording.rrd", config=result["config"], cartpole=cartpole, kind=SWEEP_KIND,
                        connect=args.rerun_connect)
     try:
         for rows, names in _views(grid_rows, swept, result["config"].get("design")):

@@ -17,6 +17,7 @@ from __future__ import annotations
 import errno
 import fcntl
 import hashlib
+import importlib
 import io
 import json
 import math
@@ -397,3 +398,15 @@ def load_checkpoint(path: Path, template, expect: dict):
         raise RunFolderError(f"{path}: corrupted or foreign checkpoint ({type(err).__name__}: "
                              f"{str(err).splitlines()[0] if str(err) else ''})") from None
     return state, header
+
+
+def optional_viz(module: str, command: str, what: str):
+    """The module ``youla_viz.<module>``, or None after one line on stderr saying that ``what`` is skipped
+    when the 'viz' extra (rerun-sdk, matplotlib) is missing, as on GPU machines: no result depends on it.
+    ``command``: the subcommand named in that line ("" for train and compare)."""
+    try:
+        return importlib.import_module(f"youla_viz.{module}")
+    except ImportError as err:
+        print(f"youla{' ' + command if command else ''}: no {what} ({err}); install the 'viz' extra",
+              file=sys.stderr)
+        return None
