@@ -498,8 +498,9 @@ def open_recording(out: Path, run_config: dict, cartpole, opts: dict):
     recording = runio.optional_viz("recording", "", "Rerun recording")
     if recording is None:
         return None
-    return recording.RunRecording(out / "recording.rrd", config=run_config, cartpole=cartpole, kind=opts.get("kind", "compare"),
-                        connect=opts.get("connect"), spawn=opts.get("spawn", False))
+    return recording.RunRecording(out / "recording.rrd", config=run_config, cartpole=cartpole,
+                                  kind=opts.get("kind", "compare"), connect=opts.get("connect"),
+                                  spawn=opts.get("spawn", False))
 
 
 def make_figures(out: Path, summary: dict, rollouts: dict, cartpole):
