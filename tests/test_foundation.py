@@ -483,6 +483,19 @@ def _drop(pattern):
     return lambda text: re.sub(pattern, "", text)
 
 
+def _sub(pattern, repl):
+    return lambda text: re.sub(pattern, repl, text)
+
+
+def _replace(*pairs):
+    """An edit replacing each (old, new) pair of literal text in turn."""
+    def edit(text):
+        for old, new in pairs:
+            text = text.replace(old, new)
+        return text
+    return edit
+
+
 BAD_MJCF = {
     "malformed_xml": (lambda text: text[: len(text) // 2], r"cannot compile MJCF .*XML"),
     "empty_file": (lambda text: "", r"cannot compile MJCF .*empty"),
@@ -490,43 +503,30 @@ BAD_MJCF = {
     "missing_goal": (_drop(r'\s*<site name="goal"[^>]*/>'), r"missing site named 'goal'"),
     "missing_tip": (_drop(r'\s*<site name="tip"[^>]*/>'), r"missing site named 'tip'"),
     "missing_numeric": (_drop(r'\s*<numeric name="kappa"[^>]*/>'), r"missing custom numeric named 'kappa'"),
-    "unequal_radii": (lambda text: text.replace('pos="-2.0 0 0.4" size="0.1"', 'pos="-2.0 0 0.4" size="0.2"'),
-                      r"share one radius"),
-    "zero_pole_mass": (lambda text: text.replace('mass="0.3"', 'mass="0"'), r"mass .*'pole'"),
-    "zero_pole_length": (lambda text: text.replace('<inertial pos="0 0 0.5"', '<inertial pos="0 0 0"')
-                         .replace('<site name="tip" pos="0 0 0.5"', '<site name="tip" pos="0 0 0"'),
+    "unequal_radii": (_replace(('pos="-2.0 0 0.4" size="0.1"', 'pos="-2.0 0 0.4" size="0.2"')), r"share one radius"),
+    "zero_pole_mass": (_replace(('mass="0.3"', 'mass="0"')), r"mass .*'pole'"),
+    "zero_pole_length": (_replace(('<inertial pos="0 0 0.5"', '<inertial pos="0 0 0"'),
+                                  ('<site name="tip" pos="0 0 0.5"', '<site name="tip" pos="0 0 0"')),
                          r"positive length"),
-    "hinge_is_slide": (lambda text: text.replace('type="hinge"', 'type="slide"'), r"'hinge' must be a hinge"),
-    "slider_is_hinge": (lambda text: text.replace('type="slide"', 'type="hinge"'), r"'slider' must be a slide"),
-    "hinge_axis": (lambda text: text.replace('type="hinge" axis="0 1 0"', 'type="hinge" axis="1 0 0"'),
-                   r"'hinge' must turn about \+y"),
-    "missing_pole_body": (lambda text: text.replace('<body name="pole"', '<body name="stick"'),
-                          r"missing body named 'pole'"),
-    "limited_slider": (lambda text: text.replace('type="slide" axis="1 0 0"', 'type="slide" axis="1 0 0" range="-3 3"'),
-                       r"unlimited"),
+    "hinge_is_slide": (_replace(('type="hinge"', 'type="slide"')), r"'hinge' must be a hinge"),
+    "slider_is_hinge": (_replace(('type="slide"', 'type="hinge"')), r"'slider' must be a slide"),
+    "hinge_axis": (_replace(('type="hinge" axis="0 1 0"', 'type="hinge" axis="1 0 0"')), r"must turn about \+y"),
+    "missing_pole_body": (_replace(('<body name="pole"', '<body name="stick"')), r"missing body named 'pole'"),
+    "limited_slider": (_replace(('type="slide" axis="1 0 0"', 'type="slide" axis="1 0 0" range="-3 3"')), r"unlimited"),
     "no_actuator": (_drop(r'\s*<motor [^>]*/>'), r"exactly one actuator"),
     # the numbers the physics and the task read: finite and in range (model.check_numbers)
-    "zero_timestep": (lambda text: text.replace('timestep="0.025"', 'timestep="0"'),
-                      r"option timestep must be a finite number >= 1e-06 s, got 0"),
-    "tiny_timestep": (lambda text: text.replace('timestep="0.025"', 'timestep="1e-300"'),
-                      r"option timestep must be .* got 1e-300"),
-    "nan_gravity": (lambda text: text.replace('gravity="0 0 -9.81"', 'gravity="0 0 nan"'),
-                    r"option gravity must be finite"),
-    "infinite_pole_mass": (lambda text: text.replace('mass="0.3"', 'mass="inf"'),
-                           r"body 'pole' mass must be finite and in \(0, 1e\+06\] kg, got inf"),
-    "heavy_cart": (lambda text: text.replace('mass="1.0"', 'mass="1e9"'), r"body 'cart' mass must be .* got 1e\+09"),
-    "negative_damping": (lambda text: text.replace('damping="0.1"', 'damping="-0.1"'),
-                         r"joint 'slider' damping must be finite and >= 0, got -0.1"),
-    "zero_gear": (lambda text: text.replace('gear="1"', 'gear="0"'), r"actuator '\w+' gear must be finite and nonzero"),
-    "nan_gear": (lambda text: text.replace('gear="1"', 'gear="nan"'), r"gear must be finite and nonzero, got nan"),
-    "nan_obstacle": (lambda text: re.sub(r'(name="obstacle1" pos=")[^"]*"', r'\1nan 0 0.5"', text),
-                     r"site 'obstacle1' position and size must be finite, got pos \[nan"),
-    "infinite_goal": (lambda text: re.sub(r'(name="goal" pos=")[^"]*"', r'\1inf 0 0.5"', text),
-                      r"site 'goal' position and size must be finite"),
-    "nan_radius": (lambda text: re.sub(r'(name="obstacle2" pos="[^"]*" size=")[^"]*"', r'\1nan"', text),
-                   r"site 'obstacle2' position and size must be finite"),
-    "infinite_numeric": (lambda text: re.sub(r'(<numeric name="kappa" data=")[^"]*"', r'\1inf"', text),
-                         r"custom numeric 'kappa' must be finite"),
+    "zero_timestep": (_replace(('timestep="0.025"', 'timestep="0"')), r"timestep must be .* >= 1e-06 s, got 0"),
+    "tiny_timestep": (_replace(('timestep="0.025"', 'timestep="1e-300"')), r"option timestep must be .* got 1e-300"),
+    "nan_gravity": (_replace(('gravity="0 0 -9.81"', 'gravity="0 0 nan"')), r"option gravity must be finite"),
+    "infinite_pole_mass": (_replace(('mass="0.3"', 'mass="inf"')), r"'pole' mass must be .* \(0, 1e\+06\] kg, got inf"),
+    "heavy_cart": (_replace(('mass="1.0"', 'mass="1e9"')), r"body 'cart' mass must be .* got 1e\+09"),
+    "negative_damping": (_replace(('damping="0.1"', 'damping="-0.1"')), r"'slider' damping must be .* >= 0, got -0.1"),
+    "zero_gear": (_replace(('gear="1"', 'gear="0"')), r"actuator '\w+' gear must be finite and nonzero"),
+    "nan_gear": (_replace(('gear="1"', 'gear="nan"')), r"gear must be finite and nonzero, got nan"),
+    "nan_obstacle": (_sub(r'(name="obstacle1" pos=")[^"]*"', r'\1nan 0 0.5"'), r"'obstacle1' .* finite, got pos \[nan"),
+    "infinite_goal": (_sub(r'(name="goal" pos=")[^"]*"', r'\1inf 0 0.5"'), r"'goal' position and size must be finite"),
+    "nan_radius": (_sub(r'(name="obstacle2" pos="[^"]*" size=")[^"]*"', r'\1nan"'), r"'obstacle2' position and size"),
+    "infinite_numeric": (_sub(r'(<numeric name="kappa" data=")[^"]*"', r'\1inf"'), r"numeric 'kappa' must be finite"),
 }
 
 

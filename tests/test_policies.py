@@ -118,6 +118,16 @@ def test_every_class_is_abstract_or_final():
         make_policy("youla", key=jax.random.PRNGKey(0), lstm_hidden=8)
 
 
+def test_the_registry_refuses_a_name_label_or_colour_given_twice():
+    lqr, mlp = policies.LQR, policies.MLPPolicy
+    for i, field in enumerate(("name", "label", "colour"), start=1):
+        entries = [[lqr, "a", "A", "#000001"], [mlp, "b", "B", "#000002"]]
+        entries[1][i] = entries[0][i]
+        with pytest.raises(ValueError, match=f"a {field} is given to two classes"):
+            policies._register([tuple(e) for e in entries])
+    assert (lqr.name, mlp.name, mlp.colour) == ("lqr", "mlp", "#2ca02c")  # a refused registry changes nothing
+
+
 def test_make_policy_rejects_unknown_names():
     with pytest.raises(ValueError, match="unknown policy 'nope'.*youla_mad"):
         make_policy("nope", key=jax.random.PRNGKey(0))

@@ -92,15 +92,17 @@ def softplus(x):
 class Policy(eqx.Module):
     """Abstract base of every policy class. Equinox's abstract-or-final pattern: a class is abstract (this one
     and the ``Abstract...`` classes below, which hold the code a family shares) or final (one entry of
-    :data:`POLICIES`, never subclassed); a final class sets the abstract class attributes.
+    :data:`POLICIES`, never subclassed); a final class sets the abstract class attributes, and the registry
+    gives it its name, label and colour.
 
     The class attributes are what the trainer, certificate, mismatch sweep and figures ask of a class; no
     code outside this module branches on a class's ``name``. The methods' defaults are those of a class
     without controller state."""
 
-    name: eqx.AbstractClassVar[str]      # the CLI's and the checkpoints' name
-    label: eqx.AbstractClassVar[str]     # the name in tables, legends and recordings
-    colour: eqx.AbstractClassVar[str]    # one fixed colour per class in every figure and recording
+    # given by the registry (_REGISTRY below):
+    name: ClassVar[str]                  # the CLI's and the checkpoints' name
+    label: ClassVar[str]                 # the name in tables, legends and recordings
+    colour: ClassVar[str]                # one fixed colour per class in every figure and recording
     learnable: ClassVar[bool] = True     # has parameters to train (False: evaluated once, never trained)
     in_default_compare: ClassVar[bool] = True  # one of `youla compare`'s classes when none are named
     has_observer: ClassVar[bool] = False  # cont[:4] is x_hat
@@ -326,9 +328,6 @@ class AbstractYoula(Policy):
 class Youla(AbstractYoula):
     """Proposition 1 with D = I (no MAD term)."""
 
-    name: ClassVar[str] = "youla"
-    label: ClassVar[str] = "Youla"
-    colour: ClassVar[str] = "#ff7f0e"
     mad_gate: ClassVar[bool] = False
     default_width: ClassVar[int] = 61
 
@@ -341,9 +340,6 @@ class YoulaMAD(AbstractYoula):
     (x, x_hat, q) at the origin.
     """
 
-    name: ClassVar[str] = "youla_mad"
-    label: ClassVar[str] = "Youla + MAD"
-    colour: ClassVar[str] = "#d62728"  # red: the paper's method
     mad_gate: ClassVar[bool] = True
     default_width: ClassVar[int] = 52
 
@@ -355,9 +351,6 @@ class YoulaMAD(AbstractYoula):
 class LQR(Policy):
     """u = K x (no parameters)."""
 
-    name: ClassVar[str] = "lqr"
-    label: ClassVar[str] = "LQR"
-    colour: ClassVar[str] = "#7f7f7f"
     learnable: ClassVar[bool] = False
     disc_in_loop: ClassVar[bool] = False
 
@@ -400,17 +393,15 @@ class AbstractMLPPolicy(AbstractNetPolicy):
 
 @final
 class MLPPolicy(AbstractMLPPolicy):
-    name: ClassVar[str] = "mlp"
-    label: ClassVar[str] = "MLP"
-    colour: ClassVar[str] = "#2ca02c"
+    """u = u_scale MLP(x): the plain MLP baseline, no linear part."""
+
     residual_k: ClassVar[bool] = False
 
 
 @final
 class ResidualMLP(AbstractMLPPolicy):
-    name: ClassVar[str] = "residual_mlp"
-    label: ClassVar[str] = "residual MLP"
-    colour: ClassVar[str] = "#1f77b4"
+    """u = K x + u_scale MLP(x): the residual MLP baseline."""
+
     residual_k: ClassVar[bool] = True
 
 
@@ -439,18 +430,16 @@ class AbstractLSTMPolicy(AbstractNetPolicy):
 
 @final
 class LSTMPolicy(AbstractLSTMPolicy):
-    name: ClassVar[str] = "lstm"
-    label: ClassVar[str] = "LSTM"
-    colour: ClassVar[str] = "#9467bd"
+    """u = u_scale LSTM(x), the cell's state carried through the rollout."""
+
     residual_k: ClassVar[bool] = False
     memoryless: ClassVar[bool] = False
 
 
 @final
 class ResidualLSTM(AbstractLSTMPolicy):
-    name: ClassVar[str] = "residual_lstm"
-    label: ClassVar[str] = "residual LSTM"
-    colour: ClassVar[str] = "#17becf"
+    """u = K x + u_scale LSTM(x), the cell's state carried through the rollout."""
+
     residual_k: ClassVar[bool] = True
     memoryless: ClassVar[bool] = False
 
@@ -464,19 +453,36 @@ class ResidualLSTMMemoryless(AbstractLSTMPolicy):
     them (4 H^2 + H (4 + 1), H = 40) have zero gradient, so 641 do the work. Opt-in (not in the default
     compare), for reproducing the paper's comparison as published."""
 
-    name: ClassVar[str] = "residual_lstm_memoryless"
-    label: ClassVar[str] = "residual LSTM (memoryless)"
-    colour: ClassVar[str] = "#bcbd22"
     in_default_compare: ClassVar[bool] = False
     residual_k: ClassVar[bool] = True
     memoryless: ClassVar[bool] = True
 
 
-# The registry of every class, in the order of tables and legends.
-POLICIES: dict[str, type[Policy]] = {
-    cls.name: cls for cls in (YoulaMAD, Youla, ResidualMLP, ResidualLSTM, ResidualLSTMMemoryless, MLPPolicy,
-                              LSTMPolicy, LQR)
-}
+# The registry of every class, in the order of tables and legends: (class, name, label, colour).
+_REGISTRY = (
+    (YoulaMAD, "youla_mad", "Youla + MAD", "#d62728"),  # red: the paper's method
+    (Youla, "youla", "Youla", "#ff7f0e"),
+    (ResidualMLP, "residual_mlp", "residual MLP", "#1f77b4"),
+    (ResidualLSTM, "residual_lstm", "residual LSTM", "#17becf"),
+    (ResidualLSTMMemoryless, "residual_lstm_memoryless", "residual LSTM (memoryless)", "#bcbd22"),
+    (MLPPolicy, "mlp", "MLP", "#2ca02c"),
+    (LSTMPolicy, "lstm", "LSTM", "#9467bd"),
+    (LQR, "lqr", "LQR", "#7f7f7f"),
+)
+
+
+def _register(entries) -> dict[str, type[Policy]]:
+    """Give each final class its registry name, label and colour; each of the three is unique."""
+    for i, field in enumerate(("name", "label", "colour"), start=1):
+        values = [entry[i] for entry in entries]
+        if len(set(values)) != len(values):
+            raise ValueError(f"policy registry: a {field} is given to two classes: {values}")
+    for cls, name, label, colour in entries:
+        cls.name, cls.label, cls.colour = name, label, colour
+    return {entry[1]: entry[0] for entry in entries}
+
+
+POLICIES: dict[str, type[Policy]] = _register(_REGISTRY)
 LEARNABLE = tuple(n for n, cls in POLICIES.items() if cls.learnable)
 DEFAULT_COMPARE = tuple(n for n, cls in POLICIES.items() if cls.in_default_compare)
 # The class whose loss on each seed's training batch is the bar a trained seed must beat (a seed above it
