@@ -1,11 +1,12 @@
 """Model-mismatch sweeps (issue 6): the vmapped sweep, its physics, its verdicts and the `youla mismatch` CLI.
 
-Kept small: one Youla class (two freshly initialized seeds) on 8 held-out initial states and a 0.5 s
-horizon, one 2 x 2 grid plus the rigid-pole MJCF, so two compiled programs in all (the vmapped sweep and
-the single-model evaluation); the real `youla compare` + `youla mismatch` round trip is marked slow. The Youla policies here use observer and LRU rates of 4-10 1/s, faster than the
-slowest mode of A + B K (-1.32 1/s), so that the plant block sets the certificate margin and the physics of
-a mismatch shows in it (with the default rates the slowest LRU mode, ~-0.6 1/s, sets the margin and a
-pole-mass mismatch leaves it unchanged).
+Kept small: one Youla class (two freshly initialized seeds) swept together with lqr on 8 held-out initial
+states and a 0.5 s horizon, one 2 x 2 grid plus the rigid-pole MJCF, so two compiled programs in all (the
+vmapped sweep of both classes and the Youla class alone on one model, its reference); the real `youla compare`
++ `youla mismatch` round trip is marked slow. The Youla policies here use observer and LRU rates of 4-10 1/s,
+faster than the slowest mode of A + B K (-1.32 1/s), so that the plant block sets the certificate margin and
+the physics of a mismatch shows in it (with the default rates the slowest LRU mode, ~-0.6 1/s, sets the margin
+and a pole-mass mismatch leaves it unchanged).
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+from typing import NamedTuple
 
 import equinox as eqx
 import jax
@@ -55,19 +57,36 @@ def edited_mjcf(path, scales: dict) -> mujoco.MjModel:
     return spec.compile()
 
 
+class Setup(NamedTuple):
+    problem: object
+    params: object            # the Youla class's arrays, stacked over its 2 seeds
+    static: object
+    runner: mismatch.Sweep    # the Youla class alone (compiled on first use)
+    scales: dict
+    rows: list                # the Youla rows of the sweep of both classes
+    joint: mismatch.Sweep     # youla and lqr, one program (through a program store)
+    joint_params: dict
+    joint_rows: list
+
+
 @pytest.fixture(scope="module")
 def setup(cartpole, rigid_cartpole, tmp_path_factory):
-    """The sweep as ``youla mismatch`` runs it: through a program store (the traced program is exported)."""
+    """The sweep as ``youla mismatch`` runs it: every class of the run (youla, lqr) in one program, through a
+    program store (the traced program is exported)."""
     problem = mismatch.mjx_problem(SMALL, cartpole)
     params, static = stacked_youla(**FAST_RATES)
+    lqr_params, lqr_static = eqx.partition(make_policy("lqr", key=None), eqx.is_inexact_array)
+    statics, joint_params = {"youla": static, "lqr": lqr_static}, {"youla": params, "lqr": lqr_params}
     store = runio.ProgramFiles(tmp_path_factory.mktemp("programs"))
-    runner = mismatch.Sweep(problem, {"youla": static}, store=store)
+    joint = mismatch.Sweep(problem, statics, store=store)
     scales = mismatch.grid(SPECS)
     # 4 grid points + the rigid-pole MJCF in one compiled program, chunk=3: 3 + 2 (padded) per call
-    rows = mismatch.sweep(problem, {"youla": static}, {"youla": params}, scales, others=[rigid_cartpole],
-                          runner=runner, chunk=3)
-    assert set(runner.programs.values()) == {"exported"}
-    return problem, params, static, runner, scales, rows
+    joint_rows = mismatch.sweep(problem, statics, joint_params, scales, others=[rigid_cartpole], runner=joint,
+                                chunk=3)
+    assert set(joint.programs.values()) == {"exported"}
+    rows = [r for r in joint_rows if r["policy"] == "youla"]
+    return Setup(problem, params, static, mismatch.Sweep(problem, {"youla": static}), scales, rows, joint,
+                 joint_params, joint_rows)
 
 
 def _row(rows, seed, plant_model="cartpole.xml", **point):
@@ -148,8 +167,9 @@ def test_duplicate_and_empty_specs_are_rejected():
 
 
 def test_rows_follow_the_schema(setup):
-    *_, scales, rows = setup
+    rows = setup.rows
     assert len(rows) == (4 + 1) * 2  # (grid points + rigid pole) x seeds
+    assert [r["policy"] for r in setup.joint_rows] == ["youla"] * len(rows) + ["lqr"] * (len(rows) // 2)
     keys = {"policy", "seed", "params", "plant_model", "certified", "stability_margin", "eval_cost",
             "collision_rate", "time_inside", "max_penetration", "goal_rate", "diverged", "observer"}
     for r in rows:
@@ -175,7 +195,7 @@ def test_all_scales_one_is_the_nominal_closed_loop(setup, cartpole):
     figures on ``Problem.nominal_params``), and for a Youla class it has the separation structure of the
     nominal loop: spectrum = A + B K, observer and LRU modes, so with fast observer/LRU rates the margin is
     that of u = K x (analytic RK4, which MJX matches to ~1e-14)."""
-    problem, params, static, runner, scales, rows = setup
+    problem, params, static, runner, scales, rows, *_ = setup
     nominal = runner({"youla": params}, problem.nominal_params, None)["youla"]  # the nominal model
     ref = sampled_lqr_margin(cartpole.phys, cartpole.dt, problem.ctx.K)
     for s in range(2):
@@ -199,7 +219,7 @@ def test_heavier_pole_moves_the_margin_as_physics_predicts(setup, cartpole):
         A, B = dynamics.linearize(plant.scale_phys(cartpole.phys, {"pole_mass": s}))
         pred[s] = float(np.max(np.linalg.eigvals(A + B @ K).real))
     assert pred[3.0] < pred[1.0] - 0.3
-    *_, rows = setup
+    rows = setup.rows
     for seed in range(2):
         nom, heavy = _row(rows, seed, pole_mass=1.0, gear=1.0), _row(rows, seed, pole_mass=3.0, gear=1.0)
         assert np.sign(heavy["stability_margin"] - nom["stability_margin"]) == np.sign(pred[3.0] - pred[1.0])
@@ -219,45 +239,37 @@ def test_heavier_pole_moves_the_margin_as_physics_predicts(setup, cartpole):
 
 
 def test_vmapped_sweep_equals_recompiled_edited_mjcfs(setup, rigid_cartpole):
-    """Each grid point of the one vmapped program (two chunks, the last padded) equals the MJCF edited with
-    MjSpec, re-compiled, put on the device and evaluated alone."""
-    problem, params, static, runner, scales, rows = setup
+    """Each grid point of the one vmapped program of every class (two chunks, the last padded) equals the MJCF
+    edited with MjSpec, re-compiled, put on the device and evaluated alone, for the Youla class alone: the
+    classes swept together are each swept alone (one loop per grid point and seed for all of them)."""
+    problem, params, static, runner, scales, rows, *_ = setup
+
+    def same(row, alone, s):
+        for k in ("stability_margin", "equilibrium_residual", "eval_cost", "collision_rate", "time_inside",
+                  "max_penetration", "goal_rate", "diverged_rate"):
+            np.testing.assert_allclose(row[k], alone[k][0, s], rtol=1e-9, atol=1e-9, err_msg=k)
+        cert = mismatch.certified(alone["stability_margin"], alone["equilibrium_residual"])
+        assert row["certified"] == bool(cert[0, s])
+
     for g in range(len(scales["gear"])):
         point = {k: float(v[g]) for k, v in scales.items()}
         alone = runner({"youla": params}, mjx.put_model(edited_mjcf(model.DEFAULT_MODEL, point)), None)["youla"]
         for s in range(2):
-            r = _row(rows, s, **point)
-            np.testing.assert_allclose(r["stability_margin"], alone["stability_margin"][0, s], rtol=1e-9,
-                                       atol=1e-9)
-            np.testing.assert_allclose(r["eval_cost"], alone["eval_cost"][0, s], rtol=1e-9)
-            assert r["collision_rate"] == alone["collision_rate"][0, s]
-            assert r["goal_rate"] == alone["goal_rate"][0, s]
+            same(_row(rows, s, **point), alone, s)
     rigid = runner({"youla": params}, mismatch.as_variant_of(problem.cartpole, rigid_cartpole), None)["youla"]
     for s in range(2):
-        r = _row(rows, s, plant_model="cartpole_rigid_pole.xml")
-        np.testing.assert_allclose(r["stability_margin"], rigid["stability_margin"][0, s], rtol=1e-9, atol=1e-9)
-        np.testing.assert_allclose(r["eval_cost"], rigid["eval_cost"][0, s], rtol=1e-9)
+        same(_row(rows, s, plant_model="cartpole_rigid_pole.xml"), rigid, s)
 
 
-def test_classes_swept_together_equal_each_swept_alone(setup, cartpole, rigid_cartpole):
-    """One sweep program for the classes of a run (their rollouts in one loop per grid point and seed): the
-    Youla rows are those of its sweep alone, and lqr (no parameters: one seed) has the margin of the
-    sampled-data u = K x loop at nominal."""
-    problem, params, static, _, scales, rows = setup
-    lqr = eqx.partition(make_policy("lqr", key=None), eqx.is_inexact_array)
-    both = mismatch.sweep(problem, {"youla": static, "lqr": lqr[1]}, {"youla": params, "lqr": lqr[0]}, scales,
-                          others=[rigid_cartpole], chunk=3)
-    youla = [r for r in both if r["policy"] == "youla"]
-    assert [r["policy"] for r in both] == ["youla"] * len(rows) + ["lqr"] * (len(rows) // 2)
-    for a, b in zip(youla, rows):
-        assert (a["params"], a["seed"], a["plant_model"], a["in_grid"]) == (b["params"], b["seed"],
-                                                                            b["plant_model"], b["in_grid"])
-        for k in ("stability_margin", "eval_cost", "collision_rate", "goal_rate", "diverged_rate"):
-            np.testing.assert_allclose(a[k], b[k], rtol=1e-9, atol=1e-9, err_msg=k)
-        assert a["certified"] == b["certified"]
-    nominal = _row([r for r in both if r["policy"] == "lqr"], 0, pole_mass=1.0, gear=1.0)
+def test_lqr_swept_with_youla_has_the_sampled_data_margin(setup, cartpole):
+    """lqr (no parameters: one seed), swept in the Youla class's program, has the margin of the sampled-data
+    u = K x loop at nominal, and its rows follow the Youla rows' points."""
+    lqr = [r for r in setup.joint_rows if r["policy"] == "lqr"]
+    assert [(r["params"], r["plant_model"]) for r in lqr] == [(r["params"], r["plant_model"])
+                                                              for r in setup.rows if r["seed"] == 0]
+    nominal = _row(lqr, 0, pole_mass=1.0, gear=1.0)
     np.testing.assert_allclose(nominal["stability_margin"],
-                               sampled_lqr_margin(cartpole.phys, cartpole.dt, problem.ctx.K), atol=1e-8)
+                               sampled_lqr_margin(cartpole.phys, cartpole.dt, setup.problem.ctx.K), atol=1e-8)
 
 
 # -------------------------------------------------------------------------------------------- verdicts
@@ -292,12 +304,11 @@ def test_a_second_sweep_reads_its_traced_program_from_the_store(setup, rigid_car
     """A new runner of the same class on the setup's program store reads the traced sweep back instead of
     tracing it (most of a warm sweep), with the same rows; the key holds although ``mjx.Model`` puts memory
     addresses into its tree structure (``aot.tree_key``), so it holds across processes too."""
-    problem, params, static, first, scales, rows = setup
-    runner = mismatch.Sweep(problem, {"youla": static}, store=first.store)
-    again = mismatch.sweep(problem, {"youla": static}, {"youla": params}, scales, others=[rigid_cartpole],
-                           runner=runner, chunk=3)
+    runner = mismatch.Sweep(setup.problem, setup.joint.statics, store=setup.joint.store)
+    again = mismatch.sweep(setup.problem, setup.joint.statics, setup.joint_params, setup.scales,
+                           others=[rigid_cartpole], runner=runner, chunk=3)
     assert set(runner.programs.values()) == {"loaded"}
-    assert again == rows
+    assert again == setup.joint_rows
 
 
 def test_summary_range_is_relative_to_nominal_time_inside():
