@@ -44,13 +44,13 @@ def test_epochs_after_the_first_reuse_the_compiled_chunk(cartpole, plant):
                                            pytest.param("mjx", "youla_mad", marks=pytest.mark.slow)])  # ~7 min
 def test_remat_and_unroll_change_neither_loss_nor_gradient(cartpole, plant, policy):
     """The speed/memory knobs of the rollout loop compute the same function (float64): ``remat`` recomputes the
-    step in the backward pass, ``unroll`` puts several steps in one loop iteration (7 steps, unroll 3: a
-    remainder iteration too). The rollout loop is the same for every class; in the default suite a small one
-    (an unrolled Youla step takes XLA:CPU minutes to compile)."""
+    step in the backward pass, ``unroll`` puts several steps in one loop iteration (5 steps, unroll 2: a
+    remainder iteration too; unroll 5: no loop left). The rollout loop is the same for every class; in the
+    default suite a small one (an unrolled Youla step takes XLA:CPU minutes to compile)."""
     import equinox as eqx
 
     def loss_and_grad(**knobs):
-        cfg = trainer.TrainConfig(policy=policy, plant=plant, seeds=1, batch=2, epochs=1, horizon_s=7 * cartpole.dt,
+        cfg = trainer.TrainConfig(policy=policy, plant=plant, seeds=1, batch=2, epochs=1, horizon_s=5 * cartpole.dt,
                                   **knobs)
         problem = trainer.Problem(cfg, cartpole)
         params, static = trainer.init_policies(problem)
@@ -61,7 +61,7 @@ def test_remat_and_unroll_change_neither_loss_nor_gradient(cartpole, plant, poli
 
     ref_loss, ref_grad = loss_and_grad()
     assert np.isfinite(float(ref_loss))
-    for knobs in ({"remat": True}, {"unroll": 3}, {"remat": True, "unroll": 7}):
+    for knobs in ({"remat": True}, {"unroll": 2}, {"remat": True, "unroll": 5}):
         loss, grad = loss_and_grad(**knobs)
         assert float(loss) == pytest.approx(float(ref_loss), rel=1e-12), knobs
         for g, r in zip(jax.tree.leaves(grad), jax.tree.leaves(ref_grad)):
