@@ -313,6 +313,12 @@ def test_the_configs_of_the_defaults_are_the_library_defaults():
     assert ident.max_steps == inspect.signature(identify.fit).parameters["max_steps"].default
 
 
+def test_mismatch_identify_flags_set_the_experiment():
+    """--identify-noise and --identify-episodes reach youla_mjx.identify.Experiment, the other fields default."""
+    noisy = _parsed(["mismatch", "--runs", "r", "--out", "o", "--identify-noise", "0.01", "--identify-episodes", "3"])
+    assert mismatch_app.identify_experiment(noisy) == Experiment(noise=0.01, episodes=3)
+
+
 def test_flags_set_the_library_config():
     """The training flags reach TrainConfig, --quick and the --w-* weights on top of them."""
     a = _parsed(["train", "--policy", "mlp", "--plant", "mjx", "--randomize", "pole_mass=0.5:1.5", "--randomize",

@@ -377,6 +377,7 @@ def test_cli_rejects_runs_without_config_or_checkpoints(tmp_path, capsys):
     (["--identify-episodes", "0"], "identify_episodes: must be an integer >= 1"),
     (["--identify-duration-s", "0.1"], "identify_duration_s: 0.1 s is 4 steps"),
     (["--identify-duration-s", "nan"], "identify_duration_s: must be a finite number"),
+    (["--identify-noise", "-0.01"], "identify_noise: must be >= 0"),
 ])
 def test_cli_rejects_bad_identification_settings_before_anything_runs(tmp_path, capsys, flags, match):
     runs = _fake_run(tmp_path, checkpoints=("youla_mad",))

@@ -9,8 +9,8 @@ Every class and seed is evaluated on the run's held-out initial states on the fu
 nominal point, and (unless ``--no-rigid-pole``) on the structural variant ``models/cartpole_rigid_pole.xml``
 (a uniform rod of the same mass and length). The observer and K keep the nominal model; with
 ``--identify`` every point is evaluated once more with the model identified from that plant's own data
-(``youla_mjx.identify``'s experiment, ``--identify-episodes`` x ``--identify-duration-s``, all five scales
-free) in the observer and K = LQR of it, the trained parameters unchanged. See ``youla_mjx.mismatch`` for
+(``youla_mjx.identify``'s experiment, ``--identify-episodes`` x ``--identify-duration-s``, measured with
+``--identify-noise``, all five scales free) in the observer and K = LQR of it, the trained parameters unchanged. See ``youla_mjx.mismatch`` for
 what is computed and for the criterion of the range table.
 
 Writes into ``DIR2``: ``config.json`` (the sweep's resolved configuration; a folder holding another sweep or
@@ -78,12 +78,15 @@ class Args:
     """Episodes of the identification experiment at every point (youla_mjx.identify.Experiment)."""
     identify_duration_s: float = Experiment.duration_s
     """Length of each identification episode [s]."""
+    identify_noise: float = Experiment.noise
+    """Standard deviation of the identification data's measurement noise on every state component (SI units)."""
     cache: CacheArgs = Cache()
 
 
 def identify_experiment(args: Args) -> Experiment:
-    """The identification experiment of ``--identify``: youla_mjx.identify.Experiment with the two flags'."""
-    return Experiment(episodes=args.identify_episodes, duration_s=args.identify_duration_s)
+    """The identification experiment of ``--identify``: youla_mjx.identify.Experiment with the three flags'."""
+    return Experiment(episodes=args.identify_episodes, duration_s=args.identify_duration_s,
+                      noise=args.identify_noise)
 
 
 # ------------------------------------------------------------------------------------------- validation
@@ -453,7 +456,8 @@ def report(result: dict) -> str:
         if ident is not None:
             lines += ["*Nominal observer*: the observer and K on the MJCF's model; *identified observer*: the "
                       "model identified from each point's own data (all five scales free, "
-                      f"{cfg['identify']['episodes']} episodes of {cfg['identify']['duration_s']:g} s) in the "
+                      f"{cfg['identify']['episodes']} episodes of {cfg['identify']['duration_s']:g} s, measurement noise "
+                      f"{cfg['identify']['noise']:g}) in the "
                       "observer and K = LQR of it, the trained parameters unchanged.", ""]
             head += " holds, identified observer | collision-free, identified observer |"
         lines += [head, "|---|---|---|---|---|---|---|" + ("---|---|" if ident is not None else "")]
