@@ -128,3 +128,79 @@ def test_compare_trains_the_double_pendulum_and_certifies_every_youla_seed(plant
         assert len(seeds) == 2 and all(s["certified"] for s in seeds), seeds
         assert all(np.isfinite(s["final_loss"]) for s in seeds)
     assert (out / "figures" / "tip_paths.png").stat().st_size > 0
+
+
+DP_SCALES = {"mass:link1": 1.7, "length:link1": 1.3, "length:link2": 0.8, "mass:cart": 1.2,
+             "damping:hinge2": 3.0, "gear:force": 0.6}
+
+
+def _edited_double_pendulum(scales):
+    """DP_SCALES applied by editing the MJCF (MjSpec) and re-compiling it: link1's length moves its point mass
+    and the second link's body; link2's moves its point mass and the tip site."""
+    import mujoco
+
+    spec = mujoco.MjSpec.from_file(str(DP))
+    l1, l2, cart = spec.body("link1"), spec.body("link2"), spec.body("cart")
+    l1.mass *= scales["mass:link1"]
+    l1.inertia = np.maximum(np.asarray(l1.inertia) * scales["mass:link1"] * scales["length:link1"] ** 2,
+                            mujoco.mjMINVAL)
+    l1.ipos = np.asarray(l1.ipos) * scales["length:link1"]
+    l2.pos = np.asarray(l2.pos) * scales["length:link1"]
+    l2.ipos = np.asarray(l2.ipos) * scales["length:link2"]
+    l2.inertia = np.maximum(np.asarray(l2.inertia) * scales["length:link2"] ** 2, mujoco.mjMINVAL)
+    spec.site("tip").pos = np.asarray(spec.site("tip").pos) * scales["length:link2"]
+    cart.mass *= scales["mass:cart"]
+    cart.inertia = np.asarray(cart.inertia) * scales["mass:cart"]
+    hinge2 = spec.joint("hinge2")
+    damping = np.array(hinge2.damping, dtype=float) if np.ndim(hinge2.damping) else None
+    if damping is None:
+        hinge2.damping = hinge2.damping * scales["damping:hinge2"]
+    else:
+        damping[0] *= scales["damping:hinge2"]
+        hinge2.damping = damping
+    act = spec.actuator("force")
+    gear = np.array(act.gear, dtype=float)
+    gear[0] *= scales["gear:force"]
+    act.gear = gear
+    return spec.compile()
+
+
+def test_scale_factors_by_element_name_equal_the_edited_mjcf(cartpole, dp):
+    """Mismatch and randomization of any system: scale factors of named bodies, joints and actuators equal
+    the MJCF edited and re-compiled (derived fields by mj_setConst included), and the cart-pole's names are
+    those of its elements, bit for bit."""
+    from youla_mjx import plant
+
+    scaled, edited = plant.scale_mjmodel(dp, DP_SCALES), _edited_double_pendulum(DP_SCALES)
+    for field in ("body_mass", "body_inertia", "body_ipos", "body_pos", "site_pos", "dof_damping", "actuator_gear",
+                  "body_subtreemass", "dof_M0", "actuator_acc0"):
+        np.testing.assert_allclose(getattr(scaled, field), getattr(edited, field), rtol=1e-12, atol=1e-14,
+                                   err_msg=field)
+    assert np.isclose(scaled.site_pos[dp.tip_site, 2], 0.4)
+    for name, generic in (("pole_mass", "mass:pole"), ("pole_length", "length:pole"), ("cart_mass", "mass:cart"),
+                          ("damping", "damping:slider"), ("gear", "gear:force")):
+        a, b = plant.scale_mjmodel(cartpole, {name: 1.37}), plant.scale_mjmodel(cartpole, {generic: 1.37})
+        for field in ("body_mass", "body_inertia", "body_ipos", "site_pos", "dof_damping", "actuator_gear"):
+            np.testing.assert_array_equal(getattr(a, field), getattr(b, field), err_msg=f"{name}: {field}")
+    with pytest.raises(ValueError, match="has no body named 'link3'"):
+        plant.scale_mjmodel(dp, {"mass:link3": 2.0})
+    with pytest.raises(ValueError, match="unknown plant parameter 'inertia:link1'"):
+        plant.check_scales({"inertia:link1": 2.0})
+
+
+def test_the_recording_and_the_figure_draw_the_double_pendulum(dp, tmp_path):
+    rr = pytest.importorskip("rerun")
+    pytest.importorskip("matplotlib")
+    from youla_viz import figures
+    from youla_viz.recording import RunRecording
+
+    x = np.random.default_rng(3).normal(size=(2, 1, 11, 6))
+    x[..., 0] -= 2.0
+    with RunRecording(tmp_path / "recording.rrd", config={}, cartpole=dp, kind="train") as rec:
+        _, _, tip = rec.forward_kinematics(x)
+        np.testing.assert_allclose(tip[..., [0, 2]], _double_pendulum_tip(x), atol=1e-12)
+        rec.log_rollouts("youla", np.arange(11) * dp.dt, x, np.zeros((2, 1, 10)))
+    assert rec.rollouts_path.stat().st_size > 0 and rr is not None
+    out = figures.tip_paths({"youla": {"t": np.arange(11) * dp.dt, "x": x, "u": np.zeros((2, 1, 10))}}, dp,
+                            tmp_path / "tip_paths.png")
+    assert out.stat().st_size > 0
