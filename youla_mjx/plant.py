@@ -34,7 +34,7 @@ import numpy as np
 
 from youla_mjx import system as system_lib
 from youla_mjx._mjx import allow_rank_promotion, mjx
-from youla_mjx.model import CartPole, ModelError, PhysParams
+from youla_mjx.model import ModelError, PhysParams
 
 PARAM_NAMES = ("pole_mass", "pole_length", "cart_mass", "damping", "gear")
 # Scale factors of any system, by the name of the MJCF element: ``mass:BODY``, ``length:BODY``,

@@ -19,8 +19,9 @@ and the task's sites and numerics (``youla_mjx.model.read_task``: ``tip``, ``goa
 
 Which analytic model (``analytic`` of :func:`of`): ``handwritten`` (the cart-pole's; the MJCF must be one,
 ``youla_mjx.model.from_mjmodel``), ``derived`` (any supported MJCF), or ``auto``: hand-written where the MJCF
-is a cart-pole, derived otherwise. The cart-pole's runs, with the hand-written model, compute what they
-computed before systems existed.
+is a cart-pole, derived otherwise; a file that names the cart-pole's joints ``slider`` and ``hinge`` is meant
+as one, and ``auto`` refuses it with the cart-pole reader's error when it is not a valid one. The cart-pole's
+runs, with the hand-written model, compute what they computed with the closed-form tip (to rounding).
 """
 
 from __future__ import annotations
@@ -182,6 +183,12 @@ def _derived(mj, path, cp: CartPole | None, task: Task) -> System:
 _SYSTEMS: dict = {}
 
 
+def _declares_cartpole(mj) -> bool:
+    """Whether the MJCF names the cart-pole's joints (``slider`` and ``hinge``): then it is meant as one."""
+    J = mujoco.mjtObj.mjOBJ_JOINT
+    return all(mujoco.mj_name2id(mj, J, n) >= 0 for n in (model_lib.SLIDER_JOINT, model_lib.HINGE_JOINT))
+
+
 def from_mjmodel(mj: mujoco.MjModel, path: str | Path = "<MjModel>", analytic: str = "auto", *,
                  cartpole: CartPole | None = None) -> System:
     """The :class:`System` of a compiled MJCF with the ``analytic`` model (:data:`ANALYTIC_MODELS`); raises
@@ -196,6 +203,8 @@ def from_mjmodel(mj: mujoco.MjModel, path: str | Path = "<MjModel>", analytic: s
         try:
             cartpole = model_lib.from_mjmodel(mj, path)
         except ModelError as err:
+            if analytic == "auto" and _declares_cartpole(mj):  # meant as a cart-pole: its own error says why not
+                raise
             not_cartpole = err
     if analytic == "handwritten" and cartpole is None:
         raise ModelError(f"analytic_model: the hand-written model is the cart-pole's, and {not_cartpole}")
