@@ -159,8 +159,10 @@ def model_field(m, x, u):
     composite rigid bodies and the factored mass matrix M(q), the actuator moments (position stages), com
     velocities, passive forces and the bias c(q, q_dot) by RNE (velocity stages), the actuator forces, and
     q_ddot = M^-1 (tau_passive - c + qfrc_actuator). It equals MJX's whole ``forward`` (which adds cameras,
-    tendons, collision and constraint assembly) to rounding (``tests/test_derived.py``) and compiles to a
-    smaller program."""
+    tendons, collision and constraint assembly) to rounding (``tests/test_derived.py``). For these models it
+    costs what ``forward`` does: XLA drops the stages that have nothing to do (on the double pendulum, the
+    Jacobians of 16 states compile in 7.7 s against forward's 7.6 s and run in 0.7 ms both, a shared 2-core
+    CPU)."""
     data = mjx.make_data(m).replace(qpos=x[:m.nq], qvel=x[m.nq:], ctrl=u)
     with allow_rank_promotion():
         for stage in (mjx.kinematics, mjx.com_pos, mjx.crb, mjx.factor_m, mjx.transmission, mjx.com_vel,
