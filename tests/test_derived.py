@@ -68,6 +68,20 @@ def test_linearization_and_lqr_gain(cart):
     np.testing.assert_allclose(derived.lqr_gain(d), dynamics.lqr_gain(cp.phys)[:, PERM], rtol=1e-9)
 
 
+def test_staged_field_equals_mjx_forward(cart):
+    """The derived vector field runs only the smooth-dynamics stages (derived.model_field); it equals MJX's
+    whole forward to 1e-12 on the cart-pole and the double pendulum."""
+    path = model.MODELS_DIR / "cart_double_pendulum.xml"
+    for d in (cart[1], derived.derive(model.compile_mjcf(path), path)):
+        n = len(d.state_names)
+        rng = np.random.default_rng(4)
+        xs = jnp.asarray(rng.normal(size=(16, n)) * 1.5)
+        us = jnp.asarray(rng.normal(size=(16, d.nu)) * 5.0)
+        both = jax.jit(jax.vmap(lambda x, u: (d.field(x, u), derived.forward_field(d, x, u))))
+        got, want = both(xs, us)
+        np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12)
+
+
 def test_distributed_mass_pole_against_mujoco_c():
     """The rigid pole (distributed mass), which dynamics.py does not model: the derived vector field is
     MuJoCo C's mj_forward qacc at random states and inputs (1e-10)."""

@@ -18,7 +18,7 @@ import pytest
 import scipy.linalg
 from mujoco import mjx
 
-from youla_mjx import dynamics, model, plant
+from youla_mjx import dynamics, model, plant, system
 
 N_STEPS = 200  # T = 5 s at dt = 0.025
 N_TRAJ = 4
@@ -227,8 +227,9 @@ def test_lqr_closed_loop_agrees_and_converges(cartpole, mjx_step, analytic_step,
 
 def test_both_plants_satisfy_the_plant_interface(cartpole, mjx_step, analytic_step):
     """``plant.Plant`` on both plants as ``make_plant`` builds them (what the trainer uses): its attributes,
-    a hashable plant (jit-static), one step of shape (4,) and the tip length of the MJCF; only the analytic
-    plant has a vector field (``plant.ContinuousPlant``)."""
+    a hashable plant (jit-static), one step of shape (4,) and the model its tip kinematics read (the MJX
+    plant's own parameters; None for the analytic plant: the MJCF's); only the analytic plant has a vector
+    field (``plant.ContinuousPlant``)."""
     x, u = jnp.array([0.1, -0.2, 0.05, 0.3]), jnp.array([0.7])
     steps = {"analytic": analytic_step, "mjx": mjx_step}
     nxt = {}
@@ -237,7 +238,7 @@ def test_both_plants_satisfy_the_plant_interface(cartpole, mjx_step, analytic_st
         assert isinstance(p, plant.Plant) and p.name == name and p.dt == cartpole.dt, name
         assert isinstance(p.continuous, bool) and isinstance(p.runs_model_code, bool) and hash(p) == hash(p)
         assert isinstance(p, plant.ContinuousPlant) == p.continuous == (name == "analytic")
-        assert float(p.tip_length(params)) == pytest.approx(cartpole.task.tip_length, rel=1e-12)
+        assert p.kinematics(params) is (params if name == "mjx" else None)
         nxt[name] = np.asarray(steps[name](params, x, u))
         assert nxt[name].shape == (4,) and nxt[name].dtype == x.dtype
     np.testing.assert_allclose(nxt["mjx"], nxt["analytic"], atol=1e-10)
@@ -274,8 +275,10 @@ def test_mjx_variants_equal_edited_mjcf(cartpole, mjx_plant):
         for field in VARIANT_FIELDS:
             np.testing.assert_allclose(np.asarray(getattr(one, field)), getattr(edited[i], field),
                                        rtol=1e-12, atol=1e-14, err_msg=f"{case}: {field}")
-    tip_lengths = jax.vmap(mjx_plant.tip_length, in_axes=(in_axes,))(models)
-    np.testing.assert_allclose(tip_lengths, cartpole.task.tip_length * scales["pole_length"], rtol=1e-14)
+    # the tip, from each variant's own kinematics: upright at (0, L s)
+    tips = jax.vmap(lambda m: system.of(cartpole).tip(m, jnp.zeros(4)), in_axes=(in_axes,))(
+        mjx_plant.kinematics(models))
+    np.testing.assert_allclose(tips[:, 1], cartpole.task.tip_length * scales["pole_length"], rtol=1e-14)
     rng = np.random.default_rng(2)
     x0 = random_states(rng, G)
     controls = smooth_controls(rng, N_STEPS, cartpole.dt, (G,))
@@ -590,7 +593,7 @@ def test_rigid_pole_only_as_mjx_plant(rigid_cartpole, cartpole):
     assert isinstance(mjx_rigid, plant.MjxPlant)
     # I = m L^2 / 12 about the rod centre at L / 2, with the same total mass and tip as the nominal pole.
     pole = rigid.body_ids["pole"]
-    m, L = float(rigid.mj.body_mass[pole]), float(mjx_rigid.tip_length(params))
+    m, L = float(rigid.mj.body_mass[pole]), float(params.site_pos[rigid.body_ids["tip_site"], 2])
     assert (m, L) == (cartpole.phys.pole_mass, cartpole.task.tip_length)
     np.testing.assert_allclose(rigid.mj.body_ipos[pole], [0, 0, L / 2])
     np.testing.assert_allclose(rigid.mj.body_inertia[pole][:2], m * L * L / 12)

@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from youla_mjx import cost, policies, rollout
+from youla_mjx import cost, dynamics, policies, rollout
 from youla_mjx.plant import AnalyticPlant
 from youla_mjx.policies import LEARNABLE, POLICIES, make_context, make_policy
 
@@ -301,8 +301,8 @@ def _grad_fns(name, form, cartpole, ctx):
 
         def loss(arrays, x0):
             traj = rollout.rollout(eqx.combine(arrays, static), ctx, plant, cartpole.phys, x0, N_GRAD_STEPS)
-            return cost.trajectory_cost(traj.x, traj.u, plant.dt, cartpole.task, cartpole.phys.pole_length,
-                                        weights)
+            return cost.trajectory_cost(traj.x, traj.u, plant.dt, cartpole.task,
+                                        lambda x: dynamics.tip_position(x, cartpole.phys.pole_length), weights)
 
         _GRAD_FNS[name, form] = {"loss": jax.jit(loss), "grad": jax.jit(jax.grad(loss)),
                                  "vvg": jax.jit(jax.vmap(jax.value_and_grad(loss)))}

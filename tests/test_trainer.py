@@ -117,6 +117,11 @@ def test_obstacle_penalty_gradients_are_finite_and_right(cartpole):
     np.testing.assert_allclose(g, fd, rtol=1e-6, atol=1e-9)
 
 
+def closed_form_tip(L):
+    """The cart-pole's tip (p + L sin th, L cos th) as the cost's ``tip`` callable."""
+    return lambda x: dynamics.tip_position(x, L)
+
+
 def test_collision_metrics_count_after_t0_time_inside_and_depth(cartpole):
     """cost.collision_metrics: the sample at t = 0 only says whether the rollout started inside; collided,
     time inside and penetration depth count the samples after it."""
@@ -124,11 +129,11 @@ def test_collision_metrics_count_after_t0_time_inside_and_depth(cartpole):
     c1, R = np.asarray(task.obstacles[0]), task.radius
     assert c1[1] == L  # an upright tip at cart position p is at (p, L): its distance to c1 is |p - c1_x|
     at = lambda offsets: jnp.asarray([[c1[0] + o, 0.0, 0.0, 0.0] for o in offsets])
-    m = cost.collision_metrics(at([0.0, 1.0, 1.0, R - 0.03, R - 0.01, 1.0]), task, L, dt)
+    m = cost.collision_metrics(at([0.0, 1.0, 1.0, R - 0.03, R - 0.01, 1.0]), task, closed_form_tip(L), dt)
     assert bool(m["started_inside"]) and bool(m["collided"])
     np.testing.assert_allclose(m["time_inside"], 2 * dt, rtol=1e-12)
     np.testing.assert_allclose(m["max_penetration"], 0.03, rtol=1e-9)
-    m = cost.collision_metrics(at([0.0, 1.0, 1.0]), task, L, dt)  # starts inside, never again
+    m = cost.collision_metrics(at([0.0, 1.0, 1.0]), task, closed_form_tip(L), dt)  # starts inside, never again
     assert bool(m["started_inside"]) and not bool(m["collided"])
     assert float(m["time_inside"]) == 0.0 and float(m["max_penetration"]) == 0.0
 
@@ -138,8 +143,8 @@ def test_held_out_states_start_at_the_rim_of_obstacle_2(cartpole):
     11 % (28 of 256) start with the tip inside obstacle 2 and 98 % inside its safety ring, none near
     obstacle 1."""
     problem = trainer.Problem(dataclasses.replace(BASE, eval_batch=256), cartpole)
-    task, L = cartpole.task, cartpole.task.tip_length
-    d = np.asarray(cost.obstacle_distances(problem.eval_x0, task, L))
+    task = cartpole.task
+    d = np.asarray(cost.obstacle_distances(problem.eval_x0, task, problem.tip_fn(problem.kinematic_model)))
     assert d.shape == (256, 2) and not np.any(d[:, 0] < task.radius + task.eps_safe)
     assert int(np.sum(d[:, 1] < task.radius)) == 28
     assert np.mean(d[:, 1] < task.radius + task.eps_safe) == pytest.approx(0.98, abs=0.005)
@@ -150,11 +155,11 @@ def test_stage_cost_gradient_is_finite_with_the_tip_at_an_obstacle_centre(cartpo
     c1 = task.obstacles[0]
     x = jnp.array([c1[0], 0.0, 0.0, 0.0])  # upright pole: tip = (p, L) = obstacle 1's centre
     assert L == c1[1]
-    d = np.asarray(cost.obstacle_distances(x, task, L))
+    d = np.asarray(cost.obstacle_distances(x, task, closed_form_tip(L)))
     assert d[0] == 0.0
     w = cost.PRESETS["paper"]
     u = jnp.array([0.3])
-    gx, gu = jax.jit(jax.grad(lambda x, u: cost.stage_cost(x, u, task, L, w), argnums=(0, 1)))(x, u)
+    gx, gu = jax.jit(jax.grad(lambda x, u: cost.stage_cost(x, u, task, closed_form_tip(L), w), argnums=(0, 1)))(x, u)
     assert np.all(np.isfinite(gx)) and np.all(np.isfinite(gu))
     # safe_norm: zero gradient at the centre, so only ||x||^2 and the second obstacle move the cost there.
     g_state_and_obs2 = jax.jit(jax.grad(lambda x: w.state * jnp.sum(x * x) + w.obstacle * cost.obstacle_penalty(
@@ -162,7 +167,7 @@ def test_stage_cost_gradient_is_finite_with_the_tip_at_an_obstacle_centre(cartpo
     np.testing.assert_allclose(gx, g_state_and_obs2, rtol=1e-12, atol=1e-12)
     # And a whole batch of trajectory costs around the centre (vmap + grad) stays finite.
     xs = jnp.tile(x, (21, 1)).at[:, 2].add(jnp.linspace(-1e-8, 1e-8, 21))
-    g = jax.jit(jax.grad(lambda xs: cost.trajectory_cost(xs, jnp.zeros((20, 1)), 0.025, task, L, w)))(xs)
+    g = jax.jit(jax.grad(lambda xs: cost.trajectory_cost(xs, jnp.zeros((20, 1)), 0.025, task, closed_form_tip(L), w)))(xs)
     assert np.all(np.isfinite(g))
 
 

@@ -23,6 +23,8 @@ from youla_train import runio
 from youla_mjx import aot
 from youla_mjx import model as model_lib
 from youla_mjx import sharding, stats
+from youla_mjx import system as system_lib
+from youla_mjx import trainer
 from youla_mjx.policies import DEFAULT_COMPARE, POLICIES
 from youla_mjx.trainer import TrainConfig, TrainResult, prepare, train_classes
 
@@ -361,12 +363,19 @@ def preflight(configs: list[TrainConfig], cartpole) -> None:
         raise ValueError(f"{err} (the timestep of {cartpole.path})") from None
     n_params = {c.policy: count_params_of(c.policy, **dict(c.policy_kwargs)) for c in configs}
     sizes.check_training(configs, cartpole.dt, n_params, x64=bool(jax.config.jax_enable_x64))
+    analytic = configs[0].analytic_model
     try:
-        make_context(cartpole)  # the LQR gain K: none when the linearization is not stabilizable
+        make_context(cartpole, analytic=analytic)  # the LQR gain K: none when the linearization is not stabilizable
     except model_lib.ModelError as err:
         raise model_lib.ModelError(f"{cartpole.path}: {err}") from None
     if any(cfg.plant == "analytic" for cfg in configs):
-        plant_lib.analytic_plant(cartpole)  # the analytic plant needs a point-mass pole
+        plant_lib.analytic_plant(cartpole, analytic=analytic)  # exact only: a point-mass pole (hand-written)
+    system = system_lib.of(cartpole, analytic)
+    trainer.resolved_x0_mean(configs[0], system)  # one entry per state
+    try:  # every randomized parameter names an element of this MJCF
+        plant_lib.scale_mjmodel(system, {name: 1.0 for name, _, _ in configs[0].randomize})
+    except ValueError as err:
+        raise ValueError(f"randomize: {err}") from None
 
 
 def template_for(cfg: TrainConfig, cartpole):
@@ -640,7 +649,7 @@ def run_config_dict(base: TrainConfig, policies, cartpole, extra: dict) -> dict:
     d.pop("policy")
     d["policies"] = list(policies)
     d["model"] = str(cartpole.path)  # where it was read; the run's identity is its content (MODEL_PATH_FIELDS)
-    d["model_content"] = model_lib.fingerprint(cartpole)
+    d["model_content"] = system_lib.of(cartpole).fingerprint()
     d.update(extra)
     return d
 
@@ -662,7 +671,15 @@ def parse_policies(text: str | None, field: str = "policies") -> list[str]:
 
 
 def load_model(path):
-    return model_lib.load(path)
+    """The MJCF at ``path`` (default ``models/cartpole.xml``) as a ``youla_mjx.system.System``."""
+    return system_lib.load(path)
+
+
+def resolved_config(base: TrainConfig, model) -> TrainConfig:
+    """``base`` with ``x0_mean`` resolved on ``model`` (``trainer.resolved_x0_mean``: the system's start when
+    None), so that a run's config names the numbers it trains from (the cart-pole's: (-2, 0, 0, 0))."""
+    system = system_lib.of(model, base.analytic_model)
+    return dataclasses.replace(base, x0_mean=trainer.resolved_x0_mean(base, system)).validate()
 
 
 __all__ = ["run_classes", "class_configs", "run_config_dict", "parse_policies", "table", "load_rollouts"]

@@ -307,7 +307,7 @@ def _compile_child(spec: dict) -> dict:
     a.sharding = "none"
     from youla_mjx import model as model_lib, trainer
 
-    cartpole = model_lib.load(a.model) if a.model else model_lib.load()
+    cartpole = runio.load_cartpole(a.model, "bench")
     t_setup = time.perf_counter()
     problem, _, state, chunk, _ = build(a, spec["batch"], cartpole, 3)
     t0 = time.perf_counter()
@@ -354,7 +354,7 @@ def _grad_child(spec: dict) -> dict:
 
     from youla_mjx import model as model_lib, trainer
 
-    cartpole = model_lib.load(spec["model"]) if spec.get("model") else model_lib.load()
+    cartpole = runio.load_cartpole(spec.get("model"), "bench")
     cfg = trainer.TrainConfig(policy=spec["policy"], plant=spec["plant"], seeds=1, epochs=1,
                               batch=spec["batch"], horizon_s=spec["horizon_s"])
     problem = trainer.Problem(cfg, cartpole, dtype=jnp.float64 if x64 else jnp.float32)
@@ -455,7 +455,7 @@ def run(a: Args) -> None:
 
     from youla_mjx import sizes
 
-    cartpole = model_lib.load(a.model) if a.model else model_lib.load()
+    cartpole = runio.load_cartpole(a.model, "bench")
     sizes.n_steps(a.horizon_s, cartpole.dt)  # bad input, refused before any row (a row's error is a measurement)
     doc = {"args": args_dict(a),
            "jax_setup": jax_info, "versions": versions(), "rows": []}

@@ -38,6 +38,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from youla_train import runio
 from youla_mjx import certificate, dynamics, model, plant as plant_lib, sizes
 from youla_mjx.policies import POLICIES, count_params, make_context, make_policy
 
@@ -116,13 +117,13 @@ def run(args: CertifyArgs) -> dict:
     args.validate()
     with dynamics.x64():
         try:
-            cp = model.load(args.model)
+            cp = runio.load_cartpole(args.model, "certify")
         except model.ModelError as err:
             raise ValueError(f"model: {err}") from None
         observer = cp
         if args.observer_model is not None:
             try:
-                observer = model.load(args.observer_model)
+                observer = runio.load_cartpole(args.observer_model, "certify")
                 plant_lib.analytic_plant(observer)
             except model.ModelError as err:
                 raise ValueError(f"observer_model: {err}") from None

@@ -170,7 +170,7 @@ class RunArgs:
     out: Path = Path("runs/latest")
     """Output folder; re-running with the same folder resumes the run there."""
     model: Optional[Path] = None
-    """Another MJCF (default models/cartpole.xml)."""
+    """Another MJCF (default models/cartpole.xml): a cart-pole, or hinges, slides and motors with sites tip, goal, obstacle<N> (models/README.md)."""
     w_state: Optional[float] = None
     """Cost weight gamma_1 of the state (default: the preset's)."""
     w_obstacle: Optional[float] = None
@@ -231,9 +231,11 @@ def run_training(a: RunArgs, policies: list[str], kind: str) -> None:
     from youla_train import app
 
     base = train_config(a, policies[0])
-    configs = app.class_configs(base, policies)
+    app.class_configs(base, policies)  # the flags checked before JAX starts
     jax_info = setup_jax(cache=a.cache, matmul_precision=a.matmul_precision, distributed=a.distributed)
     cartpole = app.load_model(a.model)
+    base = app.resolved_config(base, cartpole)
+    configs = app.class_configs(base, policies)
     run_config = app.run_config_dict(base, policies, cartpole, {
         "matmul_precision": jax_info["matmul_precision"], "kind": kind})
     from youla_train import runio

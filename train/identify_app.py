@@ -113,9 +113,9 @@ def plan(args: Args) -> Plan:
         if not isinstance(v, int) or isinstance(v, bool) or v < 1:
             raise ValueError(f"{name}: must be an integer >= 1, got {v!r}")
     try:
-        nominal = model_lib.load(args.nominal)
+        nominal = runio.load_cartpole(args.nominal, "identify")
         plant_lib.analytic_plant(nominal)
-        true_model = model_lib.load(args.model) if args.model is not None else nominal
+        true_model = runio.load_cartpole(args.model, "identify") if args.model is not None else nominal
     except model_lib.ModelError as err:
         raise ValueError(f"model: {err}") from None
     if true_model.dt != nominal.dt:

@@ -55,7 +55,7 @@ class Args:
     out: Path
     """Output folder of the sweep (new or empty, or one holding this same sweep)."""
     param: Annotated[tuple[str, ...], tyro.conf.UseAppendAction] = ()
-    """NAME=LO:HI:N scale factors of pole_mass, pole_length, cart_mass, damping or gear, repeatable (a grid)."""
+    """NAME=LO:HI:N scale factors of pole_mass, pole_length, cart_mass, damping or gear (a cart-pole), or mass:BODY, length:BODY, damping:JOINT, gear:ACTUATOR by MJCF name; repeatable (a grid)."""
     star: bool = False
     """One parameter at a time: each --param swept with the others at 1, instead of the full product grid."""
     rigid_pole: bool = True
@@ -238,14 +238,28 @@ def run(args: Args) -> dict:
     store = runio.program_store(jax_info["compilation_cache"], jax_info["cache_max_mb"])  # traced sweeps kept between runs
     from youla_mjx import mismatch, model as model_lib
 
+    from youla_mjx import plant as plant_lib
+    from youla_mjx import system as system_lib
+
     try:
-        cp = model_lib.load(p.model_path)
-        rigid = model_lib.load(model_lib.RIGID_POLE_MODEL) if args.rigid_pole else None
+        cp = system_lib.load(p.model_path, p.base.analytic_model)
+        if cp.cartpole is None and p.experiment is not None:
+            raise model_lib.ModelError(f"{p.model_path}: --identify fits the hand-written cart-pole model, and "
+                                       "this MJCF is another system")
+        if cp.cartpole is None and args.rigid_pole:
+            print(f"youla mismatch: {p.model_path} is not a cart-pole: the rigid-pole variant (a cart-pole's) is "
+                  "left out", file=sys.stderr)
+        rigid = (model_lib.load(model_lib.RIGID_POLE_MODEL) if args.rigid_pole and cp.cartpole is not None
+                 else None)
+        for name, *_ in p.specs:  # every swept parameter names an element of the run's MJCF
+            plant_lib.scale_mjmodel(cp, {name: 1.0})
     except model_lib.ModelError as err:
         raise ValueError(f"model: {err}") from None
+    except ValueError as err:
+        raise ValueError(f"param: {err}") from None
     if "model_content" in p.run_cfg:  # the run's model file, read again: it must still be the model trained on
         have = {"model_content": p.run_cfg["model_content"]}
-        now = {"model_content": model_lib.fingerprint(cp)}
+        now = {"model_content": cp.fingerprint()}
         diffs = runio.differences(have, now)
         if diffs:
             raise ValueError(f"runs: the run's model {p.model_path} has changed since the run ('{diffs[0]}': "

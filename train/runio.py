@@ -410,3 +410,24 @@ def optional_viz(module: str, command: str, what: str):
         print(f"youla{' ' + command if command else ''}: no {what} ({err}); install the 'viz' extra",
               file=sys.stderr)
         return None
+
+
+def load_cartpole(path, command: str):
+    """The cart-pole MJCF at ``path`` (default ``models/cartpole.xml``) for a command that works with the
+    cart-pole's hand-written model only (``youla certify``, ``identify``, ``mismatch``, ``bench``): another
+    supported system is refused with ``ModelError`` saying so, naming the file; a broken file as
+    ``youla_mjx.model.load`` refuses it."""
+    from youla_mjx import derived
+    from youla_mjx import model as model_lib
+
+    try:
+        return model_lib.load(path)
+    except model_lib.ModelError as err:
+        try:  # a system of another kind (youla_mjx.system), or a broken file
+            mj = model_lib.compile_mjcf(path)
+            derived.check_supported(mj, path)
+            model_lib.read_task(mj, path)
+        except model_lib.ModelError:
+            raise err from None
+        raise model_lib.ModelError(f"`youla {command}` works with cart-pole MJCFs only, and this one is another "
+                                   f"system ({err})") from None

@@ -7,8 +7,8 @@
 - :func:`mismatch_figures`: certificate margin and cost over a model-mismatch sweep.
 - :func:`prediction_error_figure`: multi-step prediction error of the nominal and the identified model.
 
-Inputs are plain numpy arrays and the dicts of ``summary.json`` / ``mismatch.json``; nothing here imports
-rerun or jax.
+Inputs are plain numpy arrays, the dicts of ``summary.json`` / ``mismatch.json`` and, for the tip paths, the
+loaded MJCF (its kinematics by MuJoCo C); nothing here imports rerun.
 """
 
 from __future__ import annotations
@@ -68,16 +68,15 @@ def _save(fig, out_png) -> Path:
     return out
 
 
-def tip_xz(x: np.ndarray, tip_length: float) -> np.ndarray:
-    """Tip position (p + L sin theta, L cos theta) [m] of states ``x`` (..., 4); returns (..., 2)."""
-    x = np.asarray(x, dtype=np.float64)
-    return np.stack([x[..., 0] + tip_length * np.sin(x[..., 2]), tip_length * np.cos(x[..., 2])], axis=-1)
+def _driven_body(mj) -> int:
+    """The body of the joint the first actuator drives (the cart)."""
+    return int(mj.jnt_bodyid[mj.actuator_trnid[0, 0]])
 
 
-def _cart_half_extent(cartpole) -> tuple[float, float]:
+def _cart_half_extent(system) -> tuple[float, float]:
     """Half width and half height [m] of the cart's box geom in the MJCF (fallback 0.1 x 0.05)."""
-    mj = cartpole.mj
-    cart = cartpole.body_ids["cart"]
+    mj = system.mj
+    cart = _driven_body(mj)
     for g in range(mj.ngeom):
         if mj.geom_bodyid[g] == cart and mj.geom_type[g] == mujoco.mjtGeom.mjGEOM_BOX:
             return float(mj.geom_size[g][0]), float(mj.geom_size[g][2])
@@ -91,18 +90,35 @@ def _default_best_seed(x: np.ndarray) -> int:
     return int(np.argmin(final))
 
 
+def _linkage(system, x) -> tuple[float, np.ndarray]:
+    """The cart's x [m] and the linkage's (x, z) points [m], shape (k, 2), of state ``x`` by MuJoCo's
+    kinematics: the anchor of every hinge in joint order, then the tip site."""
+    mj = system.mj
+    d = mujoco.MjData(mj)
+    d.qpos[:] = system.qpos(x)
+    mujoco.mj_kinematics(mj, d)
+    hinges = [j for j in range(mj.njnt) if int(mj.jnt_type[j]) == int(mujoco.mjtJoint.mjJNT_HINGE)]
+    pts = [d.xanchor[j] for j in hinges] + [d.site_xpos[system.tip_site]]
+    return float(d.xpos[_driven_body(mj)][0]), np.array(pts)[:, [0, 2]]
+
+
 def tip_paths(rollouts: dict[str, dict], cartpole, out_png, best_seed: dict[str, int] | None = None,
               snapshot_policy="youla_mad", n_snapshots: int = 7, max_rollouts: int = 8) -> Path:
     """Figure 1a: tip trajectories of every class with the obstacles, their safety regions and the goal.
 
-    ``rollouts[policy]``: ``{"t": (N+1,), "x": (S, B, N+1, 4), "u": (S, B, N)}`` (``"xhat"`` is ignored);
+    ``cartpole``: the loaded MJCF (a ``youla_mjx.system.System``, or a ``CartPole`` taken as its system).
+    ``rollouts[policy]``: ``{"t": (N+1,), "x": (S, B, N+1, n_x), "u": (S, B, N)}`` (``"xhat"`` is ignored);
     ``best_seed[policy]``: the seed index drawn solid (default: the seed ending closest to x = 0), other
-    seeds faint; ``snapshot_policy``: the class whose best-seed first rollout is drawn as cart-pendulum
-    snapshots (the first class if absent); ``max_rollouts``: rollouts drawn per seed. Tip = (p + L sin theta, L cos theta), L = ``task.tip_length``;
-    obstacles are circles of radius R with the safety region R + eps_safe shaded. Returns the PNG path.
+    seeds faint; ``snapshot_policy``: the class whose best-seed first rollout is drawn as cart-and-linkage
+    snapshots (the first class if absent); ``max_rollouts``: rollouts drawn per seed. The tip is the MJCF's
+    ``tip`` site placed by MuJoCo's kinematics (``System.tip_world``); obstacles are circles of radius R with
+    the safety region R + eps_safe shaded. Returns the PNG path.
     """
-    task = cartpole.task
-    L, R, eps = task.tip_length, task.radius, task.eps_safe
+    from youla_mjx import system as system_lib
+
+    system = system_lib.of(cartpole)
+    task = system.task
+    R, eps = task.radius, task.eps_safe
     best_seed = dict(best_seed or {})
     names = ordered(rollouts)
     fig, ax = plt.subplots(figsize=(9, 4.2))
@@ -119,7 +135,7 @@ def tip_paths(rollouts: dict[str, dict], cartpole, out_png, best_seed: dict[str,
         x = np.asarray(rollouts[name]["x"], dtype=np.float64)
         best = best_seed.get(name, _default_best_seed(x))
         x = x[:, :max_rollouts]
-        tips = tip_xz(x, L)  # (S, B, N+1, 2)
+        tips = system.tip_world(x)[..., [0, 2]]  # (S, B, N+1, 2)
         color = policy_hex(name)
         for s in range(x.shape[0]):
             for b in range(x.shape[1]):
@@ -137,21 +153,20 @@ def tip_paths(rollouts: dict[str, dict], cartpole, out_png, best_seed: dict[str,
         x = np.asarray(rollouts[snap]["x"], dtype=np.float64)
         best = best_seed.get(snap, _default_best_seed(x))
         traj = x[best, 0]
-        hw, hh = _cart_half_extent(cartpole)
+        hw, hh = _cart_half_extent(system)
         # Snapshots evenly spaced along the tip's path (not in time), so that they spread over the motion.
         idx = np.flatnonzero(np.all(np.isfinite(traj), axis=1))
-        tip = tip_xz(traj[idx], L)
+        tip = system.tip_world(traj[idx])[..., [0, 2]]
         arc = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(tip, axis=0), axis=1))]
         at = np.searchsorted(arc, np.linspace(0.0, arc[-1] if len(arc) else 0.0, n_snapshots)).clip(0, len(idx) - 1)
         ks = idx[np.unique(at)] if len(idx) else []
         for j, k in enumerate(ks):
             a = 0.25 + 0.75 * j / max(len(ks) - 1, 1)
-            p, th = traj[k, 0], traj[k, 2]
-            tx, tz = p + L * np.sin(th), L * np.cos(th)
+            p, links = _linkage(system, traj[k])
             ax.add_patch(Rectangle((p - hw, -hh), 2 * hw, 2 * hh, facecolor="#4c72b0", edgecolor="black",
                                    lw=0.6, alpha=a, zorder=7))
-            ax.plot([p, tx], [0.0, tz], color="0.15", lw=2.0, alpha=a, solid_capstyle="round", zorder=8)
-            ax.plot(tx, tz, "o", ms=5, color=policy_hex(snap), mec="black", mew=0.5, alpha=a, zorder=9)
+            ax.plot(links[:, 0], links[:, 1], color="0.15", lw=2.0, alpha=a, solid_capstyle="round", zorder=8)
+            ax.plot(*links[-1], "o", ms=5, color=policy_hex(snap), mec="black", mew=0.5, alpha=a, zorder=9)
         ax.plot([], [], color="0.15", lw=2.0, label=f"snapshots: {policy_label(snap)}")
 
     # Frame the task (obstacles, goal, starts, best paths) without letting a diverged rollout zoom out.
@@ -165,7 +180,7 @@ def tip_paths(rollouts: dict[str, dict], cartpole, out_png, best_seed: dict[str,
     pts = np.concatenate(pts)
     (x0, z0), (x1, z1) = pts.min(0), pts.max(0)
     ax.set_xlim(max(x0, task.goal[0] - 6.0) - 0.25, min(x1, task.goal[0] + 6.0) + 0.25)
-    ax.set_ylim(min(z0, -hh if snap else 0.0, -0.1) - 0.08, max(z1, L) + 0.12)
+    ax.set_ylim(min(z0, -hh if snap else 0.0, -0.1) - 0.08, max(z1, task.goal[1]) + 0.12)
     ax.set_aspect("equal")
     ax.set_xlabel("x [m]")
     ax.set_ylabel("z [m]")

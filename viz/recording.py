@@ -64,8 +64,9 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
-from youla_viz._style import STATE_NAMES, STATE_UNITS, ordered, policy_label, policy_rgba8
+from youla_viz._style import ordered, policy_label, policy_rgba8
 from youla_mjx import aot
+from youla_mjx import system as system_lib
 
 DEFAULT_METRICS = ("train/loss", "train/grad_norm", "eval/cost", "eval/collision_rate", "eval/goal_rate",
                    "eval/stability_margin")
@@ -76,7 +77,6 @@ PLOT_SCALE = {"train/loss": "log10", "train/grad_norm": "log10", "eval/cost": "l
               "eval_cost": "log10", "collision_rate": "rate", "goal_rate": "rate", "certified": "rate",
               "diverged": "rate"}
 MISMATCH_QUANTITIES = ("stability_margin", "eval_cost", "collision_rate", "goal_rate", "certified", "diverged")
-SIGNALS = ("u",) + STATE_NAMES
 VERSIONED_PACKAGES = aot.LIBRARIES + ("rerun-sdk",)
 
 _ROLLOUT_ROOT = "world/rollouts"
@@ -311,8 +311,9 @@ class RunRecording:
 
     ``path``: the training (or mismatch) recording to write (parent folders are created); the rollouts go to
     ``rollouts_path`` (default: ``{path stem}_rollouts.rrd`` beside it), created by the first
-    :meth:`log_rollouts`. ``config``: the resolved configuration (logged as JSON text); ``cartpole``: a
-    :class:`youla_mjx.model.CartPole` whose MJCF the scene is built from; ``kind``: ``"train"``,
+    :meth:`log_rollouts`. ``config``: the resolved configuration (logged as JSON text); ``cartpole``: the
+    loaded MJCF (a ``youla_mjx.system.System``, or a ``CartPole`` taken as its system) whose scene, state
+    layout and tip site the recording shows; ``kind``: ``"train"``,
     ``"compare"`` or ``"mismatch"`` (the last has no training views and opens on the sweep's timeline);
     ``connect``: a loopback viewer address (``rerun+http://127.0.0.1:9876/proxy``) to stream to as well;
     ``spawn``: start a native viewer (bound to 127.0.0.1:``spawn_port``) and stream to it. Neither happens
@@ -335,7 +336,7 @@ class RunRecording:
             f"{self.path.stem}_rollouts{self.path.suffix}")
         self.kind = kind
         self.max_rollouts = int(max_rollouts)
-        self._cp = cartpole
+        self._cp = system_lib.of(cartpole)
         self._metrics = list(DEFAULT_METRICS) if kind != "mismatch" else []
         self._mismatch_views: list[tuple[str, str]] = []
         self._mismatch_timeline = "scale_pct"
@@ -344,7 +345,7 @@ class RunRecording:
         self._tips: list[np.ndarray] = []  # x-z extent (lo, hi) of the tip paths logged, for the 3D framing
         self._styled: set[str] = set()
         self._closed = False
-        self._body_paths = self._kinematic_paths(cartpole.mj)
+        self._body_paths = self._kinematic_paths(self._cp.mj)
 
         # Check the viewer address before anything is written, so that a bad flag leaves no file behind.
         url = _spawn_viewer(spawn_port) if spawn else (loopback_url(connect) if connect else None)
@@ -442,11 +443,11 @@ class RunRecording:
                              rrb.SelectionPanel(state="collapsed"), auto_views=False)
 
     def _signal_views(self, policy):
-        """u and the four states over sim_time, of every class (x_hat left out) or of one (x_hat faint where the
+        """u and every state entry over sim_time, of every class (x_hat left out) or of one (x_hat faint where the
         class has an observer). No legends: the tab names the class, and the all-classes scene holds a colour
         key (``world/class_key``), which fits where a legend of every class in these short plots would not."""
         views = []
-        for s, unit in zip(SIGNALS, ("N",) + STATE_UNITS):
+        for s, unit in zip(("u",) + self._cp.state_names, ("N",) + self._cp.state_units):
             origin = f"/signals/{s}" + (f"/{_part(policy)}" if policy else "")
             note = " (faint: x_hat)" if policy in self._with_estimate and s != "u" else ""
             contents = ["+ $origin/**"] + (["- $origin/**/xhat"] if policy is None else [])
@@ -479,10 +480,23 @@ class RunRecording:
             pts += [(centre - half)[[0, 2]], (centre + half)[[0, 2]]]
             rail += [centre[0] - half[0], centre[0] + half[0]]
         ends = [min(rail), max(rail)] if rail else [0.0]
-        swing = np.array([[p, 0.0, th, 0.0] for p in ends for th in np.linspace(-np.pi, np.pi, 17)])
-        tip = self.forward_kinematics(swing)[2][:, [0, 2]]
+        tip = self.forward_kinematics(self._swing(ends))[2][:, [0, 2]]
         pts = np.vstack([np.reshape(pts, (-1, 2)), tip])
         return pts.min(axis=0), pts.max(axis=0)
+
+    def _swing(self, ends) -> np.ndarray:
+        """States with every slide joint at each of ``ends`` [m] and every hinge at one angle of a full turn
+        (17 angles), velocities zero: the reach of the tip along the rail."""
+        mj, sy = self._cp.mj, self._cp
+        states = []
+        for p in ends:
+            for th in np.linspace(-np.pi, np.pi, 17):
+                x = np.zeros(sy.n_x)
+                for j in range(mj.njnt):
+                    slide = int(mj.jnt_type[j]) == int(mujoco.mjtJoint.mjJNT_SLIDE)
+                    x[sy.qpos_index[int(mj.jnt_qposadr[j])]] = p if slide else th
+                states.append(x)
+        return np.array(states)
 
     # The view's vertical field of view (Rerun's default eye) and the width / height of the 3D view in the
     # default layout on a 16:10 window, used to place the eye so that the task region fills the view.
@@ -590,7 +604,7 @@ class RunRecording:
     def _log_body_shapes(self, rec: _Recording, base: str, policy: str, *, ghost: bool) -> None:
         """Static geoms and sites of every moving body under ``base`` (ghost: translucent, class colour)."""
         mj = self._cp.mj
-        tip = self._cp.body_ids["tip_site"]
+        tip = self._cp.tip_site
         for g in range(mj.ngeom):
             b = int(mj.geom_bodyid[g])
             if b == 0:
@@ -611,23 +625,21 @@ class RunRecording:
     # -- kinematics --------------------------------------------------------------------------------------
 
     def forward_kinematics(self, x: np.ndarray):
-        """MuJoCo forward kinematics of states ``x`` (..., 4) = (p, p_dot, theta, theta_dot).
+        """MuJoCo forward kinematics of states ``x`` (..., n_x) in the system's layout.
 
         Returns ``(rel_pos, rel_quat, tip)``: each moving body's pose in its parent's frame, dicts body id ->
         arrays (..., 3) [m] and (..., 4) (w, x, y, z), and the tip site's world position (..., 3) [m].
         """
         cp, mj = self._cp, self._cp.mj
-        flat = np.asarray(x, dtype=np.float64).reshape(-1, 4)
+        flat = np.asarray(x, dtype=np.float64).reshape(-1, cp.n_x)
         d = mujoco.MjData(mj)
         nb = mj.nbody
         xpos = np.empty((len(flat), nb, 3))
         xquat = np.empty((len(flat), nb, 4))
         tip = np.empty((len(flat), 3))
-        ip, ih = cp.qpos_adr
-        tip_id = cp.body_ids["tip_site"]
-        for k, (p, _, th, _) in enumerate(flat):
-            d.qpos[:] = mj.qpos0
-            d.qpos[ip], d.qpos[ih] = p, th
+        tip_id = cp.tip_site
+        for k, xk in enumerate(flat):
+            d.qpos[:] = cp.qpos(xk)
             mujoco.mj_kinematics(mj, d)
             xpos[k], xquat[k], tip[k] = d.xpos, d.xquat, d.site_xpos[tip_id]
         lead = np.shape(x)[:-1]
@@ -698,8 +710,8 @@ class RunRecording:
                      seeds=None) -> None:
         """Log held-out rollouts of one class into the rollouts recording, animated on ``sim_time``.
 
-        ``t``: shape ``(N+1,)`` [s]; ``x``: ``(S, B, N+1, 4)`` states (p [m], p_dot [m/s], theta [rad],
-        theta_dot [rad/s]); ``u``: ``(S, B, N)`` [N], held over each sample interval; ``xhat``: like ``x``, the
+        ``t``: shape ``(N+1,)`` [s]; ``x``: ``(S, B, N+1, n_x)`` states in the system's layout (cart-pole: p [m],
+        p_dot [m/s], theta [rad], theta_dot [rad/s]); ``u``: ``(S, B, N)`` [N], held over each sample interval; ``xhat``: like ``x``, the
         observer estimate of the Youla classes, or None; ``seeds``: the S seed ids. The first
         ``max_rollouts`` rollouts of each seed are logged: body transforms from MuJoCo forward kinematics of the
         MJCF, the tip path, u and the states (x_hat beside x). Call once per class.
@@ -707,8 +719,9 @@ class RunRecording:
         t = np.asarray(t, dtype=np.float64).reshape(-1)
         x = np.asarray(x, dtype=np.float64)
         u = np.asarray(u, dtype=np.float64)
-        if x.ndim != 4 or x.shape[2] != len(t) or x.shape[3] != 4:
-            raise ValueError(f"x: expected shape (S, B, {len(t)}, 4), got {x.shape}")
+        n_x = self._cp.n_x
+        if x.ndim != 4 or x.shape[2] != len(t) or x.shape[3] != n_x:
+            raise ValueError(f"x: expected shape (S, B, {len(t)}, {n_x}), got {x.shape}")
         n_u = u.shape[2]
         if u.shape[:2] != x.shape[:2] or n_u not in (len(t) - 1, len(t)):
             raise ValueError(f"u: expected shape {x.shape[:2] + (len(t) - 1,)}, got {u.shape}")
@@ -752,7 +765,7 @@ class RunRecording:
                 path = f"signals/u/{pol}/seed{ids[s]}/b{b}"
                 self._style_once(rec, path, **line)
                 rec.send(path, t_u, rr.Scalars.columns(scalars=_nan_if_not_finite(u[s, b])))
-                for k, name in enumerate(STATE_NAMES):
+                for k, name in enumerate(self._cp.state_names):
                     path = f"signals/{name}/{pol}/seed{ids[s]}/b{b}"
                     self._style_once(rec, path, **line)
                     rec.send(path, t_x, rr.Scalars.columns(scalars=_nan_if_not_finite(x[s, b, :, k])))

@@ -102,7 +102,7 @@ class _Linearized:
 
 def _linearize_plant(plant, params, x_star, u_star, form: str):
     """``(f0, Px, Pu, x*, u*)``: the plant's step (sampled) or vector field (continuous) and its Jacobians in x
-    and u at (x*, u*); forward mode, 4 + 1 tangents."""
+    and u at (x*, u*); forward mode, n_x + n_u tangents."""
     fn = plant.vector_field if form == "continuous" else plant.step
     px, pu = jax.jacfwd(fn, argnums=(1, 2))(params, x_star, u_star)
     return fn(params, x_star, u_star), px, pu, x_star, u_star
@@ -112,7 +112,7 @@ def _equilibrium(policy: Policy, ctx: Context):
     """``(x*, disc*, u*)``: the origin, the LSTM state there (its fixed point for x = 0, whether it drives u or
     only the MAD gate) and the control the policy applies there."""
     dtype = ctx.K.dtype
-    x0 = jnp.zeros((4,), dtype)
+    x0 = jnp.zeros((ctx.K.shape[-1],), dtype)
     nd = policy.n_disc
     disc_star = _fixed_point_disc(policy, x0, nd, dtype)
     disc = policy.update_disc(disc_star, x0) if nd else disc_star
@@ -121,7 +121,8 @@ def _equilibrium(policy: Policy, ctx: Context):
 
 def _jacobians_at(policy: Policy, ctx: Context, plant, params, form: str, disc_star):
     dtype = ctx.K.dtype
-    x0 = jnp.zeros((4,), dtype)
+    nx = ctx.K.shape[-1]
+    x0 = jnp.zeros((nx,), dtype)
     nc, nd = policy.n_cont, policy.n_disc
     in_loop = policy.disc_in_loop and nd > 0
     no_exo = jnp.zeros((0, 0), dtype)
@@ -129,17 +130,17 @@ def _jacobians_at(policy: Policy, ctx: Context, plant, params, form: str, disc_s
         disc = policy.update_disc(disc_star, x0) if nd else disc_star
 
         def F(z):
-            x, c = z[:4], z[4:]
+            x, c = z[:nx], z[nx:]
             u = policy.action(c, disc, x, ctx)
             return jnp.concatenate([plant.vector_field(params, x, u), policy.cont_field(c, disc, x, u, ctx)])
 
-        z_star = jnp.zeros((4 + nc,), dtype)
+        z_star = jnp.zeros((nx + nc,), dtype)
         exo = jax.jacfwd(lambda d: policy.update_disc(d, x0))(disc_star) if nd else no_exo
         return jax.jacfwd(F)(z_star), F(z_star), exo
 
     def step(z, d_exo):
-        x, c = z[:4], z[4:4 + nc]
-        d = z[4 + nc:] if in_loop else d_exo
+        x, c = z[:nx], z[nx:nx + nc]
+        d = z[nx + nc:] if in_loop else d_exo
         (x1, c1, d1), _ = closed_loop_step(policy, ctx, plant, params, (x, c, d))
         return jnp.concatenate([x1, c1] + ([d1] if in_loop else [])), d1
 
@@ -153,7 +154,7 @@ def jacobians_many(policies: Sequence[Policy], ctx: Context, plant, params, form
     """:func:`jacobians` of several policies on one true plant. A plant other than the analytic model (MJX)
     meets the loop once per step (its sampled-data step at (x*, u*)), so it is linearized once for all of them (one batched forward-mode pass at every policy's (x*, u*)) and each closed loop's Jacobian is
     taken through that linearization (:class:`_Linearized`): on the MJX plant, one small Jacobian of
-    ``mjx.step`` (4 + 1 tangents per policy) instead of one per policy with as many tangents as the loop has
+    ``mjx.step`` (n_x + n_u tangents per policy) instead of one per policy with as many tangents as the loop has
     states."""
     eqs = [_equilibrium(p, ctx) for p in policies]
     out = [None] * len(policies)
@@ -206,9 +207,10 @@ def _error_coordinates(policy: Policy, J, xp=np):
     """
     if not policy.has_observer:
         return J
+    n = policy.n_x
     T = np.eye(J.shape[-1])
-    T[4:8, :4] = np.eye(4)
-    T[4:8, 4:8] = -np.eye(4)
+    T[n:2 * n, :n] = np.eye(n)
+    T[n:2 * n, n:2 * n] = -np.eye(n)
     T = xp.asarray(T, dtype=J.dtype)
     return T @ J @ T
 
@@ -312,12 +314,13 @@ def empirical_decay_rate(policy: Policy, ctx: Context, plant, params, *, key, n_
     dtype = ctx.K.dtype
     nc, nd = policy.n_cont, policy.n_disc
     in_loop = policy.disc_in_loop and nd > 0
-    x0 = jnp.zeros((4,), dtype)
+    nx = ctx.K.shape[-1]
+    x0 = jnp.zeros((nx,), dtype)
     disc_star = _fixed_point_disc(policy, x0, nd, dtype)
-    n_z = 4 + nc + (nd if in_loop else 0)
+    n_z = nx + nc + (nd if in_loop else 0)
 
     def simulate(delta):
-        carry = (delta[:4], delta[4:4 + nc], disc_star + (delta[4 + nc:] if in_loop else 0.0))
+        carry = (delta[:nx], delta[nx:nx + nc], disc_star + (delta[nx + nc:] if in_loop else 0.0))
 
         def body(c, _):
             c1, _ = closed_loop_step(policy, ctx, plant, params, c)

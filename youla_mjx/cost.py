@@ -1,5 +1,9 @@
 """Task cost of Section 4: obstacle penalty phi(d), stage cost (eq. (stage_experiment)), terminal cost,
-and the held-out metrics (collision figures, goal). Geometry comes from the MJCF (``youla_mjx.model.Task``)."""
+and the held-out metrics (collision figures, goal). Geometry comes from the MJCF (``youla_mjx.model.Task``).
+
+The obstacle terms score the tip's position, which a ``tip`` callable gives: ``tip(x)`` for states ``x``
+(..., n_x) is the (x, z) position [m], shape (..., 2) -- the ``tip`` site's by MJX kinematics in a run
+(``youla_mjx.kinematics.Tip``), the cart-pole's closed form ``dynamics.tip_position`` in some tests."""
 
 from __future__ import annotations
 
@@ -7,7 +11,6 @@ from typing import NamedTuple
 
 import jax.numpy as jnp
 
-from youla_mjx import dynamics
 from youla_mjx.model import Task
 
 
@@ -48,31 +51,32 @@ def obstacle_penalty(d, task: Task):
     return jnp.where(d >= R + eps, 0.0, jnp.where(d >= R, ring, inside))
 
 
-def obstacle_distances(x, task: Task, tip_length):
-    """d_i = ||p_tip(x) - c_i||, shape ``x.shape[:-1] + (n_obs,)``."""
-    tip = dynamics.tip_position(x, tip_length)
+def obstacle_distances(x, task: Task, tip):
+    """d_i = ||p_tip(x) - c_i||, shape ``x.shape[:-1] + (n_obs,)``; ``tip``: x -> tip position (module
+    docstring)."""
+    tip = tip(x)
     obstacles = jnp.asarray(task.obstacles)
     return safe_norm(tip[..., None, :] - obstacles.reshape((1,) * (tip.ndim - 1) + obstacles.shape), axis=-1)
 
 
-def stage_cost(x, u, task: Task, tip_length, w: CostWeights):
-    """l(x, u), eq. (stage_experiment); ``x`` (..., 4), ``u`` (..., 1) -> (...)."""
-    phi = obstacle_penalty(obstacle_distances(x, task, tip_length), task).sum(-1)
+def stage_cost(x, u, task: Task, tip, w: CostWeights):
+    """l(x, u), eq. (stage_experiment); ``x`` (..., n_x), ``u`` (..., n_u) -> (...)."""
+    phi = obstacle_penalty(obstacle_distances(x, task, tip), task).sum(-1)
     return w.state * jnp.sum(x * x, -1) + w.obstacle * phi + w.control * jnp.sum(u * u, -1)
 
 
-def trajectory_cost(xs, us, dt, task: Task, tip_length, w: CostWeights):
-    """sum_{k<N} l(x_k, u_k) dt + gamma_T ||x_N||^2 for ``xs`` (N+1, 4), ``us`` (N, 1) (one rollout)."""
-    return jnp.sum(stage_cost(xs[:-1], us, task, tip_length, w)) * dt + w.terminal * jnp.sum(xs[-1] ** 2)
+def trajectory_cost(xs, us, dt, task: Task, tip, w: CostWeights):
+    """sum_{k<N} l(x_k, u_k) dt + gamma_T ||x_N||^2 for ``xs`` (N+1, n_x), ``us`` (N, n_u) (one rollout)."""
+    return jnp.sum(stage_cost(xs[:-1], us, task, tip, w)) * dt + w.terminal * jnp.sum(xs[-1] ** 2)
 
 
-def collision_metrics(xs, task: Task, tip_length, dt):
-    """Collision figures of one rollout ``xs`` (N+1, 4), with d the tip's distance to the nearest obstacle
+def collision_metrics(xs, task: Task, tip, dt):
+    """Collision figures of one rollout ``xs`` (N+1, n_x), with d the tip's distance to the nearest obstacle
     centre and R its radius: ``collided`` (d < R at some sample after t = 0: the initial state is the task's,
     not the policy's), ``started_inside`` (d < R at t = 0), ``time_inside`` [s] (the samples after t = 0
     with d < R, times ``dt``) and ``max_penetration`` [m] (the largest R - d after t = 0; 0 when never
     inside)."""
-    depth = jnp.max(task.radius - obstacle_distances(xs, task, tip_length), axis=-1)  # (N+1,)
+    depth = jnp.max(task.radius - obstacle_distances(xs, task, tip), axis=-1)  # (N+1,)
     inside = depth[1:] > 0
     return {"collided": jnp.any(inside), "started_inside": depth[0] > 0,
             "time_inside": jnp.sum(inside) * dt, "max_penetration": jnp.maximum(jnp.max(depth[1:]), 0.0)}

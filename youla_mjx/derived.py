@@ -5,9 +5,9 @@ input-affine (the paper's eq. (system)):
 
     M(q) q_ddot + c(q, q_dot) = tau_passive(q, q_dot) + B u,        x = (q, q_dot),
 
-so f(x) = (q_dot, M^-1 (tau_passive - c)) and g(x) = (0, M^-1 B). Both come from MJX's ``forward`` in float64
-(the constraint solver disabled: with hinges, slides and motors the unconstrained dynamics are the whole
-model): f is the state derivative at u = 0 and g its Jacobian in u, exact because ``qacc`` is affine in the
+so f(x) = (q_dot, M^-1 (tau_passive - c)) and g(x) = (0, M^-1 B). Both come from MJX's smooth-dynamics
+stages in float64 (:func:`model_field`; the constraint solver disabled: with hinges, slides and motors the
+unconstrained dynamics are the whole model): f is the state derivative at u = 0 and g its Jacobian in u, exact because ``qacc`` is affine in the
 controls of motors without limits. Everything is pure JAX: differentiable and vmappable.
 
 The state layout is MuJoCo's, positions then velocities (``state_names``: joint names, then ``NAME_dot``);
@@ -109,14 +109,21 @@ def _custom(mj, name: str, size: int, path) -> np.ndarray | None:
     return v
 
 
+def unconstrained(mj: mujoco.MjModel) -> mujoco.MjModel:
+    """A copy of ``mj`` with the constraint solver disabled (with hinges, slides and motors the unconstrained
+    dynamics are the whole model)."""
+    m = copy.copy(mj)
+    m.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_CONSTRAINT)
+    return m
+
+
 def derive(mj: mujoco.MjModel, path: str | Path = "<MjModel>", keyframe: str | None = None) -> Derived:
     """The derived model of ``mj`` (validated by :func:`check_supported`); ``keyframe``: the name of the
     equilibrium's keyframe (default ``qpos0``). Needs float64 (``dynamics.x64()``) to match MuJoCo C."""
     check_supported(mj, path)
     if mj.nq != mj.nv:
         raise ModelError(f"{path}: nq {mj.nq} != nv {mj.nv}")  # unreachable with hinges and slides only
-    m = copy.copy(mj)
-    m.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_CONSTRAINT)
+    m = unconstrained(mj)
     names = [_name(mj, mujoco.mjtObj.mjOBJ_JOINT, j) for j in range(mj.njnt)]
     kinds = tuple(_JOINTS[int(t)] for t in mj.jnt_type)
     if keyframe is None:
@@ -140,7 +147,33 @@ def derive(mj: mujoco.MjModel, path: str | Path = "<MjModel>", keyframe: str | N
 
 
 def vector_field(d: Derived, x, u):
-    """x_dot = f(x) + g(x) u from MJX's ``forward``: (q_dot, q_ddot), shape (2 nv,)."""
+    """x_dot = f(x) + g(x) u of the derived model: (q_dot, q_ddot), shape (2 nv,) (:func:`model_field`)."""
+    return model_field(d.m, x, u)
+
+
+def model_field(m, x, u):
+    """x_dot = f(x) + g(x) u of an ``mjx.Model`` ``m`` with constraints off (:func:`unconstrained`): ``x``
+    shape (2 nv,) = (qpos, qvel), ``u`` shape (nu,); returns (qvel, qacc), shape (2 nv,).
+
+    Only the stages the unconstrained dynamics of hinges, slides and motors read run: kinematics, com, the
+    composite rigid bodies and the factored mass matrix M(q), the actuator moments (position stages), com
+    velocities, passive forces and the bias c(q, q_dot) by RNE (velocity stages), the actuator forces, and
+    q_ddot = M^-1 (tau_passive - c + qfrc_actuator). It equals MJX's whole ``forward`` (which adds cameras,
+    tendons, collision and constraint assembly) to rounding (``tests/test_derived.py``). For these models it
+    costs what ``forward`` does: XLA drops the stages that have nothing to do (on the double pendulum, the
+    Jacobians of 16 states compile in 7.7 s against forward's 7.6 s and run in 0.7 ms both, a shared 2-core
+    CPU)."""
+    data = mjx.make_data(m).replace(qpos=x[:m.nq], qvel=x[m.nq:], ctrl=u)
+    with allow_rank_promotion():
+        for stage in (mjx.kinematics, mjx.com_pos, mjx.crb, mjx.factor_m, mjx.transmission, mjx.com_vel,
+                      mjx.passive, mjx.rne, mjx.fwd_actuation, mjx.fwd_acceleration):
+            data = stage(m, data)
+    return jnp.concatenate([data.qvel, data.qacc_smooth])
+
+
+def forward_field(d: Derived, x, u):
+    """:func:`vector_field` through MJX's whole ``forward`` (the reference :func:`model_field` is checked
+    against)."""
     data = mjx.make_data(d.m).replace(qpos=x[:d.nq], qvel=x[d.nq:], ctrl=u)
     with allow_rank_promotion():
         data = mjx.forward(d.m, data)
@@ -172,4 +205,4 @@ def lqr_gain(d: Derived):
     return dynamics.lqr_from(A, B, d.Q, d.R)
 
 
-__all__ = ["Derived", "derive", "check_supported", "vector_field", "drift", "input_gain", "linearize", "lqr_gain"]
+__all__ = ["Derived", "derive", "unconstrained", "model_field", "forward_field", "check_supported", "vector_field", "drift", "input_gain", "linearize", "lqr_gain"]

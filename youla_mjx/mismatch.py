@@ -65,7 +65,7 @@ from youla_mjx import aot, certificate, dynamics, identify as identify_lib, mode
 from youla_mjx._mjx import mjx
 from youla_mjx.model import CartPole, PhysParams
 from youla_mjx.policies import Context
-from youla_mjx.plant import PARAM_NAMES, MjxPlant
+from youla_mjx.plant import MjxPlant
 from youla_mjx.trainer import Problem, TrainConfig
 
 TIME_INSIDE_RTOL = 0.1
@@ -86,8 +86,10 @@ def check_specs(specs: Sequence[tuple]) -> list[tuple[str, float, float, int]]:
         if len(spec) != 4:
             raise ValueError(f"param: expected (name, lo, hi, n), got {spec!r}")
         name, lo, hi, n = spec
-        if name not in PARAM_NAMES:
-            raise ValueError(f"param: unknown plant parameter '{name}' (allowed: {', '.join(PARAM_NAMES)})")
+        try:
+            plant_lib.check_scales({name: 1.0})
+        except ValueError as err:
+            raise ValueError(f"param: {err}") from None
         if name in seen:
             raise ValueError(f"param: '{name}' is given twice (one NAME=LO:HI:N per parameter)")
         seen.add(name)
@@ -291,7 +293,7 @@ class Sweep:
         from youla_mjx import trainer
 
         return {**trainer.describe(self.problem), "classes": list(self.statics),
-                "plant_mjb_sha256": model_lib.mjb_sha256(self.plant.cartpole.mj),
+                "plant_mjb_sha256": model_lib.mjb_sha256(self.plant.system.mj),
                 "plant_continuous": self.plant.continuous,
                 "in_axes": [list(key[0]), aot.tree_key(key[1]), *key[2:]],
                 "mesh": None if self.mesh is None else [str(d) for d in self.mesh.devices.flat]}
@@ -535,7 +537,9 @@ def sweep(problem: Problem, statics: Mapping[str, object], params: Mapping, scal
     that MJCF). ``runner``: a :class:`Sweep` of these classes on the run's MJCF to reuse (saves a compile).
     ``store``: the :class:`Sweep` program store (``youla_mjx.aot``) of the runners made here.
     """
-    cp = problem.cartpole
+    cp = problem.system
+    if identify is not None and problem.cartpole is None:
+        raise ValueError(f"identify: fits the hand-written cart-pole model, and {cp.path} is another system")
     runner = runner or Sweep(problem, statics, store=store)
     scales = {n: np.asarray(v, np.float64) for n, v in plant_lib.check_scales(scales).items()}
     G = len(next(iter(scales.values()))) if scales else 1
@@ -543,7 +547,7 @@ def sweep(problem: Problem, statics: Mapping[str, object], params: Mapping, scal
     n_points = len(next(iter(all_scales.values()))) if all_scales else 1
     stackable, separate = [], []
     for other in others:
-        mx = as_variant_of(cp, other)
+        mx = as_variant_of(problem.cartpole, other)
         (stackable if mx is not None else separate).append((other, mx))
     models, axes, n_models = stack_models(cp, all_scales, [mx for _, mx in stackable])
     own_runners = {other.path.name: Sweep(problem, statics, MjxPlant(other), store=store) for other, _ in separate}
@@ -578,14 +582,14 @@ def sweep(problem: Problem, statics: Mapping[str, object], params: Mapping, scal
     rows = rows_of(by_class, own, "nominal")
     if identify is None:
         return rows
-    obs = identify_observers(cp, MjxPlant(cp), models, axes, identify)
-    truths = [plant_lib.scale_phys(cp.phys, {n: float(v[g]) for n, v in all_scales.items()}) for g in range(n_points)]
+    obs = identify_observers(problem.cartpole, MjxPlant(cp), models, axes, identify)
+    truths = [plant_lib.scale_phys(problem.cartpole.phys, {n: float(v[g]) for n, v in all_scales.items()}) for g in range(n_points)]
     infos = [obs.info(g, truths[g] if g < n_points else None) for g in range(n_models)]
     by_class = runner(params, models, axes, chunk=chunk, observer=(obs.K, obs.phys))
     own, own_infos = {}, {}
     for other, _ in separate:
         name = other.path.name
-        o = identify_observers(cp, MjxPlant(other), *own_models[name], identify)
+        o = identify_observers(problem.cartpole, MjxPlant(other), *own_models[name], identify)
         own[name] = own_runners[name](params, *own_models[name], observer=(o.K, o.phys))
         own_infos[name] = o.info(0, None)
     return rows + rows_of(by_class, own, "identified", infos, own_infos)

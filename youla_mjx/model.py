@@ -184,6 +184,39 @@ def check_numbers(mj: mujoco.MjModel, path: str | Path = "<MjModel>") -> None:
             raise ModelError(f"{path}: custom numeric '{mj.numeric(i).name}' must be finite, got {values.tolist()}")
 
 
+def read_task(mj: mujoco.MjModel, path: str | Path = "<MjModel>") -> Task:
+    """The task of Section 4 read from any MJCF by name: sites ``goal``, ``tip`` and ``obstacle<N>`` (sorted by
+    N, one shared radius ``size[0]``), custom numerics ``eps_safe``, ``kappa``, ``beta``. Centres and the goal
+    are the sites' world (x, z) [m] (sites of the world body); ``tip_length`` is the tip site's offset along
+    its body's z axis [m] (the hinge-to-tip distance of a cart-pole). Raises :class:`ModelError` naming the
+    element at fault."""
+    path = Path(path)
+    S, N = mujoco.mjtObj.mjOBJ_SITE, mujoco.mjtObj.mjOBJ_NUMERIC
+    goal = _id(mj, S, GOAL_SITE, path, "site")
+    tip = _id(mj, S, TIP_SITE, path, "site")
+    obstacle_names = sorted((mj.site(i).name for i in range(mj.nsite)
+                             if OBSTACLE_SITE_PATTERN.match(mj.site(i).name)), key=lambda s: int(s[8:]))
+    if not obstacle_names:
+        raise ModelError(f"{path}: missing obstacle sites (named 'obstacle1', 'obstacle2', ...)")
+    obs_ids = [_id(mj, S, n, path, "site") for n in obstacle_names]
+    radii = mj.site_size[obs_ids, 0]
+    if not np.allclose(radii, radii[0]):
+        raise ModelError(f"{path}: obstacle sites must share one radius (size[0]), got {radii.tolist()}")
+    numerics = {}
+    for name in TASK_NUMERICS:
+        i = _id(mj, N, name, path, "custom numeric")
+        numerics[name] = float(mj.numeric_data[mj.numeric_adr[i]])
+    task = Task(
+        obstacles=np.array([[mj.site_pos[i][0], mj.site_pos[i][2]] for i in obs_ids]),
+        radius=float(radii[0]), eps_safe=numerics["eps_safe"], kappa=numerics["kappa"],
+        beta=numerics["beta"], goal=np.array([mj.site_pos[goal][0], mj.site_pos[goal][2]]),
+        tip_length=float(mj.site_pos[tip][2]))
+    if not (task.radius > 0 and task.eps_safe > 0 and task.kappa > 0 and task.beta >= 0):
+        raise ModelError(f"{path}: need obstacle radius > 0, eps_safe > 0, kappa > 0, beta >= 0, got "
+                         f"R={task.radius}, eps_safe={task.eps_safe}, kappa={task.kappa}, beta={task.beta}")
+    return task
+
+
 def from_mjmodel(mj: mujoco.MjModel, path: str | Path = "<MjModel>") -> CartPole:
     """Validate a compiled model (its structure by name, and :func:`check_numbers`) and read the cart-pole
     parameters and task geometry from it by name."""
@@ -210,20 +243,8 @@ def from_mjmodel(mj: mujoco.MjModel, path: str | Path = "<MjModel>") -> CartPole
         raise ModelError(f"{path}: expected exactly one actuator (a motor on '{SLIDER_JOINT}'), found {mj.nu}")
     if (mj.actuator_trntype[0] != mujoco.mjtTrn.mjTRN_JOINT or mj.actuator_trnid[0, 0] != slider):
         raise ModelError(f"{path}: the actuator must drive joint '{SLIDER_JOINT}'")
-    goal = _id(mj, S, GOAL_SITE, path, "site")
+    task = read_task(mj, path)
     tip = _id(mj, S, TIP_SITE, path, "site")
-    obstacle_names = sorted((mj.site(i).name for i in range(mj.nsite)
-                             if OBSTACLE_SITE_PATTERN.match(mj.site(i).name)), key=lambda s: int(s[8:]))
-    if not obstacle_names:
-        raise ModelError(f"{path}: missing obstacle sites (named 'obstacle1', 'obstacle2', ...)")
-    obs_ids = [_id(mj, S, n, path, "site") for n in obstacle_names]
-    radii = mj.site_size[obs_ids, 0]
-    if not np.allclose(radii, radii[0]):
-        raise ModelError(f"{path}: obstacle sites must share one radius (size[0]), got {radii.tolist()}")
-    numerics = {}
-    for name in TASK_NUMERICS:
-        i = _id(mj, N, name, path, "custom numeric")
-        numerics[name] = float(mj.numeric_data[mj.numeric_adr[i]])
 
     m = float(mj.body_mass[pole])
     L = float(mj.body_ipos[pole][2])
@@ -252,14 +273,6 @@ def from_mjmodel(mj: mujoco.MjModel, path: str | Path = "<MjModel>") -> CartPole
         raise ModelError(f"{path}: joints must be unlimited (the analytic model has no limits)")
     if mj.actuator_ctrllimited[0] or mj.actuator_forcelimited[0]:
         raise ModelError(f"{path}: the actuator must be unlimited (u enters the analytic model linearly)")
-    task = Task(
-        obstacles=np.array([[mj.site_pos[i][0], mj.site_pos[i][2]] for i in obs_ids]),
-        radius=float(radii[0]), eps_safe=numerics["eps_safe"], kappa=numerics["kappa"],
-        beta=numerics["beta"], goal=np.array([mj.site_pos[goal][0], mj.site_pos[goal][2]]),
-        tip_length=tip_length)
-    if not (task.radius > 0 and task.eps_safe > 0 and task.kappa > 0 and task.beta >= 0):
-        raise ModelError(f"{path}: need obstacle radius > 0, eps_safe > 0, kappa > 0, beta >= 0, got "
-                         f"R={task.radius}, eps_safe={task.eps_safe}, kappa={task.kappa}, beta={task.beta}")
     return CartPole(
         path=path, mj=mj, phys=phys, task=task, dt=float(mj.opt.timestep),
         qpos_adr=(int(mj.jnt_qposadr[slider]), int(mj.jnt_qposadr[hinge])),

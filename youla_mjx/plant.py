@@ -4,15 +4,18 @@ A plant is a frozen (hashable, jit-static) object; its *physical parameters* tra
 (``PhysParams`` for the analytic plant, ``mjx.Model`` for MJX), so that many parameter variants vmap in one
 compiled program:
 
-    x_next = plant.step(params, x, u)        # x: shape (4,), u: shape (1,), one step of plant.dt, u held
-    L_tip  = plant.tip_length(params)        # hinge-to-tip distance of *this* plant [m]
+    x_next = plant.step(params, x, u)        # x: shape (n_x,), u: shape (n_u,), one step of plant.dt, u held
+    m_kin  = plant.kinematics(params)        # the mjx.Model placing *this* plant's tip (None: the MJCF's)
 
 ``plant.continuous`` tells the rollout how to close the loop: the analytic plant integrates plant and
 controller together by RK4 (the paper's neural ODE), the MJX plant is sampled-data (the controller advances
 over the same dt with the control held).
 
-Parameter variants (mismatch studies, domain randomization) are scale factors of the nominal values:
-``pole_mass``, ``pole_length``, ``cart_mass``, ``damping`` (slider), ``gear`` (actuator). For MJX they are
+Parameter variants (mismatch studies, domain randomization) are scale factors of the nominal values, by
+the name of the MJCF element they apply to: ``mass:BODY``, ``length:BODY``, ``damping:JOINT``,
+``gear:ACTUATOR`` for any system (models/README.md names them for each shipped MJCF), and the cart-pole's
+``pole_mass``, ``pole_length``, ``cart_mass``, ``damping`` (slider), ``gear`` (actuator), which are these on
+its bodies, joint and actuator (:data:`CARTPOLE_NAMES`). For MJX they are
 applied to a copy of the ``mujoco.MjModel`` and MuJoCo's own ``mj_setConst`` recomputes every derived field
 (``body_subtreemass``, ``dof_M0``, ``actuator_acc0``, ...), so that a variant equals a re-compiled edited MJCF;
 only the fields that differ between variants are batched (:func:`mjx_variants`).
@@ -29,19 +32,36 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from youla_mjx import dynamics
+from youla_mjx import system as system_lib
 from youla_mjx._mjx import allow_rank_promotion, mjx
-from youla_mjx.model import CartPole, ModelError, PhysParams
+from youla_mjx.model import ModelError, PhysParams
 
 PARAM_NAMES = ("pole_mass", "pole_length", "cart_mass", "damping", "gear")
+# Scale factors of any system, by the name of the MJCF element: ``mass:BODY``, ``length:BODY``,
+# ``damping:JOINT``, ``gear:ACTUATOR`` (:func:`scale_mjmodel`).
+KINDS = ("mass", "length", "damping", "gear")
+# The cart-pole's names as named elements of models/cartpole.xml (``gear``: its one actuator).
+CARTPOLE_NAMES = {"pole_mass": ("mass", "pole"), "pole_length": ("length", "pole"), "cart_mass": ("mass", "cart"),
+                  "damping": ("damping", "slider"), "gear": ("gear", None)}
+
+
+def _split(name: str):
+    """``(kind, element)`` of a scale-factor name (``KIND:ELEMENT`` or a cart-pole name), else None."""
+    if name in CARTPOLE_NAMES:
+        return CARTPOLE_NAMES[name]
+    kind, sep, element = str(name).partition(":")
+    return (kind, element) if sep and kind in KINDS and element else None
 
 
 def check_scales(scales: Mapping[str, object]) -> dict[str, np.ndarray]:
-    """Validate ``{name: scale or array of scales}``; returns float64 arrays. Raises ``ValueError``."""
+    """Validate ``{name: scale or array of scales}``: names of :data:`PARAM_NAMES` or ``KIND:ELEMENT``
+    (:data:`KINDS`; the element is looked up in the model by :func:`scale_mjmodel`); returns float64 arrays.
+    Raises ``ValueError``."""
     out = {}
     for name, s in scales.items():
-        if name not in PARAM_NAMES:
-            raise ValueError(f"unknown plant parameter '{name}' (allowed: {', '.join(PARAM_NAMES)})")
+        if _split(name) is None:
+            raise ValueError(f"unknown plant parameter '{name}' (allowed: {', '.join(PARAM_NAMES)}, or "
+                             "mass:BODY, length:BODY, damping:JOINT, gear:ACTUATOR by MJCF name)")
         a = np.asarray(s, dtype=np.float64)
         if not np.all(np.isfinite(a)) or np.any(a <= 0):
             raise ValueError(f"plant parameter '{name}': scale factors must be finite and > 0, got {a.tolist()}")
@@ -50,39 +70,64 @@ def check_scales(scales: Mapping[str, object]) -> dict[str, np.ndarray]:
 
 
 def scale_phys(phys: PhysParams, scales: Mapping[str, object]) -> PhysParams:
-    """Analytic-model parameters with the given scale factors applied (arrays broadcast: variants)."""
+    """Analytic-model parameters with the given scale factors applied (arrays broadcast: variants); the
+    hand-written cart-pole's :data:`PARAM_NAMES` only."""
     scales = check_scales(scales)
+    other = [k for k in scales if k not in PARAM_NAMES]
+    if other:
+        raise ValueError(f"plant parameter '{other[0]}': the hand-written cart-pole model has "
+                         f"{', '.join(PARAM_NAMES)} only")
     return phys._replace(**{k: getattr(phys, k) * v for k, v in scales.items()})
 
 
-def scale_mjmodel(cartpole: CartPole, scales: Mapping[str, float]) -> mujoco.MjModel:
-    """A copy of ``cartpole.mj`` with scale factors applied and derived fields recomputed by MuJoCo."""
+def _element(mj, kind: str, name, path) -> int:
+    if kind == "gear" and name is None:  # the cart-pole's `gear`: its one actuator
+        return 0
+    obj = {"mass": mujoco.mjtObj.mjOBJ_BODY, "length": mujoco.mjtObj.mjOBJ_BODY,
+           "damping": mujoco.mjtObj.mjOBJ_JOINT, "gear": mujoco.mjtObj.mjOBJ_ACTUATOR}[kind]
+    i = mujoco.mj_name2id(mj, obj, name)
+    if i < 0 or (obj == mujoco.mjtObj.mjOBJ_BODY and i == 0):
+        what = {"mass": "body", "length": "body", "damping": "joint", "gear": "actuator"}[kind]
+        raise ValueError(f"plant parameter '{kind}:{name}': {path} has no {what} named '{name}'")
+    return i
+
+
+def scale_mjmodel(model, scales: Mapping[str, float]) -> mujoco.MjModel:
+    """A copy of ``model.mj`` (a system or a ``CartPole``) with scale factors applied and derived fields
+    recomputed by MuJoCo (``mj_setConst``).
+
+    ``mass:BODY`` scales the body's mass and inertia; ``length:BODY`` the distance of everything the body
+    carries from its frame's origin: its inertial position, its sites' and child bodies' positions, and its
+    inertia by s^2 (geoms are left as they are: their sizes are static metadata of the ``mjx.Model`` pytree, so
+    variants that differ there could not be stacked and vmapped; contacts are off); ``damping:JOINT`` the
+    joint's damping; ``gear:ACTUATOR`` the actuator's gear. The cart-pole's names are these on its elements
+    (:data:`CARTPOLE_NAMES`). Masses apply first, then lengths, dampings and gears."""
     scales = {k: float(v) for k, v in check_scales(scales).items()}
-    m = copy.copy(cartpole.mj)
-    cart, pole, tip = cartpole.body_ids["cart"], cartpole.body_ids["pole"], cartpole.body_ids["tip_site"]
-    if "pole_mass" in scales:
-        m.body_mass[pole] *= scales["pole_mass"]
-        m.body_inertia[pole] *= scales["pole_mass"]
-    if "pole_length" in scales:
-        s = scales["pole_length"]
-        m.body_ipos[pole] *= s
-        m.body_inertia[pole] *= s * s
-        m.site_pos[tip] *= s
-        # The rod geom (massless, contacts off) is left as it is: geom sizes are static metadata of the
-        # mjx.Model pytree, so variants that differ there could not be stacked and vmapped.
-    if "cart_mass" in scales:
-        m.body_mass[cart] *= scales["cart_mass"]
-        m.body_inertia[cart] *= scales["cart_mass"]
-    if "damping" in scales:
-        m.dof_damping[cartpole.qvel_adr[0]] *= scales["damping"]
-    if "gear" in scales:
-        m.actuator_gear[cartpole.actuator_id, 0] *= scales["gear"]
+    m = copy.copy(model.mj)
+    path = getattr(model, "path", "<MjModel>")
+    parts = sorted(((_split(k), v) for k, v in scales.items()), key=lambda kv: KINDS.index(kv[0][0]))
+    for (kind, name), s in parts:
+        i = _element(m, kind, name, path)
+        if kind == "mass":
+            m.body_mass[i] *= s
+            m.body_inertia[i] *= s
+        elif kind == "length":
+            m.body_ipos[i] *= s
+            m.body_inertia[i] *= s * s
+            m.site_pos[m.site_bodyid == i] *= s
+            children = np.flatnonzero((m.body_parentid == i) & (np.arange(m.nbody) != i))
+            m.body_pos[children] *= s
+        elif kind == "damping":
+            m.dof_damping[m.jnt_dofadr[i]] *= s
+        else:
+            m.actuator_gear[i, 0] *= s
     mujoco.mj_setConst(m, mujoco.MjData(m))
     return m
 
 
-def mjx_variants(cartpole: CartPole, scales: Mapping[str, object]):
-    """Stacked MJX models for G variants, and the ``in_axes`` tree that batches only the changed fields.
+def mjx_variants(model, scales: Mapping[str, object]):
+    """Stacked MJX models for G variants of ``model`` (a system or a ``CartPole``), and the ``in_axes`` tree
+    that batches only the changed fields.
 
     ``scales``: ``{name: array of shape (G,)}`` (all the same length). Returns ``(model, in_axes)`` where
     ``model`` is an ``mjx.Model`` whose changed leaves have a leading axis G and ``in_axes`` is a matching
@@ -93,8 +138,8 @@ def mjx_variants(cartpole: CartPole, scales: Mapping[str, object]):
     if len(sizes) != 1 or len(next(iter(sizes))) != 1:
         raise ValueError(f"mjx_variants needs 1-D scale arrays of one length, got shapes {sorted(sizes)}")
     G = next(iter(sizes))[0]
-    nominal = mjx.put_model(cartpole.mj)
-    models = [mjx.put_model(scale_mjmodel(cartpole, {k: v[i] for k, v in scales.items()})) for i in range(G)]
+    nominal = mjx.put_model(model.mj)
+    models = [mjx.put_model(scale_mjmodel(model, {k: v[i] for k, v in scales.items()})) for i in range(G)]
     leaves0, treedef = jax.tree.flatten(nominal)
     all_leaves = [jax.tree.leaves(mdl) for mdl in models]
     out, axes = [], []
@@ -147,10 +192,12 @@ class Plant(Protocol):
         False: the certificate goes through one linearization of :meth:`step`."""
 
     def step(self, params, x, u):
-        """x_next, shape ``(4,)``: one step of ``dt`` from ``x`` (4,) with ``u`` (1,) held."""
+        """x_next, shape ``(n_x,)``: one step of ``dt`` from ``x`` (n_x,) with ``u`` (n_u,) held."""
 
-    def tip_length(self, params):
-        """Hinge-to-tip distance of this plant with ``params`` [m]."""
+    def kinematics(self, params):
+        """The ``mjx.Model`` whose kinematics place this plant's bodies with ``params`` (the task's tip,
+        ``youla_mjx.kinematics``), or None where the plant has none of its own (the analytic model: the
+        system's MJCF then)."""
 
 
 @runtime_checkable
@@ -158,12 +205,13 @@ class ContinuousPlant(Plant, Protocol):
     """A plant with a vector field (``continuous`` True): x_dot = vector_field(params, x, u)."""
 
     def vector_field(self, params, x, u):
-        """x_dot, shape ``(4,)``."""
+        """x_dot, shape ``(n_x,)``."""
 
 
 @dataclasses.dataclass(frozen=True)
 class AnalyticPlant:
-    """The analytic input-affine model stepped by RK4 (``params``: ``PhysParams``).
+    """The analytic input-affine model stepped by RK4 (``params``: its parameters, ``PhysParams`` of the
+    hand-written cart-pole or the derived model's ``mjx.Model``; ``youla_mjx.system.vector_field``).
 
     ``continuous=True`` (default): the rollout integrates plant and controller together by RK4 (paper);
     ``False``: sampled data, like the MJX plant.
@@ -172,71 +220,82 @@ class AnalyticPlant:
     dt: float
     continuous: bool = True
     name: str = "analytic"
-    runs_model_code: bool = True  # the observer's own model code (dynamics.rk4_step, vector_field)
+    runs_model_code: bool = True  # the observer's own model code (system.rk4_step, vector_field)
 
-    def step(self, params: PhysParams, x, u):
-        return dynamics.rk4_step(x, u, self.dt, params)
+    def step(self, params, x, u):
+        return system_lib.rk4_step(params, x, u, self.dt)
 
-    def vector_field(self, params: PhysParams, x, u):
-        return dynamics.vector_field(x, u, params)
+    def vector_field(self, params, x, u):
+        return system_lib.vector_field(params, x, u)
 
-    def tip_length(self, params: PhysParams):
-        return params.pole_length
+    def kinematics(self, params):
+        return None
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class MjxPlant:
     """The true plant: ``mjx.step`` of the MJCF with ``ctrl = u`` held over one step (``params``: ``mjx.Model``).
 
-    The state is mapped to x = (p, p_dot, th, th_dot) by joint name. Each step starts from a template
-    ``mjx.Data`` whose ``qpos``/``qvel``/``ctrl`` are replaced, so the rollout carries only x and the
-    template's ``time`` never changes dtype or weak type (no recompiles).
+    ``model``: a ``youla_mjx.system.System`` (or a ``CartPole``, taken as its system). The state is mapped to
+    the system's layout by joint name (``System.qpos_index``, ``qvel_index``, ``state_index``: for the
+    cart-pole x = (p, p_dot, th, th_dot)). Each step starts from a template ``mjx.Data`` whose
+    ``qpos``/``qvel``/``ctrl`` are replaced, so the rollout carries only x and the template's ``time`` never
+    changes dtype or weak type (no recompiles).
     """
 
-    cartpole: CartPole
+    model: object
     continuous: bool = False
     name: str = "mjx"
     runs_model_code: bool = False
 
     @property
+    def system(self) -> system_lib.System:
+        return system_lib.of(self.model)
+
+    @property
     def dt(self) -> float:
-        return self.cartpole.dt
+        return self.system.dt
 
     def nominal_params(self):
-        return mjx.put_model(self.cartpole.mj)
+        return mjx.put_model(self.system.mj)
 
     def step(self, params, x, u):
-        cp = self.cartpole
+        sy = self.system
         dtype = x.dtype
         data = mjx.make_data(params)
-        qpos = data.qpos.at[cp.qpos_adr[0]].set(x[0]).at[cp.qpos_adr[1]].set(x[2])
-        qvel = data.qvel.at[cp.qvel_adr[0]].set(x[1]).at[cp.qvel_adr[1]].set(x[3])
-        ctrl = data.ctrl.at[cp.actuator_id].set(jnp.reshape(u, ()))
+        qpos = x[jnp.asarray(sy.qpos_index)]
+        qvel = x[jnp.asarray(sy.qvel_index)]
+        ctrl = data.ctrl.at[jnp.asarray(sy.actuators)].set(jnp.reshape(u, (-1,)))
         with allow_rank_promotion():
-            data = mjx.step(params, data.replace(qpos=qpos, qvel=qvel, ctrl=ctrl))
+            data = mjx.step(params, data.replace(qpos=qpos.astype(data.qpos.dtype),
+                                                 qvel=qvel.astype(data.qvel.dtype), ctrl=ctrl))
         # Read qpos/qvel, never derived positions: after mjx.step those belong to an RK stage.
-        return jnp.stack([data.qpos[cp.qpos_adr[0]], data.qvel[cp.qvel_adr[0]],
-                          data.qpos[cp.qpos_adr[1]], data.qvel[cp.qvel_adr[1]]]).astype(dtype)
+        return jnp.concatenate([data.qpos, data.qvel])[jnp.asarray(sy.state_index)].astype(dtype)
 
-    def tip_length(self, params):
-        return params.site_pos[self.cartpole.body_ids["tip_site"], 2]
+    def kinematics(self, params):
+        return params
 
     def __hash__(self):
         return id(self)
 
 
-def analytic_plant(cartpole: CartPole, continuous: bool = True) -> AnalyticPlant:
-    if not cartpole.point_mass:
-        raise ModelError(f"{cartpole.path}: the analytic plant needs a point-mass pole at the tip "
-                         "(use it as an MJX true plant instead)")
-    return AnalyticPlant(dt=cartpole.dt, continuous=continuous)
+def analytic_plant(model, continuous: bool = True, analytic: str = "auto") -> AnalyticPlant:
+    """The analytic plant of ``model`` (a system or a ``CartPole``); refused where the analytic model is not
+    the MJCF's dynamics (a cart-pole whose pole is not a point mass, with the hand-written model)."""
+    sy = system_lib.of(model, analytic)
+    if not sy.analytic_exact:
+        raise ModelError(f"{sy.path}: the analytic plant needs a point-mass pole at the tip "
+                         "(use it as an MJX true plant instead, or --analytic-model derived)")
+    return AnalyticPlant(dt=sy.dt, continuous=continuous)
 
 
-def make_plant(name: str, cartpole: CartPole) -> tuple[Plant, object]:
-    """``(plant, nominal_params)`` for ``name`` in ``{"analytic", "mjx"}``."""
+def make_plant(name: str, model, analytic: str = "auto") -> tuple[Plant, object]:
+    """``(plant, nominal_params)`` for ``name`` in ``{"analytic", "mjx"}`` of ``model`` (a system or a
+    ``CartPole``; ``analytic``: which analytic model, ``youla_mjx.system.of``)."""
     if name == "analytic":
-        return analytic_plant(cartpole), cartpole.phys
+        sy = system_lib.of(model, analytic)
+        return analytic_plant(sy, analytic=analytic), sy.analytic_params
     if name == "mjx":
-        plant = MjxPlant(cartpole)
+        plant = MjxPlant(system_lib.of(model, analytic))
         return plant, plant.nominal_params()
     raise ValueError(f"unknown plant '{name}' (allowed: analytic, mjx)")

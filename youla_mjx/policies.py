@@ -37,10 +37,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from youla_mjx import dynamics
-from youla_mjx.model import PhysParams
+from youla_mjx import system as system_lib
 
+# The cart-pole's state and input sizes: the policies' defaults (a system gives its own, ``System.n_x``).
 N_X = 4
+N_U = 1
 TARGET_PARAMS = 7300
 # Fixed output gain [N] of every learned network (all classes alike): with the last layer started small
 # (x 0.1) the initial residual is ~1 N, and Adam's per-parameter steps of ~lr move the force by newtons
@@ -59,21 +60,24 @@ def mode_bound(dt: float) -> float:
 
 
 class Context(NamedTuple):
-    """What a policy needs besides its parameters: ``K`` shape ``(1, 4)`` (u = K x stabilizes the
-    linearization), ``phys``, the observer's *nominal* analytic model (never the true plant's), and ``dt``,
-    the control sample time [s] of the simulated loop."""
+    """What a policy needs besides its parameters: ``K`` shape ``(n_u, n_x)`` (u = K x stabilizes the
+    linearization), ``phys``, the parameters of the observer's *nominal* analytic model (never the true
+    plant's): ``PhysParams`` of the hand-written cart-pole or the derived model's ``mjx.Model``
+    (``youla_mjx.system.vector_field`` runs either), and ``dt``, the control sample time [s] of the
+    simulated loop."""
 
     K: jnp.ndarray
-    phys: PhysParams
+    phys: object
     dt: float
 
 
-def make_context(cartpole, dtype=None) -> Context:
-    """Context for a loaded cart-pole: LQR gain of Section 4 on the nominal model."""
+def make_context(model, dtype=None, analytic: str = "auto") -> Context:
+    """Context for a loaded model (a ``youla_mjx.system.System`` or a ``CartPole``): its LQR gain (Section 4's
+    weights for the cart-pole) on its nominal ``analytic`` model (``youla_mjx.system.of``)."""
     dtype = dtype or jnp.zeros(()).dtype
-    K = jnp.asarray(dynamics.lqr_gain(cartpole.phys), dtype)
-    phys = PhysParams(*(jnp.asarray(v, dtype) for v in cartpole.phys))
-    return Context(K=K, phys=phys, dt=float(cartpole.dt))
+    system = system_lib.of(model, analytic)
+    return Context(K=jnp.asarray(system.K, dtype), phys=system_lib.cast_params(system.analytic_params, dtype),
+                   dt=float(system.dt))
 
 
 class PolicyState(NamedTuple):
@@ -105,7 +109,7 @@ class Policy(eqx.Module):
     colour: ClassVar[str]                # one fixed colour per class in every figure and recording
     learnable: ClassVar[bool] = True     # has parameters to train (False: evaluated once, never trained)
     in_default_compare: ClassVar[bool] = True  # one of `youla compare`'s classes when none are named
-    has_observer: ClassVar[bool] = False  # cont[:4] is x_hat
+    has_observer: ClassVar[bool] = False  # cont[:n_x] is x_hat
     disc_in_loop: ClassVar[bool] = True   # whether the LSTM state drives u at the origin (certificate)
 
     @property
@@ -117,7 +121,7 @@ class Policy(eqx.Module):
         return 0
 
     def init_state(self, x0, ctx: Context) -> PolicyState:
-        """Controller state at t = 0 for the initial plant state ``x0`` (shape ``(4,)``)."""
+        """Controller state at t = 0 for the initial plant state ``x0`` (shape ``(n_x,)``)."""
         return PolicyState(jnp.zeros((self.n_cont,), x0.dtype), jnp.zeros((self.n_disc,), x0.dtype))
 
     def update_disc(self, disc, x):
@@ -125,7 +129,7 @@ class Policy(eqx.Module):
 
     @abc.abstractmethod
     def action(self, cont, disc, x, ctx: Context):
-        """u, shape ``(1,)``."""
+        """u, shape ``(n_u,)``."""
 
     def cont_field(self, cont, disc, x, u, ctx: Context):
         return jnp.zeros_like(cont)
@@ -183,12 +187,13 @@ class AbstractYoula(Policy):
     """Residual Youla policy of Proposition 1, eqs. (LRU_a)-(LRU_c): u = K x_hat + D * h_q, with D = I
     (``mad_gate`` False) or the MAD direction D = tanh(LSTM(x)) (``mad_gate`` True).
 
-    Parameters: ``mu_x`` (4,), ``mu_re``/``mu_im`` (n_q,), ``B_q`` (n_q, 4), the bias-free MLP ``h``
+    Parameters: ``mu_x`` (n_x,), ``mu_re``/``mu_im`` (n_q,), ``B_q`` (n_q, n_x), the bias-free MLP ``h``
     ([Re q; x - x_hat] -> u, tanh, so h(0) = 0 exactly), the bias-free initial-state map ``r``
     (x0 -> (dx_hat0, Re q0, Im q0)) with x_hat(0) = x0 + dx_hat0(x0) and q(0) = q0(x0), so r(0) = 0 and a loop
     started at the origin stays there (eq. (param_Youla)), and ``mad``, the gate's LSTM (None without it).
     ``width`` defaults to the class's ``default_width``, ``lstm_hidden`` to 16 and ``gate_bias`` to 1 (the
-    last two only with the gate).
+    last two only with the gate). ``n_x``, ``n_u``: the system's state and input sizes (the cart-pole's by
+    default).
     """
 
     has_observer: ClassVar[bool] = True
@@ -204,15 +209,18 @@ class AbstractYoula(Policy):
     r: eqx.nn.MLP
     eps: float = eqx.field(static=True)
     u_scale: float = eqx.field(static=True)
+    n_x: int = eqx.field(static=True)
+    n_u: int = eqx.field(static=True)
     mad: LSTM | None
 
     def __init__(self, *, key, n_q=32, width=None, depth=2, r_width=16, lstm_hidden=None, gate_bias=None,
                  eps=0.05, rates=(1.0, 10.0), q_rates=(0.5, 10.0), q_freq=6.0, last_scale=0.1, r_q_scale=1.0,
-                 u_scale=U_SCALE):
+                 u_scale=U_SCALE, n_x=N_X, n_u=N_U):
+        self.n_x, self.n_u = int(n_x), int(n_u)
         if self.mad_gate:
             key, k_mad = jax.random.split(key)
             # Start the gate O(1): tanh(1) ~ 0.76, so neither factor of D * h is near zero.
-            self.mad = LSTM(N_X, 16 if lstm_hidden is None else lstm_hidden, 1, key=k_mad, readout_scale=0.1,
+            self.mad = LSTM(n_x, 16 if lstm_hidden is None else lstm_hidden, n_u, key=k_mad, readout_scale=0.1,
                             readout_bias=1.0 if gate_bias is None else gate_bias)
         elif lstm_hidden is not None or gate_bias is not None:
             raise TypeError(f"{self.name}: lstm_hidden and gate_bias size the MAD gate, which this class has not")
@@ -224,19 +232,19 @@ class AbstractYoula(Policy):
         self.u_scale = float(u_scale)
         # Spread observer and LRU decay rates over a range around the closed-loop poles of A + g(0) K
         # (|Re| ~ 1.3-7.8 for the nominal cart-pole), with distinct frequencies per mode.
-        obs = np.geomspace(rates[0], rates[1], N_X)
+        obs = np.geomspace(rates[0], rates[1], n_x)
         self.mu_x = (_inv_softplus(jnp.asarray(obs - self.eps)) +
-                                0.1 * jax.random.normal(keys[0], (N_X,)))
+                                0.1 * jax.random.normal(keys[0], (n_x,)))
         qr = jnp.exp(jax.random.uniform(keys[1], (n_q,), minval=math.log(q_rates[0]), maxval=math.log(q_rates[1])))
         self.mu_re = _inv_softplus(qr - self.eps)
         self.mu_im = q_freq * jax.random.uniform(keys[2], (n_q,), minval=-1.0, maxval=1.0)
         # B_q ~ N(0, 1/n) so that q is of the order of e (Gamma / |lambda| <= 1).
-        self.B_q = jax.random.normal(keys[3], (n_q, N_X)) / math.sqrt(N_X)
-        self.h = _mlp(n_q + N_X, 1, width, depth, key=keys[4], bias=False, last_scale=last_scale)
+        self.B_q = jax.random.normal(keys[3], (n_q, n_x)) / math.sqrt(n_x)
+        self.h = _mlp(n_q + n_x, n_u, width, depth, key=keys[4], bias=False, last_scale=last_scale)
         # r's rows for x_hat(0) start small (K x_hat ~ K x: close to LQR); its rows for q(0) are scaled by
         # r_q_scale, so the LRU modes' free response can carry signal from the first epoch.
-        r = _mlp(N_X, N_X + 2 * n_q, r_width, 1, key=keys[5], bias=False, last_scale=1.0)
-        row_scale = jnp.concatenate([jnp.full((N_X,), last_scale), jnp.full((2 * n_q,), r_q_scale)])
+        r = _mlp(n_x, n_x + 2 * n_q, r_width, 1, key=keys[5], bias=False, last_scale=1.0)
+        row_scale = jnp.concatenate([jnp.full((n_x,), last_scale), jnp.full((2 * n_q,), r_q_scale)])
         self.r = eqx.tree_at(lambda m: m.layers[-1].weight, r, r.layers[-1].weight * row_scale[:, None])
 
     @property
@@ -245,7 +253,7 @@ class AbstractYoula(Policy):
 
     @property
     def n_cont(self) -> int:
-        return N_X + 2 * self.n_q
+        return self.n_x + 2 * self.n_q
 
     @property
     def n_disc(self) -> int:
@@ -264,7 +272,7 @@ class AbstractYoula(Policy):
     # ODE that Proposition 1 certifies. The bound is the identity inside it: a mode slower than 70 1/s at
     # dt = 0.025 s is exactly the paper's.
     def lambda_x(self, dt: float | None = None):
-        """Diagonal of Lambda_x_hat, shape (4,): -eps - softplus(mu_x) < -eps (eq. (LRU_a)), and no lower
+        """Diagonal of Lambda_x_hat, shape (n_x,): -eps - softplus(mu_x) < -eps (eq. (LRU_a)), and no lower
         than -mode_bound(dt) when ``dt`` is given."""
         lam = -self.eps - softplus(self.mu_x)
         return lam if dt is None else jnp.maximum(lam, -mode_bound(dt))
@@ -283,28 +291,28 @@ class AbstractYoula(Policy):
         return -self.lambda_q(dt)[0]
 
     def split(self, cont):
-        n = self.n_q
-        return cont[:N_X], cont[N_X:N_X + n], cont[N_X + n:]
+        n, nx = self.n_q, self.n_x
+        return cont[:nx], cont[nx:nx + n], cont[nx + n:]
 
     def init_state(self, x0, ctx):
         r = self.r(x0)
-        cont = jnp.concatenate([x0 + r[:N_X], r[N_X:]])
+        cont = jnp.concatenate([x0 + r[:self.n_x], r[self.n_x:]])
         return PolicyState(cont.astype(x0.dtype), jnp.zeros((self.n_disc,), x0.dtype))
 
     def residual(self, cont, x):
-        """h_q(q, x_hat, x) = MLP_nb([Re q; x - x_hat]), shape (1,)."""
+        """h_q(q, x_hat, x) = MLP_nb([Re q; x - x_hat]), shape (n_u,)."""
         xh, qr, _ = self.split(cont)
         return self.u_scale * self.h(jnp.concatenate([qr, x - xh]))
 
     def action(self, cont, disc, x, ctx):
-        xh = cont[:N_X]
+        xh = cont[:self.n_x]
         return ctx.K @ xh + self.gate(disc) * self.residual(cont, x)
 
     def cont_field(self, cont, disc, x, u, ctx):
         xh, qr, qi = self.split(cont)
         e = x - xh
         # eq. (LRU_a) on the nominal analytic model: x_hat_dot = f(x) - Lambda_x (x - x_hat) + g(x) u.
-        xh_dot = dynamics.vector_field(x, u, ctx.phys) - self.lambda_x(ctx.dt) * e
+        xh_dot = system_lib.vector_field(ctx.phys, x, u) - self.lambda_x(ctx.dt) * e
         # eq. (LRU_b): q_dot = Lambda_q q + Gamma B_q (x - x_hat), complex q as (Re, Im).
         a, w = self.lambda_q(ctx.dt)
         drive = -a * (self.B_q @ e)
@@ -315,7 +323,7 @@ class AbstractYoula(Policy):
     def cont_step(self, cont, disc, x, u, dt, ctx):
         xh, qr, qi = self.split(cont)
         e = x - xh
-        xh_next = dynamics.rk4_step(x, u, dt, ctx.phys) - jnp.exp(self.lambda_x(ctx.dt) * dt) * e
+        xh_next = system_lib.rk4_step(ctx.phys, x, u, dt) - jnp.exp(self.lambda_x(ctx.dt) * dt) * e
         a, w = self.lambda_q(ctx.dt)
         lam = a + 1j * w
         ed = jnp.exp(lam * dt)
@@ -354,7 +362,7 @@ class LQR(Policy):
     learnable: ClassVar[bool] = False
     disc_in_loop: ClassVar[bool] = False
 
-    def __init__(self, *, key=None):
+    def __init__(self, *, key=None, n_x=N_X, n_u=N_U):
         pass
 
     def action(self, cont, disc, x, ctx):
@@ -369,7 +377,7 @@ class AbstractNetPolicy(Policy):
 
     @abc.abstractmethod
     def net_output(self, disc, x):
-        """The network's output, shape ``(1,)``."""
+        """The network's output, shape ``(n_u,)``."""
 
     def action(self, cont, disc, x, ctx):
         u = self.u_scale * self.net_output(disc, x)
@@ -383,8 +391,8 @@ class AbstractMLPPolicy(AbstractNetPolicy):
     net: eqx.nn.MLP
     u_scale: float = eqx.field(static=True)
 
-    def __init__(self, *, key, width=82, depth=2, last_scale=0.1, u_scale=U_SCALE):
-        self.net = _mlp(N_X, 1, width, depth, key=key, bias=True, last_scale=last_scale)
+    def __init__(self, *, key, width=82, depth=2, last_scale=0.1, u_scale=U_SCALE, n_x=N_X, n_u=N_U):
+        self.net = _mlp(n_x, n_u, width, depth, key=key, bias=True, last_scale=last_scale)
         self.u_scale = float(u_scale)
 
     def net_output(self, disc, x):
@@ -413,8 +421,8 @@ class AbstractLSTMPolicy(AbstractNetPolicy):
     net: LSTM
     u_scale: float = eqx.field(static=True)
 
-    def __init__(self, *, key, hidden=40, readout_scale=0.1, u_scale=U_SCALE):
-        self.net = LSTM(N_X, hidden, 1, key=key, readout_scale=readout_scale)
+    def __init__(self, *, key, hidden=40, readout_scale=0.1, u_scale=U_SCALE, n_x=N_X, n_u=N_U):
+        self.net = LSTM(n_x, hidden, n_u, key=key, readout_scale=readout_scale)
         self.u_scale = float(u_scale)
 
     @property
@@ -491,7 +499,8 @@ REFERENCE: type[Policy] = LQR
 
 
 def make_policy(name: str, *, key, **sizes) -> Policy:
-    """Build policy ``name`` with default sizes (~7,300 parameters) unless ``sizes`` override them."""
+    """Build policy ``name`` with default sizes (~7,300 parameters) unless ``sizes`` override them; ``n_x``
+    and ``n_u`` (in ``sizes``) size it for a system's state and input (default: the cart-pole's 4 and 1)."""
     if name not in POLICIES:
         raise ValueError(f"unknown policy '{name}' (allowed: {', '.join(POLICIES)})")
     return POLICIES[name](key=key, **sizes)

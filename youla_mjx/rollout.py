@@ -40,8 +40,8 @@ DIVERGENCE_BOUND = 1e3
 
 
 class Trajectory(NamedTuple):
-    """``x`` (..., N+1, 4) states at t = k dt; ``u`` (..., N, 1) controls held over [t_k, t_k+1); ``xhat``
-    (..., N+1, 4) the observer estimate (Youla classes; a copy of ``x`` otherwise); ``gate`` (..., N, 1) the
+    """``x`` (..., N+1, n_x) states at t = k dt; ``u`` (..., N, n_u) controls held over [t_k, t_k+1); ``xhat``
+    (..., N+1, n_x) the observer estimate (Youla classes; a copy of ``x`` otherwise); ``gate`` (..., N, 1) the
     MAD factor D; ``ok`` (..., N) False from the step at which the divergence guard froze the rollout on.
     The leading axes are the rollouts' (none for :func:`rollout`, (B,) for a group of :func:`rollouts`)."""
 
@@ -74,7 +74,7 @@ def _plant_map(fn, params, p_axes, xs: Sequence, us: Sequence) -> list:
 def joint_step(policies: Sequence[Policy], ctx: Context, plant, params, carries, *, p_axes=None):
     """One control step of several closed loops at once.
 
-    ``carries``: one ``(x (B, 4), cont (B, n_cont), disc_prev (B, n_disc))`` per policy (its B rollouts);
+    ``carries``: one ``(x (B, n_x), cont (B, n_cont), disc_prev (B, n_disc))`` per policy (its B rollouts);
     ``params``: the true plant's parameters, shared (``p_axes=None``) or batched over the concatenated
     rollouts of all policies (``p_axes``: their ``in_axes`` tree). Returns ``(carries', [(u, D)])``.
     """
@@ -124,7 +124,7 @@ def closed_loop_step(policy: Policy, ctx: Context, plant, params, carry):
 def rollouts(groups: Sequence[tuple[Policy, jnp.ndarray]], ctx: Context, plant, params, n_steps: int, *,
              p_axes=None, remat: bool = False, bound: float | None = DIVERGENCE_BOUND,
              unroll: int = 1) -> list[Trajectory]:
-    """Simulate ``n_steps`` control steps of every group ``(policy, x0 of shape (B, 4))`` in one loop.
+    """Simulate ``n_steps`` control steps of every group ``(policy, x0 of shape (B, n_x))`` in one loop.
 
     ``params``/``p_axes`` as :func:`joint_step`. Returns one :class:`Trajectory` per group, leading axis B.
     ``remat`` wraps the step in ``jax.checkpoint`` (recompute in the backward pass: memory O(1) in the RK
@@ -148,7 +148,7 @@ def rollouts(groups: Sequence[tuple[Policy, jnp.ndarray]], ctx: Context, plant, 
                 ok = jax.vmap(lambda a, b: _inside((a, b), bound))(nw[0], nw[1])
                 nw = jax.tree.map(lambda a, b: jnp.where(ok.reshape((-1,) + (1,) * (a.ndim - 1)), a, b), nw, old)
             kept.append(nw)
-            xhat = old[1][:, :4] if pol.has_observer else old[0]
+            xhat = old[1][:, :old[0].shape[-1]] if pol.has_observer else old[0]
             ys.append((old[0], u, xhat, gate, ok))
         return kept, ys
 
@@ -157,7 +157,7 @@ def rollouts(groups: Sequence[tuple[Policy, jnp.ndarray]], ctx: Context, plant, 
     final, ys = jax.lax.scan(body, init, None, length=n_steps, unroll=unroll)
     out = []
     for pol, (xN, cN, _), (xs, us, xh, gs, ok) in zip(policies, final, ys):
-        xhN = cN[:, :4] if pol.has_observer else xN
+        xhN = cN[:, :xN.shape[-1]] if pol.has_observer else xN
         t_last = lambda a: jnp.moveaxis(a, 0, 1)  # (N, B, ...) -> (B, N, ...)
         out.append(Trajectory(x=t_last(jnp.concatenate([xs, xN[None]])), u=t_last(us),
                               xhat=t_last(jnp.concatenate([xh, xhN[None]])), gate=t_last(gs), ok=t_last(ok)))
@@ -166,7 +166,7 @@ def rollouts(groups: Sequence[tuple[Policy, jnp.ndarray]], ctx: Context, plant, 
 
 def rollout(policy: Policy, ctx: Context, plant, params, x0, n_steps: int, *, remat: bool = False,
             bound: float | None = DIVERGENCE_BOUND, unroll: int = 1) -> Trajectory:
-    """One rollout from ``x0`` (shape (4,)): :func:`rollouts` with one group of one rollout; fields without a
+    """One rollout from ``x0`` (shape (n_x,)): :func:`rollouts` with one group of one rollout; fields without a
     leading rollout axis."""
     (tr,) = rollouts([(policy, x0[None])], ctx, plant, params, n_steps, remat=remat, bound=bound, unroll=unroll)
     return jax.tree.map(lambda a: a[0], tr)

@@ -1,6 +1,6 @@
 """One generic trainer for every policy class and both plants (Sections 3-4 of the paper).
 
-``train_classes(configs, cartpole, ...)`` trains every seed of every class of a run in one compiled program:
+``train_classes(configs, model, ...)`` (``model``: a loaded MJCF, ``youla_mjx.system``) trains every seed of every class of a run in one compiled program:
 the seeds are vmapped, and in each seed's epoch the rollouts of all classes share one closed-loop loop
 (``rollout.rollouts``: the plant runs once per step -- once per RK stage on the analytic plant -- over all of
 them, each class's policy on its own slice). The loss is the sum of the class losses; the classes'
@@ -39,8 +39,8 @@ import numpy as np
 import optax
 
 from youla_mjx import aot, certificate, cost, model as model_lib, plant as plant_lib, sharding, sizes
+from youla_mjx import system as system_lib
 from youla_mjx.cost import CostWeights
-from youla_mjx.model import CartPole
 from youla_mjx.policies import POLICIES, REFERENCE, Context, make_context, make_policy, count_params
 from youla_mjx.rollout import DIVERGENCE_BOUND, diverged, rollout, rollouts
 
@@ -74,8 +74,8 @@ class TrainConfig:
     """Training horizon T [s] (the paper: 5 s = 200 samples); the goal is judged on goal_factor T."""
     goal_factor: int = 4
     """The goal is judged on a rollout goal_factor x the training horizon."""
-    x0_mean: tuple[float, ...] = (-2.0, 0.0, 0.0, 0.0)
-    """Mean of the initial states (p, p_dot, theta, theta_dot)."""
+    x0_mean: tuple[float, ...] | None = None
+    """Mean of the initial states in the system's state layout (cart-pole: p, p_dot, theta, theta_dot); None: the MJCF's keyframe 'start', else every slide joint at -2 m (the cart-pole's (-2, 0, 0, 0))."""
     x0_std: float = 0.05
     """Standard deviation of every initial-state component."""
     weights: tuple[float, float, float, float] | None = None
@@ -100,6 +100,8 @@ class TrainConfig:
     """A rollout whose state leaves |x| <= this bound is frozen there and counted as diverged (rollout.rollout)."""
     unroll: int = 1
     """Rollout steps per loop iteration (lax.scan unroll): same results, longer compile; for GPUs (benchmarks.md)."""
+    analytic_model: str = "auto"
+    """The observer's analytic model (and the analytic plant's): handwritten (the cart-pole's), derived (from the MJCF by MJX), or auto: handwritten for a cart-pole, derived otherwise."""
 
     def cost_weights(self) -> CostWeights:
         return CostWeights(*self.weights) if self.weights is not None else cost.PRESETS[self.preset]
@@ -124,8 +126,12 @@ class TrainConfig:
             v = getattr(self, name)
             if not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
                 raise ValueError(f"{name}: must be a finite number > 0, got {v!r}")
-        if len(self.x0_mean) != 4 or not all(math.isfinite(v) for v in self.x0_mean):
-            raise ValueError(f"x0_mean: must be 4 finite numbers, got {self.x0_mean!r}")
+        if self.x0_mean is not None and (not self.x0_mean or not all(
+                isinstance(v, (int, float)) and math.isfinite(v) for v in self.x0_mean)):
+            raise ValueError(f"x0_mean: must be finite numbers (one per state entry) or None, got {self.x0_mean!r}")
+        if self.analytic_model not in system_lib.ANALYTIC_MODELS:
+            raise ValueError(f"analytic_model: unknown '{self.analytic_model}' "
+                             f"(allowed: {', '.join(system_lib.ANALYTIC_MODELS)})")
         if self.weights is not None and (len(self.weights) != 4 or not all(
                 math.isfinite(v) and v >= 0 for v in self.weights)):
             raise ValueError(f"weights: must be 4 finite numbers >= 0, got {self.weights!r}")
@@ -162,7 +168,7 @@ class TrainConfig:
         return d
 
 
-LATE_FIELDS = ("clip_norm", "divergence_bound", "unroll")
+LATE_FIELDS = ("clip_norm", "divergence_bound", "unroll", "analytic_model")
 
 
 class TrainState(NamedTuple):
@@ -211,6 +217,7 @@ class TrainResult:
     diagnostics: list            # non-finite diagnostics (debug_nans)
     prepare_s: float = 0.0       # wall time of trainer.prepare (ahead of train when passed in, else in wall_s)
     programs: dict = dataclasses.field(default_factory=dict)  # how each program was made (Prepared.programs)
+    static: object = None        # the class's static part as trained (its sizes: the system's n_x, n_u)
 
     def summary(self) -> dict:
         finals = np.array([s.final_loss for s in self.seeds], dtype=float)
@@ -227,40 +234,58 @@ class TrainResult:
 # --------------------------------------------------------------------------------------------- the problem
 
 
+def resolved_x0_mean(config: TrainConfig, system) -> tuple[float, ...]:
+    """The mean of the initial states of ``config`` on ``system`` (``config.x0_mean``, or the system's start
+    when None: ``System.x_start``); raises ``ValueError`` when its length is not the system's state size."""
+    if config.x0_mean is None:
+        return tuple(float(v) for v in system.x_start)
+    if len(config.x0_mean) != system.n_x:
+        raise ValueError(f"x0_mean: must be {system.n_x} finite numbers (state {', '.join(system.state_names)}), "
+                         f"got {config.x0_mean!r}")
+    return tuple(float(v) for v in config.x0_mean)
+
+
 class Problem:
     """Everything a run compiles against: plant, context, task, initial-state sampler, loss and evaluation.
 
-    Built once per (config, cartpole); :func:`train` and the evaluation/benchmark code share it.
+    Built once per (config, model); :func:`train` and the evaluation/benchmark code share it. ``model``: a
+    loaded MJCF, a ``youla_mjx.system.System`` or a ``youla_mjx.model.CartPole``; ``system`` is it with the
+    config's ``analytic_model`` (``youla_mjx.system.of``), ``cartpole`` its cart-pole reading (None for
+    another system).
     """
 
-    def __init__(self, config: TrainConfig, cartpole: CartPole, *, dtype=None):
+    def __init__(self, config: TrainConfig, model, *, dtype=None):
         self.config = config.validate()
-        self.cartpole = cartpole
+        self.system = system_lib.of(model, config.analytic_model)
+        self.cartpole = self.system.cartpole
         self.dtype = dtype or jnp.zeros(()).dtype
-        self.plant, nominal = plant_lib.make_plant(config.plant, cartpole)
+        self.plant, nominal = plant_lib.make_plant(config.plant, self.system)
         if config.plant == "analytic":
-            nominal = plant_lib.PhysParams(*(jnp.asarray(v, self.dtype) for v in nominal))
+            nominal = system_lib.cast_params(nominal, self.dtype)
         self.nominal_params = nominal
-        self.ctx: Context = make_context(cartpole, self.dtype)
-        self.task = cartpole.task
+        self.ctx: Context = make_context(self.system, self.dtype)
+        self.task = self.system.task
+        self.tip = self.system.tip
+        self.kinematic_model = self.system.kinematic_model()
         self.weights = config.cost_weights()
         # checked for the evaluation horizon too (goal_factor times the training one)
-        self.n_steps = sizes.n_steps(config.horizon_s, cartpole.dt, factor=config.goal_factor)
+        self.n_steps = sizes.n_steps(config.horizon_s, self.system.dt, factor=config.goal_factor)
         self.n_eval_steps = self.n_steps * config.goal_factor
-        self.x0_mean = jnp.asarray(config.x0_mean, self.dtype)
+        self.x0_mean = jnp.asarray(resolved_x0_mean(config, self.system), self.dtype)
         # Domain randomization: a pool of true-plant variants drawn once, sampled per rollout every epoch.
         self.pool, self.pool_axes = None, None
         if config.randomize:
             rng = np.random.default_rng(config.seed + 7)
             scales = {n: rng.uniform(lo, hi, config.randomize_pool) for n, lo, hi in config.randomize}
-            self.pool, self.pool_axes = plant_lib.mjx_variants(cartpole, scales)
+            self.pool, self.pool_axes = plant_lib.mjx_variants(self.system, scales)
         eval_key = jax.random.PRNGKey(config.seed + EVAL_KEY_OFFSET)
         self.eval_x0 = self.sample_x0(eval_key, config.eval_batch)
 
     # initial states ---------------------------------------------------------------------------------
     def sample_x0(self, key, n):
-        """x0 ~ N(x0_mean, x0_std^2 I), shape (n, 4)."""
-        return self.x0_mean[None, :] + self.config.x0_std * jax.random.normal(key, (n, 4), self.dtype)
+        """x0 ~ N(x0_mean, x0_std^2 I), shape (n, n_x)."""
+        n_x = self.system.n_x
+        return self.x0_mean[None, :] + self.config.x0_std * jax.random.normal(key, (n, n_x), self.dtype)
 
     def seed_key(self, seed):
         return jax.random.fold_in(jax.random.PRNGKey(self.config.seed), seed)
@@ -282,23 +307,31 @@ class Problem:
 
     # cost --------------------------------------------------------------------------------------------
     def _joint(self, policies, x0s, pparams, p_axes, n_steps, ctx=None, **kw):
-        """Rollouts of every policy from the same ``x0s`` (B, 4) in one loop, each rollout b on plant
+        """Rollouts of every policy from the same ``x0s`` (B, n_x) in one loop, each rollout b on plant
         ``pparams`` (batched over B along ``p_axes``, or shared), with ``ctx`` (default ``self.ctx``);
-        returns ``(trajectories, tip lengths)``."""
+        returns ``(trajectories, kinematic models, their in_axes)``: the ``mjx.Model`` placing each rollout's
+        tip (the plant's own, ``Plant.kinematics``, else the system's nominal one)."""
         C = len(policies)
         joint = pparams if p_axes is None else plant_lib.concat_variants([pparams] * C, p_axes)
         trs = rollouts([(p, x0s) for p in policies], self.ctx if ctx is None else ctx, self.plant, joint, n_steps, p_axes=p_axes,
                        bound=self.config.divergence_bound, unroll=self.config.unroll, **kw)
-        L = (self.plant.tip_length(pparams) if p_axes is None
-             else jax.vmap(self.plant.tip_length, in_axes=(p_axes,))(pparams))
-        return trs, L
+        kin = self.plant.kinematics(pparams)
+        if kin is None:
+            return trs, self.kinematic_model, None
+        return trs, kin, p_axes
+
+    def tip_fn(self, kin):
+        """x -> the tip's (x, z) [m] on the kinematic model ``kin`` (``youla_mjx.kinematics.Tip``)."""
+        return lambda x: self.tip(kin, x)
 
     def batch_losses(self, policies, x0s, pparams, p_axes=None):
         """Per policy, the mean over the batch of sum_k l(x_k, u_k) dt + gamma_T ||x_N||^2 (``reference``:
         gamma_T = 0); shape (len(policies),). All rollouts run in one loop (``rollout.rollouts``)."""
-        trs, L = self._joint(policies, x0s, pparams, p_axes, self.n_steps, remat=self.config.remat)
-        cost_fn = jax.vmap(cost.trajectory_cost, in_axes=(0, 0, None, None, None if p_axes is None else 0, None))
-        return jnp.stack([jnp.mean(cost_fn(tr.x, tr.u, self.plant.dt, self.task, L, self.weights)) for tr in trs])
+        trs, kin, k_axes = self._joint(policies, x0s, pparams, p_axes, self.n_steps, remat=self.config.remat)
+        dt = self.plant.dt
+        cost_fn = jax.vmap(lambda x, u, m: cost.trajectory_cost(x, u, dt, self.task, self.tip_fn(m), self.weights),
+                           in_axes=(0, 0, k_axes))
+        return jnp.stack([jnp.mean(cost_fn(tr.x, tr.u, kin)) for tr in trs])
 
     def batch_loss(self, policy, x0s, pparams, p_axes=None):
         """:meth:`batch_losses` of one policy (a scalar)."""
@@ -319,17 +352,17 @@ class Problem:
         x0s = self.eval_x0 if x0s is None else x0s
         pparams = self.nominal_params if pparams is None else pparams
         N = self.n_steps
-        trs, L = self._joint(policies, x0s, pparams, p_axes, self.n_eval_steps, ctx=ctx)
-        l_ax = None if p_axes is None else 0
+        trs, kin, k_axes = self._joint(policies, x0s, pparams, p_axes, self.n_eval_steps, ctx=ctx)
         dt = self.plant.dt
 
-        def one(x, u, tip):
+        def one(x, u, m):
+            tip = self.tip_fn(m)
             c = cost.trajectory_cost(x[:N + 1], u[:N], dt, self.task, tip, self.weights)
             return c, cost.collision_metrics(x, self.task, tip, dt), cost.reached_goal(x, dt)
 
         out = []
         for tr in trs:
-            c, col, goal = jax.vmap(one, in_axes=(0, 0, l_ax))(tr.x, tr.u, L)
+            c, col, goal = jax.vmap(one, in_axes=(0, 0, k_axes))(tr.x, tr.u, kin)
             metrics = {"cost": jnp.mean(c), "collision_rate": jnp.mean(col["collided"]),
                        "start_inside_rate": jnp.mean(col["started_inside"]),
                        "time_inside": jnp.mean(col["time_inside"]),
@@ -362,8 +395,10 @@ def init_policies(problem: Problem, n_seeds: int | None = None, policy: str | No
     name = policy or cfg.policy
     kwargs = dict(cfg.policy_kwargs if policy_kwargs is None else policy_kwargs)
 
+    sy = problem.system
+
     def make(s):
-        return make_policy(name, key=jax.random.fold_in(problem.seed_key(s), 0), **kwargs)
+        return make_policy(name, key=jax.random.fold_in(problem.seed_key(s), 0), n_x=sy.n_x, n_u=sy.n_u, **kwargs)
 
     stacked = eqx.filter_vmap(make)(jnp.arange(S))
     params, static = eqx.partition(stacked, eqx.is_inexact_array)
@@ -559,7 +594,9 @@ def describe(problem: Problem, configs: Sequence[TrainConfig] | None = None) -> 
     classes (default: the problem's), the compiled model (its MJB bytes), the task and the dtype."""
     configs = [problem.config] if configs is None else list(configs)
     return {"config": dataclasses.asdict(configs[0]), "classes": [dataclasses.asdict(c) for c in configs[1:]],
-            "model_mjb_sha256": model_lib.mjb_sha256(problem.cartpole.mj), "phys": repr(problem.cartpole.phys),
+            "model_mjb_sha256": model_lib.mjb_sha256(problem.system.mj),
+            "phys": repr(problem.cartpole.phys) if problem.cartpole is not None else None,
+            "analytic_model": problem.system.analytic,
             "task": repr(problem.task), "dtype": str(problem.dtype)}
 
 
@@ -644,7 +681,7 @@ class Prepared:
         return {REFERENCE.name: losses[0], **dict(zip(names, losses[1:]))}
 
 
-def prepare(configs: TrainConfig | Sequence[TrainConfig], cartpole: CartPole, *, n_show: int = 4,
+def prepare(configs: TrainConfig | Sequence[TrainConfig], model, *, n_show: int = 4,
             precompile: bool = True, store: "aot.ProgramStore | None" = None) -> Prepared:
     """Build the problem, the initial states and the compiled programs of a run of one or more classes
     (see :class:`Prepared`; ``configs`` as :func:`check_classes`).
@@ -659,7 +696,7 @@ def prepare(configs: TrainConfig | Sequence[TrainConfig], cartpole: CartPole, *,
     t0 = time.perf_counter()
     configs = check_classes(configs)
     cfg = configs[0]
-    problem = Problem(cfg, cartpole)
+    problem = Problem(cfg, model)
     statics, fixed, trained = {}, {}, {}
     for c in configs:
         params, statics[c.policy] = init_policies(problem, policy=c.policy, policy_kwargs=c.policy_kwargs)
@@ -686,7 +723,7 @@ def _history() -> dict:
     return {"epochs": [], **{k: [] for k in HISTORY_KEYS}}
 
 
-def train_classes(configs: Sequence[TrainConfig], cartpole: CartPole, *, progress_fn: Callable | None = None,
+def train_classes(configs: Sequence[TrainConfig], model, *, progress_fn: Callable | None = None,
                   checkpoint_fn: Callable | None = None, restore_fn: Callable | None = None,
                   should_stop: Callable[[], bool] | None = None, n_show: int = 4,
                   prepared: Prepared | None = None) -> list[TrainResult]:
@@ -707,7 +744,7 @@ def train_classes(configs: Sequence[TrainConfig], cartpole: CartPole, *, progres
     t_start = time.perf_counter()
     configs = check_classes(configs)
     if prepared is None:
-        prepared = prepare(configs, cartpole, n_show=n_show, precompile=False)
+        prepared = prepare(configs, model, n_show=n_show, precompile=False)
     elif prepared.configs != configs or prepared.n_show != n_show:
         raise ValueError("prepared: made for other configs or n_show (trainer.prepare(configs, ...) of this run)")
     problem, cfg = prepared.problem, configs[0]
@@ -796,7 +833,8 @@ def train_classes(configs: Sequence[TrainConfig], cartpole: CartPole, *, progres
         checkpoint(changed())
         wall = time.perf_counter() - t_start
         return [TrainResult(c.policy, _n_params(prepared, c.policy, states), [], histories.get(c.policy, {}), {},
-                            wall, states.get(c.policy), diagnostics[c.policy], prepared.prepare_s, prepared.programs)
+                            wall, states.get(c.policy), diagnostics[c.policy], prepared.prepare_s, prepared.programs,
+                            prepared.statics[c.policy])
                 for c in configs]
 
     recs = run_eval(list(states))
@@ -840,7 +878,8 @@ def train_classes(configs: Sequence[TrainConfig], cartpole: CartPole, *, progres
                 skipped_updates=int(skipped[:, s].sum()), epochs_to_3=_first_below(loss[:, s], LOSS_THRESHOLD),
                 lqr_loss=float(bar[s])))
         results.append(TrainResult(n, _n_params(prepared, n, states), seeds, history, {"t": t, **rec["show"]},
-                                   wall, states.get(n), diagnostics[n], prepared.prepare_s, prepared.programs))
+                                   wall, states.get(n), diagnostics[n], prepared.prepare_s, prepared.programs,
+                                   prepared.statics[n]))
     return results
 
 
@@ -852,24 +891,28 @@ def _n_params(prepared: Prepared, name: str, states) -> int:
 def trained_policy(config: TrainConfig, result: TrainResult, seed: int = 0):
     """The policy of ``seed`` (an index into ``config.seeds``) as trained in ``result``: a :class:`Policy`
     module ready for :func:`youla_mjx.rollout.rollout` and :func:`youla_mjx.certificate.certify`. A class
-    without parameters (``not Policy.learnable``) is returned as built."""
-    built = make_policy(config.policy, key=jax.random.PRNGKey(0), **dict(config.policy_kwargs))
+    without parameters (``not Policy.learnable``) is returned as built. The policy is sized for the run's
+    system (``result.static``; a result made without it: the cart-pole's sizes)."""
+    if result.static is not None:
+        static = result.static  # a class without parameters: all of it
+    else:
+        built = make_policy(config.policy, key=jax.random.PRNGKey(0), **dict(config.policy_kwargs))
+        _, static = eqx.partition(built, eqx.is_inexact_array)
     if result.state is None:
-        return built
+        return static
     if not 0 <= seed < config.seeds:
         raise ValueError(f"seed: {seed} is not one of the run's {config.seeds} seeds (0 .. {config.seeds - 1})")
-    _, static = eqx.partition(built, eqx.is_inexact_array)
     return eqx.combine(jax.tree.map(lambda a: a[seed], result.state.params), static)
 
 
-def train(config: TrainConfig, cartpole: CartPole, *, progress_fn: Callable | None = None,
+def train(config: TrainConfig, model, *, progress_fn: Callable | None = None,
           checkpoint_fn: Callable | None = None, restore_fn: Callable | None = None,
           should_stop: Callable[[], bool] | None = None, n_show: int = 4,
           prepared: Prepared | None = None) -> TrainResult:
     """One class: :func:`train_classes` of ``[config]``, with ``checkpoint_fn(state, eval_history)`` and
     ``restore_fn(template_state)`` (no policy argument)."""
     res, = train_classes(
-        [config], cartpole, progress_fn=progress_fn, should_stop=should_stop, n_show=n_show, prepared=prepared,
+        [config], model, progress_fn=progress_fn, should_stop=should_stop, n_show=n_show, prepared=prepared,
         checkpoint_fn=None if checkpoint_fn is None else lambda n, st, h: checkpoint_fn(st, h),
         restore_fn=None if restore_fn is None else lambda n, template: restore_fn(template))
     return res
