@@ -34,4 +34,11 @@ def allow_rank_promotion():
     return jax.numpy_rank_promotion("allow")
 
 
-__all__ = ["mjx", "allow_rank_promotion"]
+def put_model(mj) -> "mjx.Model":
+    """``mjx.put_model`` on this process's first device. MJX's own default is ``jax.devices()[0]``, the
+    first device of the whole cluster: with several processes (``--distributed``) every other process would
+    get a model it cannot address, and a compiled program closing over it fails to compile."""
+    return mjx.put_model(mj, device=jax.local_devices()[0])
+
+
+__all__ = ["mjx", "allow_rank_promotion", "put_model"]

@@ -33,7 +33,7 @@ import mujoco
 import numpy as np
 
 from youla_mjx import dynamics
-from youla_mjx._mjx import allow_rank_promotion, mjx
+from youla_mjx._mjx import allow_rank_promotion, mjx, put_model
 from youla_mjx.model import ModelError
 
 _JOINTS = {int(mujoco.mjtJoint.mjJNT_SLIDE): "slide", int(mujoco.mjtJoint.mjJNT_HINGE): "hinge"}
@@ -142,7 +142,7 @@ def derive(mj: mujoco.MjModel, path: str | Path = "<MjModel>", keyframe: str | N
         r_diag = np.full(mj.nu, R_DEFAULT)
     if np.any(r_diag <= 0):
         raise ModelError(f"{path}: custom numeric 'lqr_r' must be > 0, got {r_diag.tolist()}")
-    return Derived(mjx.put_model(m), tuple(names + [f"{nm}_dot" for nm in names]), kinds, int(mj.nq),
+    return Derived(put_model(m), tuple(names + [f"{nm}_dot" for nm in names]), kinds, int(mj.nq),
                    int(mj.nu), np.concatenate([q_star, np.zeros(mj.nv)]), np.diag(q_diag), np.diag(r_diag))
 
 

@@ -62,7 +62,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
 from youla_mjx import aot, certificate, dynamics, identify as identify_lib, model as model_lib, plant as plant_lib
-from youla_mjx._mjx import mjx
+from youla_mjx._mjx import mjx, put_model
 from youla_mjx.model import CartPole, PhysParams
 from youla_mjx.policies import Context
 from youla_mjx.plant import MjxPlant
@@ -381,8 +381,8 @@ def as_variant_of(cartpole: CartPole, other: CartPole):
         spec = mujoco.MjSpec.from_file(str(other.path))
         spec.modelname = _model_name(cartpole.mj)
         mj = spec.compile()
-    mx = mjx.put_model(mj)
-    return mx if jax.tree.structure(mx) == jax.tree.structure(mjx.put_model(cartpole.mj)) else None
+    mx = put_model(mj)
+    return mx if jax.tree.structure(mx) == jax.tree.structure(put_model(cartpole.mj)) else None
 
 
 def _append(models, in_axes, G: int, extra: list):
@@ -415,7 +415,7 @@ def stack_models(cartpole: CartPole, scales: Mapping[str, np.ndarray], others: S
         G = len(next(iter(scales.values())))
         models, axes = plant_lib.mjx_variants(cartpole, scales)
     else:
-        G, models, axes = 1, mjx.put_model(cartpole.mj), None
+        G, models, axes = 1, put_model(cartpole.mj), None
     models, axes = _append(models, axes, G, list(others))
     return models, axes, G + len(others)
 

@@ -33,7 +33,7 @@ import mujoco
 import numpy as np
 
 from youla_mjx import system as system_lib
-from youla_mjx._mjx import allow_rank_promotion, mjx
+from youla_mjx._mjx import allow_rank_promotion, mjx, put_model
 from youla_mjx.model import ModelError, PhysParams
 
 PARAM_NAMES = ("pole_mass", "pole_length", "cart_mass", "damping", "gear")
@@ -138,8 +138,8 @@ def mjx_variants(model, scales: Mapping[str, object]):
     if len(sizes) != 1 or len(next(iter(sizes))) != 1:
         raise ValueError(f"mjx_variants needs 1-D scale arrays of one length, got shapes {sorted(sizes)}")
     G = next(iter(sizes))[0]
-    nominal = mjx.put_model(model.mj)
-    models = [mjx.put_model(scale_mjmodel(model, {k: v[i] for k, v in scales.items()})) for i in range(G)]
+    nominal = put_model(model.mj)
+    models = [put_model(scale_mjmodel(model, {k: v[i] for k, v in scales.items()})) for i in range(G)]
     leaves0, treedef = jax.tree.flatten(nominal)
     all_leaves = [jax.tree.leaves(mdl) for mdl in models]
     out, axes = [], []
@@ -257,7 +257,7 @@ class MjxPlant:
         return self.system.dt
 
     def nominal_params(self):
-        return mjx.put_model(self.system.mj)
+        return put_model(self.system.mj)
 
     def step(self, params, x, u):
         sy = self.system

@@ -35,7 +35,7 @@ import mujoco
 import numpy as np
 
 from youla_mjx import derived, dynamics, kinematics, model as model_lib
-from youla_mjx._mjx import mjx
+from youla_mjx._mjx import mjx, put_model
 from youla_mjx.model import CartPole, ModelError, PhysParams, Task
 
 ANALYTIC_MODELS = ("auto", "handwritten", "derived")
@@ -127,7 +127,7 @@ def _nominal_mjx(s: System):
     key = (id(s), str(jnp.zeros(()).dtype))
     if key not in _NOMINAL:
         with jax.ensure_compile_time_eval():  # concrete arrays, also when first asked for inside a trace
-            _NOMINAL[key] = (s, mjx.put_model(s.mj))
+            _NOMINAL[key] = (s, put_model(s.mj))
     return _NOMINAL[key][1]
 
 
@@ -175,7 +175,7 @@ def _derived(mj, path, cp: CartPole | None, task: Task) -> System:
         path=Path(path), mj=mj, dt=float(mj.opt.timestep), task=task, analytic="derived",
         state_names=d.state_names, state_units=tuple(units), x_star=np.asarray(d.x_star, np.float64),
         x_start=_start_state(mj, qpos_index, qvel_index, 2 * nq), K=np.asarray(K, np.float64),
-        analytic_params=mjx.put_model(derived.unconstrained(mj)), analytic_exact=True, qpos_index=qpos_index,
+        analytic_params=put_model(derived.unconstrained(mj)), analytic_exact=True, qpos_index=qpos_index,
         qvel_index=qvel_index, state_index=tuple(range(2 * nq)), actuators=tuple(range(mj.nu)),
         tip=kinematics.Tip(tip, qpos_index), cartpole=cp)
 
