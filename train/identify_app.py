@@ -138,14 +138,13 @@ def run(args: Args) -> dict:
     setup_jax(cache=args.cache, matmul_precision=MATMUL_PRECISION)
     import jax.numpy as jnp
 
-    from youla_mjx import dynamics, identify, model as model_lib, plant as plant_lib
-    from youla_mjx._mjx import mjx
+    from youla_mjx import _mjx, dynamics, identify, model as model_lib, plant as plant_lib
 
     with dynamics.x64():  # the fit resolves the scales far below float32's precision
         t0 = time.perf_counter()
         K = jnp.asarray(dynamics.lqr_gain(p.nominal.phys))
         plant = plant_lib.MjxPlant(p.true_model)
-        params = mjx.put_model(plant_lib.scale_mjmodel(p.true_model, p.true_scales))
+        params = _mjx.put_model(plant_lib.scale_mjmodel(p.true_model, p.true_scales))
         data = identify.collect(plant, params, K, p.experiment)
         t_data = time.perf_counter() - t0
         x = np.asarray(data.x)
