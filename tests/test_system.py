@@ -204,3 +204,38 @@ def test_the_recording_and_the_figure_draw_the_double_pendulum(dp, tmp_path):
     out = figures.tip_paths({"youla": {"t": np.arange(11) * dp.dt, "x": x, "u": np.zeros((2, 1, 10))}}, dp,
                             tmp_path / "tip_paths.png")
     assert out.stat().st_size > 0
+
+
+@pytest.mark.parametrize("classes", [("lqr",), pytest.param(("youla", "lqr"), marks=pytest.mark.slow)])
+def test_a_mismatch_sweep_of_the_double_pendulum_equals_its_edited_mjcf(dp, classes):
+    """Mismatch works for the new system (issue 22 item 5): in one vmapped program on MJX, the point DP_SCALES
+    (named bodies, joints and the actuator) equals the MJCF edited and re-compiled, stacked as a further model
+    of the same program, in every metric; the mismatch moves LQR's sampled-data margin off the nominal
+    point's, and the rows name the scale factors. The default suite sweeps lqr; the slow case sweeps a
+    six-state Youla class (two seeds) with it (~8 min of a loaded 2-core CPU, nearly all compiling)."""
+    import equinox as eqx
+
+    from youla_mjx import mismatch
+    from youla_mjx._mjx import put_model
+
+    problem = mismatch.mjx_problem(TrainConfig(policy="lqr", plant="mjx", eval_batch=4, horizon_s=0.25,
+                                               goal_factor=1), dp)
+    youla = eqx.filter_vmap(lambda k: make_policy("youla", key=k, n_x=6, n_u=1, n_q=4, width=8, r_width=4))(
+        jax.vmap(jax.random.PRNGKey)(jnp.arange(2)))
+    parts = {"youla": eqx.partition(youla, eqx.is_inexact_array), "lqr": eqx.partition(LQR(), eqx.is_inexact_array)}
+    parts = {n: parts[n] for n in classes}
+    scales = {k: np.array([v, 1.0]) for k, v in DP_SCALES.items()}
+    models, axes, n = mismatch.stack_models(dp, scales, [put_model(_edited_double_pendulum(DP_SCALES))])
+    assert n == 3
+    out = mismatch.Sweep(problem, {c: st for c, (_, st) in parts.items()})(
+        {c: ps for c, (ps, _) in parts.items()}, models, axes)
+    for name in classes:
+        S = 2 if name == "youla" else 1
+        for k in mismatch.METRICS:
+            assert out[name][k].shape == (3, S), (name, k)
+            np.testing.assert_allclose(out[name][k][0], out[name][k][2], rtol=1e-9, atol=1e-12, err_msg=k)
+        assert np.all(np.isfinite(out[name]["eval_cost"])) and np.all(out[name]["equilibrium_residual"] < 1e-9)
+    margin = out["lqr"]["stability_margin"][:, 0]
+    assert margin[1] < 0 and abs(margin[0] - margin[1]) > 1e-3, margin
+    rows = mismatch.to_rows("lqr", scales, {k: v[:2] for k, v in out["lqr"].items()}, DP.name)
+    assert [r["params"] for r in rows] == [dict(DP_SCALES), {k: 1.0 for k in DP_SCALES}]
