@@ -71,9 +71,9 @@ def fit_group(cp, plant_cp, points: list[dict], fixed_name: str, exp: identify.E
         data = identify.collect(plant, models, K, exp, in_axes=axes)
     else:  # one structural variant, as it is
         assert len(points) == 1
-        from youla_mjx._mjx import mjx
+        from youla_mjx._mjx import put_model
 
-        data = jax.tree.map(lambda a: a[None], identify.collect(plant, mjx.put_model(plant_cp.mj), K, exp))
+        data = jax.tree.map(lambda a: a[None], identify.collect(plant, put_model(plant_cp.mj), K, exp))
     fixed_value = points[0]["truth"][fixed_name]
     assert all(pt["truth"][fixed_name] == fixed_value for pt in points)
     fits = identify.fit_many(cp.phys, cp.dt, data, horizon=exp.horizon, fixed={fixed_name: fixed_value})

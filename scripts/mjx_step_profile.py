@@ -40,7 +40,7 @@ import mujoco
 import numpy as np
 
 from youla_mjx import dynamics, model as model_lib
-from youla_mjx._mjx import mjx
+from youla_mjx._mjx import mjx, put_model
 from youla_mjx.plant import MjxPlant
 
 STAGES = ("kinematics", "com_pos", "camlight", "crb", "factor_m", "make_constraint", "transmission",
@@ -112,7 +112,7 @@ def c_rollout(mj, x0, us):
 def profile(path: Path, name: str, batch: int, reps: int) -> tuple[dict, mujoco.MjModel]:
     mj = variant(path, name)
     plant = MjxPlant(model_lib.load(path))  # its joint and actuator addresses are the variant's too
-    mx = mjx.put_model(mj)
+    mx = put_model(mj)
     key = jax.random.PRNGKey(0)
     x = jnp.asarray([-2.0, 0.0, 0.0, 0.0]) + 0.05 * jax.random.normal(key, (batch, 4))
     u = jax.random.normal(jax.random.fold_in(key, 1), (batch, 1))
@@ -173,7 +173,7 @@ def main(argv=None) -> int:
     with dynamics.x64():  # float64, as MuJoCo C
         for row in rows:
             mj = models[row["variant"]]
-            mx = mjx.put_model(mj)
+            mx = put_model(mj)
             xs = np.asarray(jax.jit(jax.vmap(lambda x, u: jax.lax.scan(
                 lambda xk, uk: (plant.step(mx, xk, uk[None]),) * 2, x, u)[1]))(jnp.asarray(x0), jnp.asarray(us)))
             ref = xs if ref is None else ref

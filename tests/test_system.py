@@ -51,6 +51,21 @@ def _double_pendulum_tip(x, L1=0.5, L2=0.5):
     return np.stack([p + L1 * np.sin(th1) + L2 * np.sin(th1 + th2), L1 * np.cos(th1) + L2 * np.cos(th1 + th2)], -1)
 
 
+def test_a_plant_steps_under_jit_before_its_system_was_ever_built():
+    """A model whose System is first asked for inside a trace (scripts/mjx_step_profile.py jits
+    ``MjxPlant(cp).step`` on a fresh CartPole): the System is built with concrete arrays, and the jitted step
+    equals the eager one."""
+    from youla_mjx._mjx import put_model
+    from youla_mjx.plant import MjxPlant
+
+    cp = model.load()  # a new object: nothing of it is cached yet
+    plant = MjxPlant(cp)
+    x, u = jnp.asarray([-2.0, 0.1, 0.05, -0.2]), jnp.asarray([0.3])
+    stepped = jax.jit(plant.step)(put_model(cp.mj), x, u)
+    assert isinstance(plant.system.K, np.ndarray)
+    np.testing.assert_allclose(stepped, plant.step(put_model(cp.mj), x, u), rtol=1e-6, atol=1e-7)
+
+
 def test_tip_from_site_kinematics_is_the_closed_form_and_mujoco_c(cartpole, dp):
     rng = np.random.default_rng(0)
     for sy, closed in ((system.of(cartpole), lambda x: np.asarray(dynamics.tip_position(x, 0.5))),

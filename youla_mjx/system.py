@@ -215,13 +215,16 @@ def from_mjmodel(mj: mujoco.MjModel, path: str | Path = "<MjModel>", analytic: s
 
 def of(model, analytic: str = "auto") -> System:
     """``model`` (a :class:`System`, a ``youla_mjx.model.CartPole``) as a :class:`System` with the
-    ``analytic`` model; made once per (model, analytic, dtype) and kept."""
+    ``analytic`` model; made once per (model, analytic, dtype) and kept. Built with concrete arrays also when
+    first asked for inside a trace (e.g. ``jax.jit(MjxPlant(cp).step)``): its gain and equilibrium are
+    computed on the host."""
     if isinstance(model, System) and analytic in ("auto", model.analytic):
         return model
     key = (id(model), analytic, str(jnp.zeros(()).dtype))
     if key not in _SYSTEMS:
         cp = model if isinstance(model, CartPole) else model.cartpole
-        _SYSTEMS[key] = (model, from_mjmodel(model.mj, model.path, analytic, cartpole=cp))
+        with jax.ensure_compile_time_eval():
+            _SYSTEMS[key] = (model, from_mjmodel(model.mj, model.path, analytic, cartpole=cp))
     return _SYSTEMS[key][1]
 
 
