@@ -66,6 +66,25 @@ def test_a_plant_steps_under_jit_before_its_system_was_ever_built():
     np.testing.assert_allclose(stepped, plant.step(put_model(cp.mj), x, u), rtol=1e-6, atol=1e-7)
 
 
+@pytest.mark.parametrize("path", [model.DEFAULT_MODEL, model.MODELS_DIR / "cart_double_pendulum.xml"],
+                         ids=["cartpole", "double_pendulum"])
+def test_a_system_loaded_inside_a_trace_is_the_eager_one(path):
+    """``system.load`` (hand-written and derived models alike) called inside ``jax.jit`` builds the System
+    with concrete arrays: the same gain and start state as outside any trace."""
+    eager = system.load(path)
+    seen = {}
+
+    def f(x):
+        seen["sys"] = system.load(path)
+        return x + seen["sys"].K.sum()
+
+    jax.jit(f)(jnp.zeros(()))
+    traced = seen["sys"]
+    assert isinstance(traced.K, np.ndarray) and isinstance(traced.x_start, np.ndarray)
+    np.testing.assert_array_equal(traced.K, eager.K)
+    np.testing.assert_array_equal(traced.x_start, eager.x_start)
+
+
 def test_tip_from_site_kinematics_is_the_closed_form_and_mujoco_c(cartpole, dp):
     rng = np.random.default_rng(0)
     for sy, closed in ((system.of(cartpole), lambda x: np.asarray(dynamics.tip_position(x, 0.5))),

@@ -192,7 +192,14 @@ def _declares_cartpole(mj) -> bool:
 def from_mjmodel(mj: mujoco.MjModel, path: str | Path = "<MjModel>", analytic: str = "auto", *,
                  cartpole: CartPole | None = None) -> System:
     """The :class:`System` of a compiled MJCF with the ``analytic`` model (:data:`ANALYTIC_MODELS`); raises
-    :class:`ModelError` naming the element at fault (``ValueError`` for an unknown ``analytic``)."""
+    :class:`ModelError` naming the element at fault (``ValueError`` for an unknown ``analytic``). Built with
+    concrete arrays also when called inside a trace (e.g. ``jax.jit(MjxPlant(cp).step)`` on a fresh model):
+    its gain and equilibrium are computed on the host."""
+    with jax.ensure_compile_time_eval():
+        return _from_mjmodel(mj, path, analytic, cartpole)
+
+
+def _from_mjmodel(mj, path, analytic, cartpole) -> System:
     if analytic not in ANALYTIC_MODELS:
         raise ValueError(f"analytic_model: unknown '{analytic}' (allowed: {', '.join(ANALYTIC_MODELS)})")
     path = Path(path)
@@ -215,16 +222,13 @@ def from_mjmodel(mj: mujoco.MjModel, path: str | Path = "<MjModel>", analytic: s
 
 def of(model, analytic: str = "auto") -> System:
     """``model`` (a :class:`System`, a ``youla_mjx.model.CartPole``) as a :class:`System` with the
-    ``analytic`` model; made once per (model, analytic, dtype) and kept. Built with concrete arrays also when
-    first asked for inside a trace (e.g. ``jax.jit(MjxPlant(cp).step)``): its gain and equilibrium are
-    computed on the host."""
+    ``analytic`` model; made once per (model, analytic, dtype) and kept (:func:`from_mjmodel`)."""
     if isinstance(model, System) and analytic in ("auto", model.analytic):
         return model
     key = (id(model), analytic, str(jnp.zeros(()).dtype))
     if key not in _SYSTEMS:
         cp = model if isinstance(model, CartPole) else model.cartpole
-        with jax.ensure_compile_time_eval():
-            _SYSTEMS[key] = (model, from_mjmodel(model.mj, model.path, analytic, cartpole=cp))
+        _SYSTEMS[key] = (model, from_mjmodel(model.mj, model.path, analytic, cartpole=cp))
     return _SYSTEMS[key][1]
 
 
