@@ -54,16 +54,24 @@ def _double_pendulum_tip(x, L1=0.5, L2=0.5):
 def test_a_plant_steps_under_jit_before_its_system_was_ever_built():
     """A model whose System is first asked for inside a trace (scripts/mjx_step_profile.py jits
     ``MjxPlant(cp).step`` on a fresh CartPole): the System is built with concrete arrays, and the jitted step
-    equals the eager one."""
+    equals MuJoCo C's ``mj_step`` to 1e-10."""
+    import mujoco
+
     from youla_mjx._mjx import put_model
     from youla_mjx.plant import MjxPlant
 
     cp = model.load()  # a new object: nothing of it is cached yet
     plant = MjxPlant(cp)
-    x, u = jnp.asarray([-2.0, 0.1, 0.05, -0.2]), jnp.asarray([0.3])
-    stepped = jax.jit(plant.step)(put_model(cp.mj), x, u)
+    x, u = np.array([-2.0, 0.1, 0.05, -0.2]), np.array([0.3])
+    stepped = jax.jit(plant.step)(put_model(cp.mj), jnp.asarray(x), jnp.asarray(u))
     assert isinstance(plant.system.K, np.ndarray)
-    np.testing.assert_allclose(stepped, plant.step(put_model(cp.mj), x, u), rtol=1e-6, atol=1e-7)
+    data = mujoco.MjData(cp.mj)
+    data.qpos[list(cp.qpos_adr)], data.qvel[list(cp.qvel_adr)] = x[[0, 2]], x[[1, 3]]
+    data.ctrl[cp.actuator_id] = u[0]
+    mujoco.mj_step(cp.mj, data)
+    want = np.array([data.qpos[cp.qpos_adr[0]], data.qvel[cp.qvel_adr[0]], data.qpos[cp.qpos_adr[1]],
+                     data.qvel[cp.qvel_adr[1]]])
+    np.testing.assert_allclose(np.asarray(stepped), want, rtol=1e-10, atol=1e-12)
 
 
 @pytest.mark.parametrize("path", [model.DEFAULT_MODEL, model.MODELS_DIR / "cart_double_pendulum.xml"],
@@ -102,12 +110,17 @@ def test_the_cart_pole_loss_through_kinematics_is_the_closed_form_loss(cartpole)
         problem = trainer.Problem(TrainConfig(policy="lqr", plant=plant, horizon_s=0.5, goal_factor=1, batch=4),
                                   cartpole)
         x0s = problem.epoch_x0(problem.seed_key(0), 0)
-        got = jax.jit(lambda: problem.batch_losses([LQR()], x0s, problem.nominal_params))()
-        (tr,), _, _ = problem._joint([LQR()], x0s, problem.nominal_params, None, problem.n_steps)
         closed = lambda x: dynamics.tip_position(x, cartpole.task.tip_length)
-        want = jnp.mean(jax.vmap(lambda x, u: cost.trajectory_cost(x, u, problem.plant.dt, cartpole.task, closed,
-                                                                   problem.weights))(tr.x, tr.u))
-        np.testing.assert_allclose(float(got[0]), float(want), rtol=1e-12)
+
+        def both():  # one compiled program: the trainer's loss and the closed-form cost of its rollouts
+            got = problem.batch_losses([LQR()], x0s, problem.nominal_params)
+            (tr,), _, _ = problem._joint([LQR()], x0s, problem.nominal_params, None, problem.n_steps)
+            want = jnp.mean(jax.vmap(lambda x, u: cost.trajectory_cost(x, u, problem.plant.dt, cartpole.task,
+                                                                       closed, problem.weights))(tr.x, tr.u))
+            return got[0], want
+
+        got, want = jax.jit(both)()
+        np.testing.assert_allclose(float(got), float(want), rtol=1e-12)
 
 
 def test_a_problem_on_the_double_pendulum_samples_its_states_and_refuses_wrong_sizes(dp):
@@ -240,13 +253,39 @@ def test_the_recording_and_the_figure_draw_the_double_pendulum(dp, tmp_path):
     assert out.stat().st_size > 0
 
 
-@pytest.mark.parametrize("classes", [("lqr",), pytest.param(("youla", "lqr"), marks=pytest.mark.slow)])
+def test_the_double_pendulums_stacked_variants_are_its_edited_mjcf(dp):
+    """The models a mismatch sweep of the new system vmaps over (issue 22 item 5): the variant DP_SCALES of
+    ``mismatch.stack_models`` equals the MJCF edited and re-compiled, stacked beside it, in every batched
+    field to 1e-12, and the variant at all scales 1 is the nominal model bit for bit. ``stat`` (MuJoCo's mean
+    mass, inertia and size of the model, which only scale the constraint solver and the viewer: this model
+    has no constraints) is what the variant leaves at its nominal value. The sweep's metrics on these models
+    are compared by the slow test below."""
+    from youla_mjx import mismatch
+    from youla_mjx._mjx import put_model
+
+    scales = {k: np.array([v, 1.0]) for k, v in DP_SCALES.items()}
+    models, axes, n = mismatch.stack_models(dp, scales, [put_model(_edited_double_pendulum(DP_SCALES))])
+    assert n == 3
+    flat = jax.tree_util.tree_leaves_with_path(models)
+    batched = [(jax.tree_util.keystr(p), np.asarray(a), np.asarray(b)) for (p, a), ax, b in
+               zip(flat, jax.tree.leaves(axes, is_leaf=lambda x: x is None), jax.tree.leaves(put_model(dp.mj)))
+               if ax == 0]
+    names = {name for name, _, _ in batched}
+    assert {".body_mass", ".body_ipos", ".body_pos", ".site_pos", ".dof_damping", ".actuator_gear", ".dof_M0"} <= names
+    for name, a, nominal in batched:
+        np.testing.assert_array_equal(a[1], nominal, err_msg=name)
+        if not name.startswith(".stat."):
+            np.testing.assert_allclose(a[0], a[2], rtol=1e-12, atol=1e-14, err_msg=name)
+
+
+@pytest.mark.slow  # lqr ~7 min, youla and lqr ~8 min of a loaded 2-core CPU, nearly all compiling
+@pytest.mark.parametrize("classes", [("lqr",), ("youla", "lqr")])
 def test_a_mismatch_sweep_of_the_double_pendulum_equals_its_edited_mjcf(dp, classes):
     """Mismatch works for the new system (issue 22 item 5): in one vmapped program on MJX, the point DP_SCALES
     (named bodies, joints and the actuator) equals the MJCF edited and re-compiled, stacked as a further model
     of the same program, in every metric; the mismatch moves LQR's sampled-data margin off the nominal
-    point's, and the rows name the scale factors. The default suite sweeps lqr; the slow case sweeps a
-    six-state Youla class (two seeds) with it (~8 min of a loaded 2-core CPU, nearly all compiling)."""
+    point's, and the rows name the scale factors. One case sweeps lqr, the other a six-state Youla class (two
+    seeds) with it."""
     import equinox as eqx
 
     from youla_mjx import mismatch

@@ -670,9 +670,11 @@ def parse_policies(text: str | None, field: str = "policies") -> list[str]:
     return names
 
 
-def load_model(path):
-    """The MJCF at ``path`` (default ``models/cartpole.xml``) as a ``youla_mjx.system.System``."""
-    return system_lib.load(path)
+def load_model(path, analytic: str = "auto"):
+    """The MJCF at ``path`` (default ``models/cartpole.xml``) as a ``youla_mjx.system.System`` with the
+    ``analytic`` model (``--analytic-model``): a model that cannot have it is refused before anything else
+    about it is derived."""
+    return system_lib.load(path, analytic)
 
 
 def resolved_config(base: TrainConfig, model) -> TrainConfig:

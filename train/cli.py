@@ -233,7 +233,7 @@ def run_training(a: RunArgs, policies: list[str], kind: str) -> None:
     base = train_config(a, policies[0])
     app.class_configs(base, policies)  # the flags checked before JAX starts
     jax_info = setup_jax(cache=a.cache, matmul_precision=a.matmul_precision, distributed=a.distributed)
-    cartpole = app.load_model(a.model)
+    cartpole = app.load_model(a.model, base.analytic_model)
     base = app.resolved_config(base, cartpole)
     configs = app.class_configs(base, policies)
     run_config = app.run_config_dict(base, policies, cartpole, {
