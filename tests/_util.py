@@ -10,6 +10,8 @@ import tempfile
 from pathlib import Path
 
 import jax
+import mujoco
+import numpy as np
 import pytest
 
 JAX_CLI_OPTIONS = ("jax_default_matmul_precision", "jax_compilation_cache_dir",
@@ -80,3 +82,25 @@ class CompileLog(logging.Handler):
     def __exit__(self, *exc):
         self._ctx.__exit__(*exc)
         logging.getLogger("jax").removeHandler(self)
+
+
+# MuJoCo C's state of a cart-pole (``youla_mjx.model.CartPole``) as x = (p, p_dot, th, th_dot)
+
+
+def get_state(cp, data: mujoco.MjData) -> np.ndarray:
+    """x = (p, p_dot, th, th_dot) read from MjData by the joint addresses of ``cp``."""
+    (ps, ph), (vs, vh) = cp.qpos_adr, cp.qvel_adr
+    return np.array([data.qpos[ps], data.qvel[vs], data.qpos[ph], data.qvel[vh]])
+
+
+def set_state(cp, data: mujoco.MjData, x, u=0.0) -> None:
+    (ps, ph), (vs, vh) = cp.qpos_adr, cp.qvel_adr
+    data.qpos[ps], data.qvel[vs], data.qpos[ph], data.qvel[vh] = x
+    data.ctrl[cp.actuator_id] = np.reshape(u, ())
+
+
+def c_step(cp, mj: mujoco.MjModel, data: mujoco.MjData, x, u) -> np.ndarray:
+    """One MuJoCo C step of ``mj`` from x with u held."""
+    set_state(cp, data, x, u)
+    mujoco.mj_step(mj, data)
+    return get_state(cp, data)

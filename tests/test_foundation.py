@@ -18,6 +18,7 @@ import pytest
 import scipy.linalg
 from mujoco import mjx
 
+from _util import c_step, set_state
 from youla_mjx import dynamics, model, plant, system
 
 N_STEPS = 200  # T = 5 s at dt = 0.025
@@ -40,25 +41,6 @@ VARIANT_FIELDS = ("body_mass", "body_inertia", "body_ipos", "body_subtreemass", 
 
 # --------------------------------------------------------------------------------------------------------------
 # helpers
-
-
-def get_state(cp: model.CartPole, data: mujoco.MjData) -> np.ndarray:
-    """x = (p, p_dot, th, th_dot) read from MjData by the joint addresses of ``cp``."""
-    (ps, ph), (vs, vh) = cp.qpos_adr, cp.qvel_adr
-    return np.array([data.qpos[ps], data.qvel[vs], data.qpos[ph], data.qvel[vh]])
-
-
-def set_state(cp: model.CartPole, data: mujoco.MjData, x, u=0.0) -> None:
-    (ps, ph), (vs, vh) = cp.qpos_adr, cp.qvel_adr
-    data.qpos[ps], data.qvel[vs], data.qpos[ph], data.qvel[vh] = x
-    data.ctrl[cp.actuator_id] = np.reshape(u, ())
-
-
-def c_step(cp: model.CartPole, mj: mujoco.MjModel, data: mujoco.MjData, x, u) -> np.ndarray:
-    """One MuJoCo C step of ``mj`` from x with u held."""
-    set_state(cp, data, x, u)
-    mujoco.mj_step(mj, data)
-    return get_state(cp, data)
 
 
 def c_rollout(cp: model.CartPole, mj: mujoco.MjModel, x0, controls=None, gain=None) -> np.ndarray:

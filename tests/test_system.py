@@ -57,6 +57,7 @@ def test_a_plant_steps_under_jit_before_its_system_was_ever_built():
     equals MuJoCo C's ``mj_step`` to 1e-10."""
     import mujoco
 
+    from _util import c_step
     from youla_mjx._mjx import put_model
     from youla_mjx.plant import MjxPlant
 
@@ -65,12 +66,7 @@ def test_a_plant_steps_under_jit_before_its_system_was_ever_built():
     x, u = np.array([-2.0, 0.1, 0.05, -0.2]), np.array([0.3])
     stepped = jax.jit(plant.step)(put_model(cp.mj), jnp.asarray(x), jnp.asarray(u))
     assert isinstance(plant.system.K, np.ndarray)
-    data = mujoco.MjData(cp.mj)
-    data.qpos[list(cp.qpos_adr)], data.qvel[list(cp.qvel_adr)] = x[[0, 2]], x[[1, 3]]
-    data.ctrl[cp.actuator_id] = u[0]
-    mujoco.mj_step(cp.mj, data)
-    want = np.array([data.qpos[cp.qpos_adr[0]], data.qvel[cp.qvel_adr[0]], data.qpos[cp.qpos_adr[1]],
-                     data.qvel[cp.qvel_adr[1]]])
+    want = c_step(cp, cp.mj, mujoco.MjData(cp.mj), x, u)
     np.testing.assert_allclose(np.asarray(stepped), want, rtol=1e-10, atol=1e-12)
 
 
