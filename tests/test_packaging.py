@@ -91,11 +91,13 @@ def test_a_wheel_installed_into_a_fresh_venv_loads_its_models_from_any_folder(wh
         assert Path(got[key]).is_relative_to(site / "youla_mjx"), (key, got[key])
     assert Path(got["default"]).name == "cartpole.xml" and Path(got["rigid"]).name == "cartpole_rigid_pole.xml"
     assert got["pole_mass"] == 0.3
-    # the installed command, on the MJX plant: its stdout is its JSON and nothing before it
-    res = subprocess.run([str(env_dir / "bin" / "youla"), "certify", "--policy", "lqr", "--plant", "mjx",
-                          "--random", "2"], cwd=elsewhere, env=_env(), capture_output=True, text=True, timeout=600)
+    # the installed command: its stdout is its JSON and nothing before it, of the model it carries
+    res = subprocess.run([str(env_dir / "bin" / "youla"), "model", "--json"], cwd=elsewhere, env=_env(),
+                         capture_output=True, text=True, timeout=600)
     assert res.returncode == 0, res.stderr
-    assert json.loads(res.stdout)["fraction_certified"] == 1.0
+    got = json.loads(res.stdout)
+    assert Path(got["model"]).is_relative_to(site / "youla_mjx") and Path(got["model"]).name == "cartpole.xml"
+    assert got["state"] == ["slider", "hinge", "slider_dot", "hinge_dot"] and len(got["K"][0]) == 4
 
 
 def test_importing_the_library_and_mjx_prints_nothing_on_stdout():

@@ -21,17 +21,19 @@ SCRIPT = textwrap.dedent(r"""
     assert len(jax.devices()) == 4, jax.devices()
     cp = model.load()
     out = {}
-    for name, seeds, batch, want in (("seeds", 4, 4, "seeds"), ("batch", 1, 8, "batch")):
-        cfg = trainer.TrainConfig(policy="residual_mlp", plant="analytic", seeds=seeds, batch=batch, epochs=3,
-                                  chunk=3, horizon_s=0.25, policy_kwargs=(("width", 8),))
-        problem = trainer.Problem(cfg, cp)
-        statics, state0 = {}, {}
-        for policy in ("residual_mlp", "mlp"):  # two classes in one program
-            params, statics[policy] = trainer.init_policies(problem, policy=policy)
-            state0[policy] = trainer.init_state(problem, params)
-        one = trainer.make_train_chunk(problem, statics)(state0, jnp.int32(3))
-        plan = sharding.plan(seeds, batch)
-        assert plan is not None and plan.mode == want, (plan and plan.mode, want)
+    # 4 seeds x 4 rollouts, one single-device reference for both layouts (each forced; the automatic choice
+    # is test_plan_modes')
+    cfg = trainer.TrainConfig(policy="residual_mlp", plant="analytic", seeds=4, batch=4, epochs=3, chunk=3,
+                              horizon_s=0.25, policy_kwargs=(("width", 8),))
+    problem = trainer.Problem(cfg, cp)
+    statics, state0 = {}, {}
+    for policy in ("residual_mlp", "mlp"):  # two classes in one program
+        params, statics[policy] = trainer.init_policies(problem, policy=policy)
+        state0[policy] = trainer.init_state(problem, params)
+    one = trainer.make_train_chunk(problem, statics)(state0, jnp.int32(3))
+    for name in ("seeds", "batch"):
+        plan = sharding.plan(4, 4, mode=name)
+        assert plan is not None and plan.mode == name, (plan and plan.mode, name)
         placed = {k: plan.place(v) for k, v in state0.items()}
         chunk = trainer.make_train_chunk(problem, statics, plan)
         sharded = chunk(placed, jnp.int32(3))
@@ -116,6 +118,7 @@ def test_seed_sharding_matches_single_device(result):
 def test_batch_sharding_matches_single_device(result):
     r = result["batch"]
     assert r["loss_devices"] == 4  # the state is replicated over the 4 devices; the batch is split
+    assert r["shard_rows"] == [4]  # every device holds all 4 seeds' parameters
     assert r["all_reduce"]  # the batch-mean loss and gradient are summed across the devices
     import numpy as np
 
