@@ -4,8 +4,9 @@
 # per compare. Each compare writes to runs/study/PLANT_PRESET; re-running this script resumes an unfinished
 # compare from its checkpoint there (a lent machine's command is limited to 10 minutes, so carry runs/study to
 # the next call). A compare that would run past what BUDGET_S has left gets SIGINT, which ends it after the
-# current chunk with its checkpoint written. Finished and unfinished run folders (without their program
-# store) are copied to $OUT/study after every compare; $OUT/study.txt holds the status lines.
+# current chunk with its checkpoint written. After every compare, $OUT/study.tgz holds each finished or
+# stopped compare's log, summary.json, table.md, config.json and figures (checkpoints and rollouts stay in
+# runs/study); $OUT/study/PLANT_PRESET.log is each compare's output and $OUT/study.txt the status lines.
 #
 # Usage on the device machine (repository root, wheels carried in .whl/, see scripts/gpu_bench.sh):
 #   SEEDS=50 RUNS="analytic:reference analytic:paper" bash scripts/study.sh
@@ -22,6 +23,7 @@ RUNS=${RUNS:-"analytic:reference analytic:paper mjx:reference mjx:paper"}
 read -ra EXTRA <<< "${CMP_ARGS:-}"
 PY=${PYTHON:-python3}
 START=$(date +%s)
+STAGE=$(mktemp -d)
 mkdir -p "$OUT/study" runs/study
 export PYTHONPATH="$PWD${PYTHONPATH:+:$PYTHONPATH}" PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_PREALLOCATE=false
 export YOULA_CACHE_DIR=${YOULA_CACHE_DIR:-/tmp/youla_study_cache}
@@ -43,5 +45,11 @@ for run in $RUNS; do
     --epochs "$EPOCHS" --no-recording "${U[@]}" "${EXTRA[@]}" --out "$dir" > "$OUT/study/$name.log" 2>&1
   rc=$?
   log "$name: rc=$rc wall=$(( $(date +%s) - t0 ))s$( (( rc == 124 || rc == 130 )) && echo ' (stopped at the budget; resumable)')"
-  rsync -a --exclude programs "$dir" "$OUT/study/" 2>/dev/null || cp -r "$dir" "$OUT/study/"
+  # what comes back from a lent machine (at most 8 files of <= 16 MiB): one archive of the logs, tables,
+  # summaries and figures; the checkpoints, rollouts and program store stay in runs/study for a resume
+  mkdir -p "$STAGE/$name"
+  cp "$dir"/{summary.json,table.md,config.json} "$STAGE/$name/" 2>/dev/null
+  cp "$dir"/figures/*.png "$STAGE/$name/" 2>/dev/null
+  cp "$OUT/study/$name.log" "$STAGE/"
+  tar czf "$OUT/study.tgz" -C "$STAGE" .
 done
