@@ -40,13 +40,20 @@ def test_epochs_after_the_first_reuse_the_compiled_chunk(cartpole, plant):
     assert np.isfinite(np.asarray(state["residual_mlp"].loss)[:5]).all()
 
 
-@pytest.mark.parametrize("plant, policy", [("analytic", "residual_mlp"),
-                                           pytest.param("mjx", "youla_mad", marks=pytest.mark.slow)])  # ~7 min
-def test_remat_and_unroll_change_neither_loss_nor_gradient(cartpole, plant, policy):
+@pytest.mark.parametrize("plant, policy, knob_sets", [
+    # the default suite: both knobs in one program (either one wrong changes the result)
+    ("analytic", "residual_mlp", ({"remat": True, "unroll": 2},)),
+    pytest.param("analytic", "residual_mlp", ({"remat": True}, {"unroll": 2}, {"remat": True, "unroll": 5}),
+                 marks=pytest.mark.slow),
+    pytest.param("mjx", "youla_mad", ({"remat": True}, {"unroll": 2}, {"remat": True, "unroll": 5}),
+                 marks=pytest.mark.slow)],  # ~7 min
+    ids=["analytic-together", "analytic-each", "mjx-each"])
+def test_remat_and_unroll_change_neither_loss_nor_gradient(cartpole, plant, policy, knob_sets):
     """The speed/memory knobs of the rollout loop compute the same function (float64): ``remat`` recomputes the
     step in the backward pass, ``unroll`` puts several steps in one loop iteration (5 steps, unroll 2: a
     remainder iteration too; unroll 5: no loop left). The rollout loop is the same for every class; in the
-    default suite a small one (an unrolled Youla step takes XLA:CPU minutes to compile)."""
+    default suite a small one with both knobs at once (each program takes XLA:CPU about half a minute to
+    compile, an unrolled Youla step minutes); the slow runs take each knob alone."""
     import equinox as eqx
 
     def loss_and_grad(**knobs):
@@ -61,7 +68,7 @@ def test_remat_and_unroll_change_neither_loss_nor_gradient(cartpole, plant, poli
 
     ref_loss, ref_grad = loss_and_grad()
     assert np.isfinite(float(ref_loss))
-    for knobs in ({"remat": True}, {"unroll": 2}, {"remat": True, "unroll": 5}):
+    for knobs in knob_sets:
         loss, grad = loss_and_grad(**knobs)
         assert float(loss) == pytest.approx(float(ref_loss), rel=1e-12), knobs
         for g, r in zip(jax.tree.leaves(grad), jax.tree.leaves(ref_grad)):
