@@ -7,8 +7,9 @@
 #                     per pipeline stage, for the MJCF and copies without its visual-only elements
 #   joint_mjx_short, alone_mjx_CLASS  the baseline on the same card: a compare of BEPOCHS=30 epochs and each
 #                     class by itself (youla train) for as long, both cold
-#   mismatch_joint, mismatch_alone_CLASS  youla mismatch of the first compare run there is (joint_mjx_cold, ...):
-#                     all classes in one program, then class by class
+#   mismatch_joint, mismatch_identify, mismatch_alone_CLASS  youla mismatch of the first compare run there is
+#                     (joint_mjx_cold, ...): all classes in one program, the same with --identify (the observer
+#                     identified at every grid point), then class by class
 #   joint_analytic_*, alone_analytic_*  the same on the analytic plant (--unroll AUNROLL=4)
 #   xla_help          the GPU backend's own list of XLA flags and their defaults (the process exits 1 after it)
 #   latency_*         the per-step latency levers at the compare's size (5 seeds x batch 16): lax.scan unroll
@@ -58,7 +59,11 @@ CMP+=("${CMP_EXTRA[@]}")
 BIG=${BIG:-$D_BIG}; SWEEP=${SWEEP:-$D_SWEEP}; MSWEEP=${MSWEEP:-$D_MSWEEP}; HORIZONS=${HORIZONS:-$D_HORIZONS}
 
 log() { echo "$*" | tee -a "$SUMMARY"; }
-pack() { tar czf "$OUT/gpu_bench.tgz.tmp" -C "$WORK" --exclude=jax_cache . 2>/dev/null && mv "$OUT/gpu_bench.tgz.tmp" "$OUT/gpu_bench.tgz"; }
+# the archive holds the logs, JSON, tables and figures; the compile caches, program stores, checkpoints and
+# rollouts stay in $WORK (a lent machine sends back files of at most 16 MiB)
+pack() { tar czf "$OUT/gpu_bench.tgz.tmp" -C "$WORK" --exclude='jax_cache' --exclude='cache_*' --exclude=programs \
+  --exclude=checkpoints --exclude=rollouts.npz --exclude='*.rrd' . 2>/dev/null \
+  && mv "$OUT/gpu_bench.tgz.tmp" "$OUT/gpu_bench.tgz"; }
 
 # part NAME LIMIT_S [VAR=VALUE ...] COMMAND... (youla ... = this checkout's CLI): run with a time limit (cut to
 # what the budget has left) and the given environment, log to $WORK/NAME.log
@@ -131,6 +136,8 @@ sweeps() {  # the mismatch sweep of the first compare run there is: all classes 
   [[ -f $WORK/$run/summary.json ]] || { log "mismatch: no compare run to sweep"; return; }
   local MM=(--runs "$WORK/$run" --param pole_mass=0.5:3:6 --param cart_mass=0.5:2:4 --no-rigid-pole)
   part mismatch_joint 300 "YOULA_CACHE_DIR=$WORK/cache_mm" youla mismatch "${MM[@]}" --out "$WORK/mismatch_joint"
+  part mismatch_identify 300 "YOULA_CACHE_DIR=$WORK/cache_mm" youla mismatch "${MM[@]}" --identify \
+    --out "$WORK/mismatch_identify"
   for p in $CLASSES; do
     part "mismatch_alone_$p" 120 "YOULA_CACHE_DIR=$WORK/cache_mm_alone" youla mismatch "${MM[@]}" --policies "$p" \
       --out "$WORK/mismatch_alone_$p"
