@@ -23,7 +23,7 @@ RUNS=${RUNS:-"analytic:reference analytic:paper mjx:reference mjx:paper"}
 read -ra EXTRA <<< "${CMP_ARGS:-}"
 PY=${PYTHON:-python3}
 START=$(date +%s)
-STAGE=$(mktemp -d)
+STAGE=$(mktemp -d); trap 'rm -rf "$STAGE"' EXIT
 mkdir -p "$OUT/study" runs/study
 export PYTHONPATH="$PWD${PYTHONPATH:+:$PYTHONPATH}" PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_PREALLOCATE=false
 export YOULA_CACHE_DIR=${YOULA_CACHE_DIR:-/tmp/youla_study_cache}

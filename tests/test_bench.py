@@ -40,13 +40,16 @@ def test_epochs_after_the_first_reuse_the_compiled_chunk(cartpole, plant):
     assert np.isfinite(np.asarray(state["residual_mlp"].loss)[:5]).all()
 
 
+# the slow runs' knob sets: remat alone; unroll 2 of 5 steps alone (a remainder iteration); remat with unroll 5
+# (no loop left)
+EACH_KNOB = ({"remat": True}, {"unroll": 2}, {"remat": True, "unroll": 5})
+
+
 @pytest.mark.parametrize("plant, policy, knob_sets", [
     # the default suite: both knobs in one program (either one wrong changes the result)
     ("analytic", "residual_mlp", ({"remat": True, "unroll": 2},)),
-    pytest.param("analytic", "residual_mlp", ({"remat": True}, {"unroll": 2}, {"remat": True, "unroll": 5}),
-                 marks=pytest.mark.slow),
-    pytest.param("mjx", "youla_mad", ({"remat": True}, {"unroll": 2}, {"remat": True, "unroll": 5}),
-                 marks=pytest.mark.slow)],  # ~7 min
+    pytest.param("analytic", "residual_mlp", EACH_KNOB, marks=pytest.mark.slow),
+    pytest.param("mjx", "youla_mad", EACH_KNOB, marks=pytest.mark.slow)],  # ~7 min
     ids=["analytic-together", "analytic-each", "mjx-each"])
 def test_remat_and_unroll_change_neither_loss_nor_gradient(cartpole, plant, policy, knob_sets):
     """The speed/memory knobs of the rollout loop compute the same function (float64): ``remat`` recomputes the
