@@ -8,6 +8,8 @@
 # stopped compare's log, summary.json, table.md, config.json and figures (checkpoints and rollouts stay in
 # runs/study); $OUT/study/PLANT_PRESET.log is each compare's output and $OUT/study.txt the status lines.
 #
+# --unroll: AUNROLL (analytic, default 4) and MUNROLL (MJX, default 1).
+#
 # Usage on the device machine (repository root, wheels carried in .whl/, see scripts/gpu_bench.sh):
 #   SEEDS=50 RUNS="analytic:reference analytic:paper" bash scripts/study.sh
 # Locally (CPU, tiny sizes, to check that it runs):
@@ -39,7 +41,7 @@ for run in $RUNS; do
   fi
   left=$(( BUDGET_S - ($(date +%s) - START) ))
   (( left < 60 )) && { log "$name: skipped (budget spent)"; continue; }
-  U=(); [[ $plant == analytic ]] && U=(--unroll "${AUNROLL:-4}")
+  U=(--unroll "$( [[ $plant == analytic ]] && echo "${AUNROLL:-4}" || echo "${MUNROLL:-1}")")
   t0=$(date +%s)
   timeout -s INT -k 45 "$left" "$PY" -m youla_train.cli compare --plant "$plant" --preset "$preset" --seeds "$SEEDS" \
     --epochs "$EPOCHS" --no-recording "${U[@]}" "${EXTRA[@]}" --out "$dir" > "$OUT/study/$name.log" 2>&1
