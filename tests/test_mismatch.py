@@ -67,6 +67,7 @@ class Setup(NamedTuple):
     joint: mismatch.Sweep     # youla and lqr, one program (through a program store)
     joint_params: dict
     joint_rows: list
+    events: list              # the joint sweep's progress_fn events
 
 
 @pytest.fixture(scope="module")
@@ -81,12 +82,26 @@ def setup(cartpole, rigid_cartpole, tmp_path_factory):
     joint = mismatch.Sweep(problem, statics, store=store)
     scales = mismatch.grid(SPECS)
     # 4 grid points + the rigid-pole MJCF in one compiled program, chunk=3: 3 + 2 (padded) per call
+    events = []
     joint_rows = mismatch.sweep(problem, statics, joint_params, scales, others=[rigid_cartpole], runner=joint,
-                                chunk=3)
+                                chunk=3, progress_fn=events.append)
     assert set(joint.programs.values()) == {"exported"}
     rows = [r for r in joint_rows if r["policy"] == "youla"]
     return Setup(problem, params, static, mismatch.Sweep(problem, {"youla": static}), scales, rows, joint,
-                 joint_params, joint_rows)
+                 joint_params, joint_rows, events)
+
+
+def test_the_sweep_reports_each_compiled_call_as_it_finishes(setup):
+    """One event per call of the one program (4 grid points + the rigid pole, 3 points per call: 2 calls),
+    which ``youla mismatch`` prints as a line each."""
+    assert setup.events == [
+        {"kind": "sweep", "stage": "nominal observer", "points_done": 3, "points": 5, "calls_done": 1, "calls": 2},
+        {"kind": "sweep", "stage": "nominal observer", "points_done": 5, "points": 5, "calls_done": 2, "calls": 2}]
+    assert mismatch_app.progress_line(setup.events[0], 61.4) == (
+        "youla mismatch: nominal observer: 3/5 point(s) evaluated (call 1 of 2), 61 s")
+    assert mismatch_app.progress_line({"kind": "sweep", "stage": "identification", "points_done": 0,
+                                       "points": 5}, 2.0) == (
+        "youla mismatch: identifying the observer's model at 5 point(s), 2 s")
 
 
 def _row(rows, seed, plant_model="cartpole.xml", **point):
@@ -407,8 +422,11 @@ def test_an_identified_observer_is_certified_where_the_nominal_one_is_not(setup,
     the identified linearization is the plant's; both kinds of row for every point."""
     problem, params, static, runner, *_ = setup
     exp = identify.Experiment(episodes=2, duration_s=1.0, horizon=10)
+    events = []
     rows = mismatch.sweep(problem, {"youla": static}, {"youla": params}, {"gear": np.array([0.5, 1.0])},
-                          runner=runner, identify=exp)
+                          runner=runner, identify=exp, progress_fn=events.append)
+    assert [(e["stage"], e["points_done"]) for e in events] == [
+        ("nominal observer", 2), ("identification", 0), ("identification", 2), ("identified observer", 2)]
     assert [r["observer"] for r in rows] == ["nominal"] * 4 + ["identified"] * 4
     assert [(r["params"]["gear"], r["seed"]) for r in rows[:4]] == [(r["params"]["gear"], r["seed"]) for r in rows[4:]]
     half = {r["observer"]: r for r in rows if r["params"]["gear"] == 0.5 and r["seed"] == 0}

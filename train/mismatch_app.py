@@ -282,9 +282,15 @@ def run(args: Args) -> dict:
         scales = design(p.specs) if p.specs else {}
         G = len(next(iter(scales.values()))) if scales else 1
         others = [rigid] if rigid is not None else []
+        print(f"youla mismatch: sweeping {', '.join(p.policies)} over {G} grid point(s)"
+              f"{' + ' + ', '.join(o.path.name for o in others) if others else ''}"
+              f"{' with both observers' if p.experiment is not None else ''} (the first call traces and compiles "
+              "one program: up to minutes the first time, seconds once it is cached)", file=sys.stderr, flush=True)
         t0 = time.perf_counter()
         rows_all = mismatch.sweep(problem, statics, params, scales, others=others, chunk=args.chunk, store=store,
-                                  identify=p.experiment)
+                                  identify=p.experiment,
+                                  progress_fn=lambda e: print(progress_line(e, time.perf_counter() - t0),
+                                                              file=sys.stderr, flush=True))
         n_seeds = len({r["seed"] for r in rows_all})
         print(f"youla mismatch: {', '.join(p.policies)}: {n_seeds} seed(s) x {G} grid point(s)"
               f"{' + ' + ', '.join(o.path.name for o in others) if others else ''} x "
@@ -310,6 +316,15 @@ def run(args: Args) -> dict:
         print(report(result))
         print(f"youla mismatch: results in {out}/ (mismatch.json, mismatch.md, figures/, recording.rrd)")
         return result
+
+
+def progress_line(event: dict, elapsed_s: float) -> str:
+    """One stderr line per event of ``mismatch.sweep``'s ``progress_fn``: where the sweep is, and since when."""
+    if event["stage"] == "identification":
+        what = ("identifying the observer's model at" if event["points_done"] == 0 else "identified the model at")
+        return f"youla mismatch: {what} {event['points']} point(s), {elapsed_s:.0f} s"
+    return (f"youla mismatch: {event['stage']}: {event['points_done']}/{event['points']} point(s) evaluated "
+            f"(call {event['calls_done']} of {event['calls']}), {elapsed_s:.0f} s")
 
 
 def check_size(p: Plan, args: Args, cp) -> float:

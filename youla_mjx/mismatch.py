@@ -52,7 +52,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 import math
-from typing import Mapping, Sequence
+from typing import Callable, Mapping, Sequence
 
 import equinox as eqx
 import jax
@@ -309,10 +309,15 @@ class Sweep:
                       **{k: np.asarray(o[k], np.float64) for k in METRICS[2:]}}
         return res
 
-    def __call__(self, params: Mapping, models, in_axes, *, chunk: int | None = None, observer=None) -> dict:
+    def __call__(self, params: Mapping, models, in_axes, *, chunk: int | None = None, observer=None,
+                 progress_fn: Callable | None = None, stage: str = "nominal observer") -> dict:
         """``observer``: None (every point with the nominal ``problem.ctx``) or ``(K, phys)`` with leading axis
         G, K ``(G, 1, 4)`` and every ``PhysParams`` field ``(G,)``: point g's loop has
-        ``Context(K[g], phys[g], dt)`` (its observer's model and gain), in the same compiled program."""
+        ``Context(K[g], phys[g], dt)`` (its observer's model and gain), in the same compiled program.
+
+        ``progress_fn(event)``, after every compiled call has finished (the first one includes the compile):
+        ``{"kind": "sweep", "stage": stage, "points_done": n, "points": G, "calls_done": i, "calls": c}``."""
+        emit = progress_fn or (lambda event: None)
         params = {n: params[n] for n in self.statics}
         fixed = {n for n, p in params.items() if not jax.tree.leaves(p)}
         sizes = {int(jax.tree.leaves(p)[0].shape[0]) for p in params.values() if jax.tree.leaves(p)}
@@ -329,7 +334,9 @@ class Sweep:
                 raise ValueError(f"mismatch: {G} observer models for {int(batched[0][0].shape[0])} plants")
         elif not batched:  # a single model: evaluate once
             out = self._fn(in_axes, S, (params, models))(params, models)
-            return self._finish(self._metrics(out), fixed)
+            metrics = self._metrics(out)
+            emit({"kind": "sweep", "stage": stage, "points_done": 1, "points": 1, "calls_done": 1, "calls": 1})
+            return self._finish(metrics, fixed)
         else:
             G = int(batched[0][0].shape[0])
         B = int(self.problem.eval_x0.shape[0])
@@ -349,7 +356,9 @@ class Sweep:
                 out = self._fn(in_axes, S, (params, sub, ob), observer=True)(params, sub, ob)
             self.last_devices = len(jax.tree.leaves(out)[0].sharding.device_set)
             n = min(chunk, G - start)
-            parts.append(self._metrics(jax.tree.map(lambda a: np.asarray(a)[:n], out)))
+            parts.append(self._metrics(jax.tree.map(lambda a: np.asarray(a)[:n], out)))  # waits for the call
+            emit({"kind": "sweep", "stage": stage, "points_done": start + n, "points": G,
+                  "calls_done": len(parts), "calls": -(-G // chunk)})
         return self._finish({n: {k: np.concatenate([p[n][k] for p in parts]) for k in parts[0][n]}
                              for n in parts[0]}, fixed)
 
@@ -519,7 +528,8 @@ def to_rows(policy: str, scales: Mapping[str, np.ndarray], metrics: Mapping[str,
 
 def sweep(problem: Problem, statics: Mapping[str, object], params: Mapping, scales: Mapping[str, np.ndarray], *,
           others: Sequence[CartPole] = (), include_nominal: bool = True, chunk: int | None = None,
-          runner: Sweep | None = None, store=None, identify: "identify_lib.Experiment | None" = None) -> list[dict]:
+          runner: Sweep | None = None, store=None, identify: "identify_lib.Experiment | None" = None,
+          progress_fn: Callable | None = None) -> list[dict]:
     """Rows (:func:`to_rows`) of every class of ``statics``/``params`` (``{policy: ...}``) on true MJX
     plants: the grid ``scales`` ``{name: (G,)}`` of the run's MJCF, then (``include_nominal``) the nominal
     point if the grid lacks it, then each MJCF in ``others`` as it is (e.g. the rigid-pole model; ``params``
@@ -536,7 +546,12 @@ def sweep(problem: Problem, statics: Mapping[str, object], params: Mapping, scal
     that cannot be stacked with the run's (:func:`as_variant_of`) gets a program of its own (``MjxPlant`` of
     that MJCF). ``runner``: a :class:`Sweep` of these classes on the run's MJCF to reuse (saves a compile).
     ``store``: the :class:`Sweep` program store (``youla_mjx.aot``) of the runners made here.
+    ``progress_fn(event)``: the runners' events (:meth:`Sweep.__call__`), with ``stage`` "nominal observer",
+    "identified observer" or either followed by ", " and the name of an MJCF of ``others`` that has its own
+    program, and around each identification ``{"kind": "sweep", "stage": "identification", "points_done": 0
+    or G, "points": G}``.
     """
+    emit = progress_fn or (lambda event: None)
     cp = problem.system
     if identify is not None and problem.cartpole is None:
         raise ValueError(f"identify: fits the hand-written cart-pole model, and {cp.path} is another system")
@@ -577,20 +592,30 @@ def sweep(problem: Problem, statics: Mapping[str, object], params: Mapping, scal
                                 **({} if own_infos is None else {"identification": own_infos[name]}))
         return rows
 
-    by_class = runner(params, models, axes, chunk=chunk)
-    own = {name: own_runners[name](params, *own_models[name]) for name in own_runners}
+    by_class = runner(params, models, axes, chunk=chunk, progress_fn=progress_fn)
+    own = {name: own_runners[name](params, *own_models[name], progress_fn=progress_fn,
+                                   stage=f"nominal observer, {name}") for name in own_runners}
     rows = rows_of(by_class, own, "nominal")
     if identify is None:
         return rows
-    obs = identify_observers(problem.cartpole, MjxPlant(cp), models, axes, identify)
+
+    def identified(plant, mods, in_axes, n):
+        emit({"kind": "sweep", "stage": "identification", "points_done": 0, "points": n})
+        o = identify_observers(problem.cartpole, plant, mods, in_axes, identify)
+        emit({"kind": "sweep", "stage": "identification", "points_done": n, "points": n})
+        return o
+
+    obs = identified(MjxPlant(cp), models, axes, n_models)
     truths = [plant_lib.scale_phys(problem.cartpole.phys, {n: float(v[g]) for n, v in all_scales.items()}) for g in range(n_points)]
     infos = [obs.info(g, truths[g] if g < n_points else None) for g in range(n_models)]
-    by_class = runner(params, models, axes, chunk=chunk, observer=(obs.K, obs.phys))
+    by_class = runner(params, models, axes, chunk=chunk, observer=(obs.K, obs.phys), progress_fn=progress_fn,
+                      stage="identified observer")
     own, own_infos = {}, {}
     for other, _ in separate:
         name = other.path.name
-        o = identify_observers(problem.cartpole, MjxPlant(other), *own_models[name], identify)
-        own[name] = own_runners[name](params, *own_models[name], observer=(o.K, o.phys))
+        o = identified(MjxPlant(other), *own_models[name], 1)
+        own[name] = own_runners[name](params, *own_models[name], observer=(o.K, o.phys), progress_fn=progress_fn,
+                                      stage=f"identified observer, {name}")
         own_infos[name] = o.info(0, None)
     return rows + rows_of(by_class, own, "identified", infos, own_infos)
 
