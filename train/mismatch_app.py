@@ -282,8 +282,8 @@ def run(args: Args) -> dict:
         scales = design(p.specs) if p.specs else {}
         G = len(next(iter(scales.values()))) if scales else 1
         others = [rigid] if rigid is not None else []
-        print(f"youla mismatch: sweeping {', '.join(p.policies)} over {G} grid point(s)"
-              f"{' + ' + ', '.join(o.path.name for o in others) if others else ''}"
+        plus_others = " + " + ", ".join(o.path.name for o in others) if others else ""
+        print(f"youla mismatch: sweeping {', '.join(p.policies)} over {G} grid point(s){plus_others}"
               f"{' with both observers' if p.experiment is not None else ''} (the first call traces and compiles "
               "one program: up to minutes the first time, seconds once it is cached)", file=sys.stderr, flush=True)
         t0 = time.perf_counter()
@@ -292,8 +292,7 @@ def run(args: Args) -> dict:
                                   progress_fn=lambda e: print(progress_line(e, time.perf_counter() - t0),
                                                               file=sys.stderr, flush=True))
         n_seeds = len({r["seed"] for r in rows_all})
-        print(f"youla mismatch: {', '.join(p.policies)}: {n_seeds} seed(s) x {G} grid point(s)"
-              f"{' + ' + ', '.join(o.path.name for o in others) if others else ''} x "
+        print(f"youla mismatch: {', '.join(p.policies)}: {n_seeds} seed(s) x {G} grid point(s){plus_others} x "
               f"{int(problem.eval_x0.shape[0])} initial states in {time.perf_counter() - t0:.1f} s (one program)",
               file=sys.stderr, flush=True)
         wall = time.perf_counter() - t0

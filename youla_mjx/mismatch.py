@@ -344,6 +344,7 @@ class Sweep:
         if self.mesh is not None:
             chunk = -(-chunk // self.mesh.size) * self.mesh.size
         params = self._place(params)
+        calls = -(-G // chunk)
         parts = []
         for start in range(0, G, chunk):
             idx = np.minimum(np.arange(start, start + chunk), G - 1)  # pad the last chunk: no recompile
@@ -358,7 +359,7 @@ class Sweep:
             n = min(chunk, G - start)
             parts.append(self._metrics(jax.tree.map(lambda a: np.asarray(a)[:n], out)))  # waits for the call
             emit({"kind": "sweep", "stage": stage, "points_done": start + n, "points": G,
-                  "calls_done": len(parts), "calls": -(-G // chunk)})
+                  "calls_done": len(parts), "calls": calls})
         return self._finish({n: {k: np.concatenate([p[n][k] for p in parts]) for k in parts[0][n]}
                              for n in parts[0]}, fixed)
 
