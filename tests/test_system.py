@@ -17,6 +17,7 @@ import pytest
 
 from youla_train import cli
 from youla_mjx import cost, dynamics, model, system, trainer
+from youla_mjx import plant as plant_lib
 from youla_mjx.policies import LQR, make_policy
 from youla_mjx.trainer import TrainConfig
 
@@ -117,6 +118,24 @@ def test_the_cart_pole_loss_through_kinematics_is_the_closed_form_loss(cartpole)
 
         got, want = jax.jit(both)()
         np.testing.assert_allclose(float(got), float(want), rtol=1e-12)
+
+
+def test_an_mjx_step_of_the_double_pendulum_is_the_derived_models_rk4_step_with_u_held(dp):
+    """``mjx.step`` of the double pendulum's MJCF (RK4, ctrl held over the step) equals the derived model's RK4
+    step with u held, the analytic plant's sampled-data form, at random states over the whole circle and large
+    inputs (1e-10): the MJX plant is that loop. The analytic plant's default, the paper's neural ODE,
+    re-evaluates u at every RK4 stage, which this system's LQR gain (up to 375 per rad) makes another loop
+    (docs/results.md)."""
+    mjx_plant, mjx_params = plant_lib.make_plant("mjx", dp)
+    sampled = plant_lib.AnalyticPlant(dp.dt, continuous=False)
+    rng = np.random.default_rng(2)
+    q = np.column_stack([rng.normal(size=16), rng.uniform(-np.pi, np.pi, size=(16, 2))])
+    xs = jnp.asarray(np.hstack([q, rng.normal(size=(16, 3)) * [1.0, 3.0, 3.0]]))
+    us = jnp.asarray(rng.normal(size=(16, 1)) * 10.0)
+    step = jax.jit(jax.vmap(lambda x, u: (mjx_plant.step(mjx_params, x, u), sampled.step(dp.analytic_params, x, u))))
+    x_mjx, x_rk4 = step(xs, us)
+    assert np.abs(np.asarray(x_mjx - xs)).max() > 0.1  # the steps move
+    np.testing.assert_allclose(x_mjx, x_rk4, rtol=1e-10, atol=1e-10)
 
 
 def test_a_problem_on_the_double_pendulum_samples_its_states_and_refuses_wrong_sizes(dp):
