@@ -104,3 +104,11 @@ def c_step(cp, mj: mujoco.MjModel, data: mujoco.MjData, x, u) -> np.ndarray:
     set_state(cp, data, x, u)
     mujoco.mj_step(mj, data)
     return get_state(cp, data)
+
+
+def double_pendulum_states(n, seed):
+    """``(x (n, 6), u (n, 1))`` of the cart double pendulum: random states over the whole circle of both hinges,
+    fast velocities, and large forces."""
+    rng = np.random.default_rng(seed)
+    q = np.column_stack([rng.normal(size=n), rng.uniform(-np.pi, np.pi, size=(n, 2))])
+    return np.hstack([q, rng.normal(size=(n, 3)) * [1.0, 3.0, 3.0]]), rng.normal(size=(n, 1)) * 10.0

@@ -15,7 +15,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from _util import session_compilation_cache
+from _util import double_pendulum_states, session_compilation_cache
 from youla_train import cli
 from youla_mjx import derived, model
 
@@ -29,13 +29,6 @@ DT_RK4_BOUND = 2.5  # |lambda| dt below this keeps the closed loop's fastest mod
 def dp():
     mj = model.compile_mjcf(PATH)
     return mj, derived.derive(mj, PATH)
-
-
-def _states(n, seed):
-    """Random states over the whole circle of both hinges, fast velocities, and large forces."""
-    rng = np.random.default_rng(seed)
-    q = np.column_stack([rng.normal(size=n), rng.uniform(-np.pi, np.pi, size=(n, 2))])
-    return np.hstack([q, rng.normal(size=(n, 3)) * [1.0, 3.0, 3.0]]), rng.normal(size=(n, 1)) * 10.0
 
 
 def _qacc(mj, data, x, u):
@@ -70,7 +63,7 @@ def test_layout_and_geometry(dp):
     assert data.site_xpos[tip][2] > 0  # both links up
     # hinge2 is relative to link1: tip = (p + L1 sin th1 + L2 sin(th1 + th2), L1 cos th1 + L2 cos(th1 + th2))
     L1, L2 = float(mj.body_pos[link2][2]), float(mj.site_pos[tip][2])
-    for p, th1, th2 in _states(8, seed=2)[0][:, :3]:
+    for p, th1, th2 in double_pendulum_states(8, seed=2)[0][:, :3]:
         data.qpos[:] = p, th1, th2
         mujoco.mj_kinematics(mj, data)
         want = [p + L1 * np.sin(th1) + L2 * np.sin(th1 + th2), 0.0, L1 * np.cos(th1) + L2 * np.cos(th1 + th2)]
@@ -83,7 +76,7 @@ def test_derived_f_and_g_equal_mujoco_c(dp):
     """f(x), g(x) and f(x) + g(x) u against mj_forward's qacc at random states and inputs (1e-10)."""
     mj, d = dp
     data = mujoco.MjData(mj)
-    xs, us = _states(32, seed=0)
+    xs, us = double_pendulum_states(32, seed=0)
     f_and_g = jax.jit(jax.vmap(lambda x: (derived.drift(d, x), derived.input_gain(d, x))))
     f, g = (np.asarray(a) for a in f_and_g(jnp.asarray(xs)))
     xdot = [np.asarray(d.field(jnp.asarray(x), jnp.asarray(u))) for x, u in zip(xs, us)]  # what `youla model` calls
@@ -119,7 +112,7 @@ def test_linearization_against_finite_differences(dp):
     fd = _richardson(field, np.zeros(7), 1e-3)
     np.testing.assert_allclose(A, fd[:, :6], rtol=1e-9, atol=1e-9)
     np.testing.assert_allclose(B, fd[:, 6:], rtol=1e-9, atol=1e-9)
-    xs, us = _states(4, seed=1)
+    xs, us = double_pendulum_states(4, seed=1)
     for x, u in zip(xs, us):
         jx, ju = (np.asarray(j) for j in d.jacobians(jnp.asarray(x), jnp.asarray(u)))  # compiled by linearize
         fd = _richardson(field, np.concatenate([x, u]), 1e-3)

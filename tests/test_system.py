@@ -15,6 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from _util import double_pendulum_states
 from youla_train import cli
 from youla_mjx import cost, dynamics, model, system, trainer
 from youla_mjx import plant as plant_lib
@@ -127,11 +128,8 @@ def test_an_mjx_step_of_the_double_pendulum_is_the_derived_models_rk4_step_with_
     re-evaluates u at every RK4 stage, which this system's LQR gain (up to 375 per rad) makes another loop
     (docs/results.md)."""
     mjx_plant, mjx_params = plant_lib.make_plant("mjx", dp)
-    sampled = plant_lib.AnalyticPlant(dp.dt, continuous=False)
-    rng = np.random.default_rng(2)
-    q = np.column_stack([rng.normal(size=16), rng.uniform(-np.pi, np.pi, size=(16, 2))])
-    xs = jnp.asarray(np.hstack([q, rng.normal(size=(16, 3)) * [1.0, 3.0, 3.0]]))
-    us = jnp.asarray(rng.normal(size=(16, 1)) * 10.0)
+    sampled = plant_lib.analytic_plant(dp, continuous=False)
+    xs, us = (jnp.asarray(a) for a in double_pendulum_states(16, seed=2))
     step = jax.jit(jax.vmap(lambda x, u: (mjx_plant.step(mjx_params, x, u), sampled.step(dp.analytic_params, x, u))))
     x_mjx, x_rk4 = step(xs, us)
     assert np.abs(np.asarray(x_mjx - xs)).max() > 0.1  # the steps move
