@@ -239,6 +239,28 @@ def test_initial_state_batches(cartpole):
     assert not np.any(np.isin(np.asarray(ref.eval_x0), np.asarray(ref.epoch_x0(k0, 0))))
 
 
+def test_the_analytic_plants_sampled_form_is_the_loop_mjx_runs(cartpole):
+    """``analytic_form="sampled"``: the analytic plant holds u over each step, so a batch loss equals the MJX
+    plant's (float64; the cart-pole's MJCF is the analytic model to ~1e-12 a step), the certificate takes the
+    one-step map, and the default (the paper's neural ODE, u at every RK4 stage) is another loop."""
+    cfg = TrainConfig(policy="youla", preset="reference", batch=3, horizon_s=0.5)
+    problems = {name: trainer.Problem(dataclasses.replace(cfg, **kw), cartpole) for name, kw in
+                {"continuous": {}, "sampled": {"analytic_form": "sampled"}, "mjx": {"plant": "mjx"}}.items()}
+    assert [p.plant.continuous for p in problems.values()] == [True, False, False]
+    pol = make_policy("youla", key=jax.random.PRNGKey(3))
+    assert certificate.resolve_form(pol, problems["sampled"].plant) == "sampled"
+    x0 = problems["mjx"].epoch_x0(problems["mjx"].seed_key(0), 0)
+    loss = {name: float(eqx.filter_jit(p.batch_loss)(pol, x0, p.nominal_params)) for name, p in problems.items()}
+    np.testing.assert_allclose(loss["sampled"], loss["mjx"], rtol=1e-10)
+    assert abs(loss["continuous"] - loss["mjx"]) > 1e-6 * loss["mjx"], loss
+    assert TrainConfig(analytic_form="sampled").to_dict()["analytic_form"] == "sampled"
+    assert "analytic_form" not in cfg.to_dict()  # a late field: absent at its default
+    for bad, match in [({"analytic_form": "euler"}, "analytic_form: unknown 'euler'"),
+                       ({"analytic_form": "sampled", "plant": "mjx"}, "analytic_form: 'sampled' applies to the analytic")]:
+        with pytest.raises(ValueError, match=match):
+            dataclasses.replace(cfg, **bad).validate()
+
+
 # ----------------------------------------------------------------------------------------------- training
 
 

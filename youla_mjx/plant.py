@@ -289,12 +289,18 @@ def analytic_plant(model, continuous: bool = True, analytic: str = "auto") -> An
     return AnalyticPlant(dt=sy.dt, continuous=continuous)
 
 
-def make_plant(name: str, model, analytic: str = "auto") -> tuple[Plant, object]:
+ANALYTIC_FORMS = ("continuous", "sampled")  # AnalyticPlant.continuous True / False
+
+
+def make_plant(name: str, model, analytic: str = "auto", form: str = "continuous") -> tuple[Plant, object]:
     """``(plant, nominal_params)`` for ``name`` in ``{"analytic", "mjx"}`` of ``model`` (a system or a
-    ``CartPole``; ``analytic``: which analytic model, ``youla_mjx.system.of``)."""
+    ``CartPole``; ``analytic``: which analytic model, ``youla_mjx.system.of``; ``form``: the analytic plant's
+    loop, one of ``ANALYTIC_FORMS``)."""
     if name == "analytic":
+        if form not in ANALYTIC_FORMS:
+            raise ValueError(f"unknown analytic form '{form}' (allowed: {', '.join(ANALYTIC_FORMS)})")
         sy = system_lib.of(model, analytic)
-        return analytic_plant(sy, analytic=analytic), sy.analytic_params
+        return analytic_plant(sy, continuous=form == "continuous", analytic=analytic), sy.analytic_params
     if name == "mjx":
         plant = MjxPlant(system_lib.of(model, analytic))
         return plant, plant.nominal_params()

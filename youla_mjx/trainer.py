@@ -102,6 +102,8 @@ class TrainConfig:
     """Rollout steps per loop iteration (lax.scan unroll): same results, longer compile; for GPUs (benchmarks.md)."""
     analytic_model: str = "auto"
     """The observer's analytic model (and the analytic plant's): handwritten (the cart-pole's), derived (from the MJCF by MJX), or auto: handwritten for a cart-pole, derived otherwise."""
+    analytic_form: str = "continuous"
+    """How the analytic plant closes the loop: continuous (the paper's neural ODE, u re-evaluated at every RK4 stage) or sampled (u held over each step, RK4 of the plant alone: the loop MJX runs)."""
 
     def cost_weights(self) -> CostWeights:
         return CostWeights(*self.weights) if self.weights is not None else cost.PRESETS[self.preset]
@@ -129,6 +131,12 @@ class TrainConfig:
         if self.x0_mean is not None and (not self.x0_mean or not all(
                 isinstance(v, (int, float)) and math.isfinite(v) for v in self.x0_mean)):
             raise ValueError(f"x0_mean: must be finite numbers (one per state entry) or None, got {self.x0_mean!r}")
+        if self.analytic_form not in plant_lib.ANALYTIC_FORMS:
+            raise ValueError(f"analytic_form: unknown '{self.analytic_form}' "
+                             f"(allowed: {', '.join(plant_lib.ANALYTIC_FORMS)})")
+        if self.analytic_form != "continuous" and self.plant != "analytic":
+            raise ValueError(f"analytic_form: '{self.analytic_form}' applies to the analytic plant; the "
+                             f"{self.plant} plant always holds u over each step")
         if self.analytic_model not in system_lib.ANALYTIC_MODELS:
             raise ValueError(f"analytic_model: unknown '{self.analytic_model}' "
                              f"(allowed: {', '.join(system_lib.ANALYTIC_MODELS)})")
@@ -168,7 +176,7 @@ class TrainConfig:
         return d
 
 
-LATE_FIELDS = ("clip_norm", "divergence_bound", "unroll", "analytic_model")
+LATE_FIELDS = ("clip_norm", "divergence_bound", "unroll", "analytic_model", "analytic_form")
 
 
 class TrainState(NamedTuple):
@@ -259,7 +267,7 @@ class Problem:
         self.system = system_lib.of(model, config.analytic_model)
         self.cartpole = self.system.cartpole
         self.dtype = dtype or jnp.zeros(()).dtype
-        self.plant, nominal = plant_lib.make_plant(config.plant, self.system)
+        self.plant, nominal = plant_lib.make_plant(config.plant, self.system, form=config.analytic_form)
         if config.plant == "analytic":
             nominal = system_lib.cast_params(nominal, self.dtype)
         self.nominal_params = nominal
