@@ -27,6 +27,7 @@ the epochs an uninterrupted run would (bit-identical on CPU). Held-out evaluatio
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
 import math
 import time
@@ -673,11 +674,19 @@ class Prepared:
     def precompile(self) -> None:
         """Lower and compile the training chunk of every trained class and the evaluator now (JAX keeps the
         executables: the run's first calls only look them up) and compute the reference losses; the time is
-        added to ``prepare_s``."""
+        added to ``prepare_s``.
+
+        The chunk's XLA compile runs in a worker thread while this one traces, lowers and compiles the
+        evaluator: XLA compiles without Python's GIL, so the two overlap (docs/benchmarks.md, "One program
+        for every class of a compare"). Everything that traces stays in the calling thread, under its JAX
+        configuration (float64, matmul precision); the reference rollouts run after both compiles."""
         t0 = time.perf_counter()
-        if self.states:
-            self.chunk_for(self.states).lower(self.states, jnp.int32(1)).compile()
-        self.evaluate.lower(self.params(self.states)).compile()
+        with concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="youla-compile") as pool:
+            chunk = (pool.submit(self.chunk_for(self.states).lower(self.states, jnp.int32(1)).compile)
+                     if self.states else None)
+            self.evaluate.lower(self.params(self.states)).compile()
+            if chunk is not None:
+                chunk.result()
         self.references = self.compute_references()
         self.prepare_s += time.perf_counter() - t0
 
