@@ -150,6 +150,15 @@ def test_resume_says_when_the_checkpoint_was_written_by_other_code(tmp_path, cap
     assert f"jax {now['jax']} -> 0.0.1" in line and "resuming with this code" in line
 
 
+def test_a_compare_on_the_analytic_plants_sampled_data_form_records_it(tmp_path, capsys):
+    out = tmp_path / "sampled"
+    code, _, err = run_main(capsys, ["compare", "--policies", "lqr", *TINY, "--analytic-form", "sampled",
+                                     "--out", str(out), "--no-recording"])
+    assert code == 0, err
+    assert json.loads((out / "config.json").read_text())["analytic_form"] == "sampled"
+    assert (out / "table.md").read_text().startswith("# youla compare: plant `analytic` (sampled-data form), ")
+
+
 def test_compare_trains_every_class_and_writes_the_table(tmp_path, capsys):
     out = tmp_path / "cmp"
     code, stdout, err = run_main(capsys, ["compare", "--policies", "mlp,lqr", *TINY, "--out", str(out),

@@ -464,6 +464,7 @@ def test_nominal_point_reproduces_a_real_run(tmp_path):
     summary = json.loads((runs / "summary.json").read_text())
     result = json.loads((out / "mismatch.json").read_text())
     assert (out / "mismatch.md").exists() and (out / "figures" / "mismatch_pole_mass.png").exists()
+    assert "Run: plant `mjx`, preset `reference`" in (out / "mismatch.md").read_text()
     for r in result["nominal"]:
         s = summary["policies"][r["policy"]]["seeds"][r["seed"]]
         for k in ("eval_cost", "stability_margin"):

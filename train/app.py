@@ -609,7 +609,7 @@ def statistics_table(summary: dict) -> list[str]:
 def table(summary: dict) -> str:
     """The comparison table (markdown): one row per class."""
     cfg = summary["config"]
-    lines = [f"# youla compare: plant `{cfg.get('plant')}`, preset `{cfg.get('preset')}`, "
+    lines = [f"# youla compare: plant {runio.plant_label(cfg)}, preset `{cfg.get('preset')}`, "
              f"{cfg.get('seeds')} seeds x {cfg.get('epochs')} epochs", "",
              "| policy | params | final loss mean (min-max) | failed | epochs to < 3 (per seed) | eval cost | "
              "collision rate | start inside | time inside [s] | max depth [m] | goal rate | certified | "

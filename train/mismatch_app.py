@@ -441,7 +441,7 @@ def report(result: dict) -> str:
     spec_txt = ", ".join(f"`{n}={lo:g}:{hi:g}:{k}`" for n, lo, hi, k in cfg["params"]) or "none"
     lines = [
         f"# youla mismatch: `{cfg['runs']}`", "",
-        f"Run: plant `{rc.get('plant')}`, preset `{rc.get('preset')}`, {rc.get('seeds')} seed(s) x "
+        f"Run: plant {runio.plant_label(rc)}, preset `{rc.get('preset')}`, {rc.get('seeds')} seed(s) x "
         f"{rc.get('epochs')} epochs" + (f", trained with randomization {rc.get('randomize')}" if rc.get(
             "randomize") else "") + f". Swept (scale factors of the MJCF value): {spec_txt}; "
         f"{result['grid_points']} grid point(s) ({'one parameter at a time' if cfg.get('design') == 'star' else 'full product'}), "

@@ -252,6 +252,13 @@ class FolderLock:
         self.release()
 
 
+def plant_label(config: dict) -> str:
+    """A run config's plant for a table's header: `` `mjx` ``, `` `analytic` `` or, for the analytic plant's
+    sampled-data form (``analytic_form``), `` `analytic` (sampled-data form) ``."""
+    form = config.get("analytic_form", "continuous")
+    return f"`{config.get('plant')}`" + ("" if form == "continuous" else f" ({form}-data form)")
+
+
 def differences(have, want, prefix: str = "") -> list[str]:
     """The dotted names of the fields where two JSON objects differ; inside a nested object, its fields
     (``model_content.pole_mass``), with a ``sha256`` field named only when nothing else there differs."""
