@@ -5,6 +5,8 @@
 #                     every class in one program, cold (empty cache) and warm
 #   mjx_step          scripts/mjx_step_profile.py: one batched mjx.step forward and backward, kernel counts, time
 #                     per pipeline stage, for the MJCF and copies without its visual-only elements
+#   mjx_trace         the same for the MJCF as it is, under jax.profiler: kernels per call and device time by MJX
+#                     pipeline stage (--trace)
 #   joint_mjx_short, alone_mjx_CLASS  the baseline on the same card: a compare of BEPOCHS=30 epochs and each
 #                     class by itself (youla train) for as long, both cold
 #   mismatch_joint, mismatch_identify, mismatch_alone_CLASS  youla mismatch of the first compare run there is
@@ -19,6 +21,8 @@
 #   bench_mjx         youla bench, MJX plant, youla, batch 16 ... 65536 (target >= 1e7 steps/s at >= 16k, one H100)
 #   bench_analytic    youla bench, analytic plant, batch 16 ... 65536, and float32 vs float64 gradients
 #   remat_mjx, remat_analytic, horizon_analytic   memory with and without --remat, against batch and horizon
+#   fit_mjx           the largest seeds x batch that fits with --remat: youla bench at FSEEDS=50 seeds and growing
+#                     batches FBATCH (a row that does not fit records its RESOURCE_EXHAUSTED error)
 #
 # Each part has its own time limit and the whole run stays under BUDGET_S (default 560 s, for a 600 s
 # command). A lent machine's command is limited to 10 minutes, so the whole benchmark takes two or three
@@ -48,11 +52,11 @@ SUMMARY=$OUT/summary.txt
 
 if [[ ${SMOKE:-0} == 1 ]]; then   # tiny sizes: the script's plumbing on a CPU
   D_BIG=4,8; D_SWEEP=2,4; D_MSWEEP=2,4; SMALL=2; EPOCHS=2; CMP=(--seeds 2 --epochs 4 --eval-every 2 --eval-batch 8
-    --batch 4 --horizon-s 0.25); GB=4; H=(--horizon-s 0.25); D_HORIZONS="0.25 0.5"
+    --batch 4 --horizon-s 0.25); GB=4; H=(--horizon-s 0.25); D_HORIZONS="0.25 0.5"; D_FBATCH=2,4
   CLASSES=${CLASSES:-"youla residual_mlp lqr"}
 else
   D_BIG=16384,65536; D_SWEEP=16,256,4096,16384,65536; D_MSWEEP=16,4096,16384,65536; SMALL=16; EPOCHS=5; CMP=()
-  GB=256; H=(); D_HORIZONS="5 20"
+  GB=256; H=(); D_HORIZONS="5 20"; D_FBATCH=4096,16384,32768,49152
 fi
 read -ra CMP_EXTRA <<< "${CMP_ARGS:-}"   # extra flags for both compares, e.g. CMP_ARGS="--unroll 4"
 CMP+=("${CMP_EXTRA[@]}")
@@ -146,6 +150,8 @@ sweeps() {  # the mismatch sweep of the first compare run there is: all classes 
 }
 mjx joint_mjx && joint mjx
 part mjx_step 240 "$PY" scripts/mjx_step_profile.py --batch "${PBATCH:-560}" --reps "${PREPS:-50}" --out "$WORK/mjx_step.json"
+mjx mjx_trace && part mjx_trace 240 "$PY" scripts/mjx_step_profile.py --batch "${PBATCH:-560}" --reps "${PREPS:-50}" \
+  --variants as_is --trace --out "$WORK/mjx_trace.json"
 mjx alone_mjx && alone mjx
 joint analytic
 alone analytic
@@ -177,6 +183,8 @@ part bench_analytic 150 youla bench --plant analytic --policy youla --batch "$SW
   --grad-check --grad-batch "$GB" --out "$WORK/bench_analytic.json"
 mjx remat_mjx && part remat_mjx 200 youla bench --plant mjx --policy youla --batch "$BIG" \
   --epochs "$EPOCHS" "${H[@]}" --remat --out "$WORK/remat_mjx.json"
+mjx fit_mjx && part fit_mjx 400 youla bench --plant mjx --policy youla --seeds "${FSEEDS:-50}" \
+  --batch "${FBATCH:-$D_FBATCH}" --epochs 1 "${H[@]}" --remat --out "$WORK/fit_mjx.json"
 part remat_analytic 120 youla bench --plant analytic --policy youla --batch "$SWEEP" --epochs "$EPOCHS" \
   "${H[@]}" --remat --out "$WORK/remat_analytic.json"
 for hz in $HORIZONS; do for rm in no-remat remat; do
@@ -188,7 +196,7 @@ done; done
 import json, pathlib, sys
 w = pathlib.Path(sys.argv[1])
 for f in sorted(w.glob("*.json")):
-    if f.name == "mjx_step.json":
+    if f.name in ("mjx_step.json", "mjx_trace.json"):
         continue
     d = json.loads(f.read_text())
     for r in d.get("rows", []):
@@ -208,6 +216,10 @@ for f in sorted(w.glob("*.json")):
         g = d["grad_check"]
         if "error" in g: print(f"{f.stem}: grad check error {g['error'][:300]}")
         else: print(f"{f.stem}: grad f32/f64 rel err highest {g['float32_highest']['rel_err']:.3e}, default {g['float32_default']['rel_err']:.3e}, cos {g['float32_default']['cosine']:.6f}")
+for r in (json.loads((w / "mjx_trace.json").read_text())["rows"] if (w / "mjx_trace.json").exists() else []):
+    for k, t in r["trace"].items():
+        print(f"mjx_trace {k}: {t['ops']:.0f} kernels/call, busy {t['busy_ms']:.3f} ms, by stage "
+              + ", ".join(f"{s} {v['ops']:.0f}/{v['ms']:.3f} ms" for s, v in t["by_stage"].items()))
 if (w / "mjx_step.json").exists():
     for r in json.loads((w / "mjx_step.json").read_text())["rows"]:
         print(f"mjx_step {r['variant']}: fwd {r['step_fwd_ms']:.3f} ms, bwd {r['step_bwd_ms']:.3f} ms, fusions "

@@ -1,7 +1,7 @@
 """One ``mjx.step`` of the cart-pole, forward and backward, taken apart: time per call, compiled kernel counts,
 and time per pipeline stage, for the MJCF as it is and for copies without its visual-only elements.
 
-    python scripts/mjx_step_profile.py [--batch 560] [--reps 50] [--model PATH] --out FILE.json
+    python scripts/mjx_step_profile.py [--batch 560] [--reps 50] [--model PATH] [--variants as_is,...] [--trace] --out FILE.json
 
 Variants of the simulated model (each compiled from the MJCF with ``mujoco.MjSpec``):
 
@@ -21,6 +21,15 @@ optimized HLO, as the backend runs them: on a GPU each is a kernel launch), and 
 the largest difference of qpos/qvel over 200 steps of random controls between the variant and ``as_is``
 (MJX), and between the variant and MuJoCo C, both in float64 (the physics must not change). Medians over ``--reps`` calls after a warm-up, with
 ``block_until_ready``.
+
+``--trace`` adds ``trace`` to the ``as_is`` row: ``--reps`` calls of the forward and of the VJP under
+``jax.profiler``, read back with ``jax.profiler.ProfileData``. Every executed XLA op (on a GPU: every kernel
+on the device's streams; on the CPU: every thunk) is counted and timed, and attributed to the MJX pipeline
+stage whose named scope is innermost in the op's ``op_name`` metadata in the optimized HLO (a fusion carries
+its root's ``op_name``, so a fusion that spans two stages counts for one of them). On a GPU, XLA runs runs of
+kernels as CUDA-graph command buffers (``command_buffer_N``), which it builds after the HLO passes: they have no
+``op_name`` and are booked, one event per graph launch, as "not in the optimized HLO". Per call: ``ops``,
+``busy_ms`` (the sum of the ops' durations), and ``by_stage`` and ``top`` (the ten costliest ops).
 """
 
 from __future__ import annotations
@@ -32,6 +41,7 @@ import re
 import statistics
 import sys
 import time
+import tempfile
 from pathlib import Path
 
 import jax
@@ -47,6 +57,12 @@ STAGES = ("kinematics", "com_pos", "camlight", "crb", "factor_m", "make_constrai
           "com_vel", "passive", "rne", "fwd_actuation", "fwd_acceleration")
 
 VARIANTS = ("as_is", "no_light", "no_visual", "no_stages")
+
+# MJX's named scopes (mujoco/mjx/_src/forward.py), innermost first: where a traced op's time is booked
+SCOPES = (("solve", "constraint solve"), ("_integrate_pos", "integrate"), ("_rk_correct_vel", "integrate"),
+          ("_advance", "integrate"), ("fwd_position", "fwd_position"), ("fwd_velocity", "fwd_velocity"),
+          ("fwd_actuation", "fwd_actuation"), ("fwd_acceleration", "fwd_acceleration"),
+          ("rungekutta4", "rk4 (between stages)"))  # not "step": the jitted MjxPlant.step has that name too
 
 
 def variant(path: Path, name: str) -> mujoco.MjModel:
@@ -93,6 +109,65 @@ def kernel_counts(fn, *args) -> dict:
             "all_fusions": len(re.findall(r"\bfusion\(", text)), "hlo_chars": len(text)}
 
 
+def stage_of(op_name: str | None) -> str:
+    if op_name is None:  # e.g. a CUDA-graph command buffer: XLA builds it from several ops after the HLO passes
+        return "not in the optimized HLO (command buffers)"
+    parts = re.split(r"[/()]", op_name)
+    for scope, stage in SCOPES:
+        if scope in parts:
+            return stage
+    return "outside the MJX stages"
+
+
+def trace(fn, *args, reps: int) -> dict:
+    """``reps`` calls of ``fn`` under the profiler: executed ops per call by MJX stage (see the docstring)."""
+    from jax.profiler import ProfileData
+
+    compiled = fn.lower(*args).compile()
+    text = compiled.as_text()
+    module = re.match(r"HloModule\s+([\w.\-]+)", text).group(1)
+    op_names = dict(re.findall(r'^\s*(?:ROOT\s+)?%?([\w.\-]+)\s*=.*?op_name="([^"]*)"', text, re.M))
+    jax.block_until_ready(fn(*args))
+    with tempfile.TemporaryDirectory() as d:
+        with jax.profiler.trace(d):
+            for _ in range(reps):
+                jax.block_until_ready(fn(*args))
+        files = sorted(Path(d).rglob("*.xplane.pb"))
+        if not files:
+            raise RuntimeError(f"jax.profiler wrote no .xplane.pb under {d}")
+        data = ProfileData.from_file(str(files[0]))
+        ops, lines = {}, []
+        for plane in data.planes:
+            device = plane.name.startswith("/device:")
+            for line in plane.lines:
+                n = 0
+                # a device plane's derived lines ("XLA Ops", "XLA Modules", ...) repeat its streams' kernels
+                if device and "stream" not in line.name.lower():
+                    lines.append({"plane": plane.name, "line": line.name, "events": sum(1 for _ in line.events)})
+                    continue
+                for ev in line.events:
+                    st = dict(ev.stats)
+                    if st.get("hlo_module") != module or "hlo_op" not in st:
+                        continue
+                    o = ops.setdefault(st["hlo_op"], [0, 0.0])
+                    o[0] += 1
+                    o[1] += ev.duration_ns
+                    n += 1
+                lines.append({"plane": plane.name, "line": line.name, "module_ops": n})
+    stages = {}
+    for op, (count, ns) in ops.items():
+        s = stages.setdefault(stage_of(op_names.get(op)), {"ops": 0.0, "ms": 0.0})
+        s["ops"] += count / reps
+        s["ms"] += ns / reps / 1e6
+    top = sorted(ops.items(), key=lambda kv: -kv[1][1])[:10]
+    return {"module": module, "reps": reps, "ops": sum(c for c, _ in ops.values()) / reps,
+            "busy_ms": sum(ns for _, ns in ops.values()) / reps / 1e6,
+            "by_stage": dict(sorted(stages.items(), key=lambda kv: -kv[1]["ms"])),
+            "top": [{"op": op, "stage": stage_of(op_names.get(op)), "calls": c / reps, "ms": ns / reps / 1e6}
+                    for op, (c, ns) in top],
+            "lines": lines}
+
+
 def c_rollout(mj, x0, us):
     d = mujoco.MjData(mj)
     out = []
@@ -109,7 +184,7 @@ def c_rollout(mj, x0, us):
     return np.asarray(out)
 
 
-def profile(path: Path, name: str, batch: int, reps: int) -> tuple[dict, mujoco.MjModel]:
+def profile(path: Path, name: str, batch: int, reps: int, with_trace: bool = False) -> tuple[dict, mujoco.MjModel]:
     mj = variant(path, name)
     plant = MjxPlant(model_lib.load(path))  # its joint and actuator addresses are the variant's too
     mx = put_model(mj)
@@ -127,6 +202,8 @@ def profile(path: Path, name: str, batch: int, reps: int) -> tuple[dict, mujoco.
     row = {"variant": name, "nbody": mj.nbody, "ngeom": mj.ngeom, "nsite": mj.nsite, "nlight": mj.nlight,
            "step_fwd_ms": median_ms(fwd, mx, x, u, reps=reps), "step_bwd_ms": median_ms(bwd, mx, x, u, ct, reps=reps),
            "kernels_fwd": kernel_counts(fwd, mx, x, u), "kernels_bwd": kernel_counts(bwd, mx, x, u, ct)}
+    if with_trace:
+        row["trace"] = {"fwd": trace(fwd, mx, x, u, reps=reps), "bwd": trace(bwd, mx, x, u, ct, reps=reps)}
     # each stage of mjx.forward alone, on data that has passed through the stages before it
     data = jax.vmap(lambda xi: mjx.make_data(mx).replace(
         qpos=jnp.stack([xi[0], xi[2]]), qvel=jnp.stack([xi[1], xi[3]])))(x)
@@ -151,19 +228,28 @@ def main(argv=None) -> int:
     ap.add_argument("--batch", type=int, default=560, help="rollouts stepped at once (7 classes x 5 seeds x 16)")
     ap.add_argument("--reps", type=int, default=50)
     ap.add_argument("--model", type=Path, default=model_lib.DEFAULT_MODEL)
+    ap.add_argument("--variants", default=",".join(VARIANTS), help="comma-separated, from " + ", ".join(VARIANTS))
+    ap.add_argument("--trace", action="store_true", help="profile the as_is forward and VJP by MJX stage")
     ap.add_argument("--out", type=Path, required=True)
     a = ap.parse_args(argv)
     if a.batch < 1 or a.reps < 1:
         ap.error("--batch and --reps must be >= 1")
     if not a.model.is_file():
         ap.error(f"--model {a.model}: no such file")
+    variants = a.variants.split(",")
+    unknown = [v for v in variants if v not in VARIANTS]
+    if unknown or not variants:
+        ap.error(f"--variants: unknown {unknown} (choose from {', '.join(VARIANTS)})")
     jax.config.update("jax_default_matmul_precision", "highest")
     rows, models = [], {}
-    for name in VARIANTS:
-        row, models[name] = profile(a.model, name, a.batch, a.reps)
+    for name in variants:
+        row, models[name] = profile(a.model, name, a.batch, a.reps, with_trace=a.trace and name == "as_is")
         rows.append(row)
         print(f"{name}: fwd {row['step_fwd_ms']:.3f} ms, bwd {row['step_bwd_ms']:.3f} ms, fusions "
               f"{row['kernels_fwd']['all_fusions']}/{row['kernels_bwd']['all_fusions']}", file=sys.stderr)
+        for d, t in row.get("trace", {}).items():
+            print(f"  trace {d}: {t['ops']:.0f} ops/call, busy {t['busy_ms']:.3f} ms; " + ", ".join(
+                f"{k} {v['ops']:.0f} ops {v['ms']:.3f} ms" for k, v in t["by_stage"].items()), file=sys.stderr)
     # the physics: 200 steps of random controls from 4 states, each variant against as_is (MJX, float32 or
     # float64 as configured) and against MuJoCo C (float64)
     rng = np.random.default_rng(0)

@@ -1,0 +1,48 @@
+"""scripts/mjx_step_profile.py's ``--trace``: ops read back from a jax.profiler trace are counted per call and
+booked to the MJX pipeline stage named in their HLO ``op_name``."""
+
+import importlib.util
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+
+SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "mjx_step_profile.py"
+
+
+def load_script():
+    spec = importlib.util.spec_from_file_location("mjx_step_profile", SCRIPT)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_stages_are_the_innermost_mjx_scope_of_an_op_name():
+    prof = load_script()
+    assert prof.stage_of("jit(vjp)/transpose(jvp(vmap(step)))/rungekutta4/fwd_velocity/mul") == "fwd_velocity"
+    assert prof.stage_of("jit(step)/vmap(step)/rungekutta4/_advance/vmap(_integrate_pos)/mul") == "integrate"
+    assert prof.stage_of("jit(step)/vmap(step)/rungekutta4/transpose") == "rk4 (between stages)"
+    assert prof.stage_of("jit(step)/vmap()/gather") == "outside the MJX stages"
+    assert prof.stage_of(None) == "not in the optimized HLO (command buffers)"
+
+
+def test_a_trace_counts_every_executed_op_of_the_program_and_books_it_to_its_scope():
+    prof = load_script()
+
+    @jax.jit
+    def f(x):
+        with jax.named_scope("fwd_position"):
+            y = jnp.sin(x) * 2.0
+        with jax.named_scope("fwd_acceleration"):
+            z = (y @ y.T).sum()
+        return z
+
+    reps = 3
+    t = prof.trace(f, jnp.ones((64, 64)), reps=reps)
+    assert t["module"].startswith("jit_f")
+    assert t["ops"] >= 1 and (t["ops"] * reps) == round(t["ops"] * reps)
+    assert abs(sum(s["ops"] for s in t["by_stage"].values()) - t["ops"]) < 1e-9
+    assert abs(sum(s["ms"] for s in t["by_stage"].values()) - t["busy_ms"]) < 1e-9
+    assert "fwd_acceleration" in t["by_stage"]  # the matmul
+    assert "not in the optimized HLO (command buffers)" not in t["by_stage"]  # every CPU op is in the HLO
+    assert t["top"] and all(r["calls"] > 0 for r in t["top"])
