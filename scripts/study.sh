@@ -36,7 +36,7 @@ for run in $RUNS; do
   dir=runs/study/$name
   if [[ -f $dir/summary.json ]] && "$PY" -c "import json,sys; d=json.load(open('$dir/summary.json')); \
       sys.exit(0 if d['policies'] and all(len(s['loss_curve']) >= $EPOCHS for r in d['policies'].values() \
-      for s in r['seeds']) else 1)" 2>/dev/null; then
+      if r['n_params'] for s in r['seeds']) else 1)" 2>/dev/null; then   # a class without parameters (lqr) has no curve
     log "$name: finished earlier"; continue
   fi
   left=$(( BUDGET_S - ($(date +%s) - START) ))
