@@ -43,7 +43,6 @@ from youla_mjx import certificate, dynamics, model, plant as plant_lib, sizes
 from youla_mjx.policies import POLICIES, count_params, make_context, make_policy
 
 PLANTS = ("analytic", "mjx")
-FORMS = ("continuous", "sampled")
 _EAGER_DRAWS = 256
 
 
@@ -74,8 +73,8 @@ class CertifyArgs:
             raise ValueError(f"policy: unknown '{self.policy}' (allowed: {', '.join(POLICIES)})")
         if self.plant not in PLANTS:
             raise ValueError(f"plant: unknown '{self.plant}' (allowed: {', '.join(PLANTS)})")
-        if self.form is not None and self.form not in FORMS:
-            raise ValueError(f"form: unknown '{self.form}' (allowed: {', '.join(FORMS)})")
+        if self.form is not None and self.form not in certificate.FORMS:
+            raise ValueError(f"form: unknown '{self.form}' (allowed: {', '.join(certificate.FORMS)})")
         if self.form == "continuous" and self.plant != "analytic":
             raise ValueError(f"form: 'continuous' needs the analytic plant; the {self.plant} plant is "
                              "sampled-data (allowed: sampled)")

@@ -63,6 +63,10 @@ class Certificate(NamedTuple):
     map_margin: float        # margin of the simulated one-step map (RK4 of the ODE on the analytic plant)
 
 
+# the certificate's forms: the ODE's spectrum, or the one-step map's (a sampled-data loop)
+FORMS = ("continuous", "sampled")
+
+
 def _fixed_point_disc(policy: Policy, x, n_disc, dtype):
     disc = jnp.zeros((n_disc,), dtype)
     if n_disc == 0:
@@ -74,8 +78,8 @@ def resolve_form(policy: Policy, plant, form: str | None = None) -> str:
     """``continuous`` for the analytic plant without an LSTM in the loop, else ``sampled``."""
     if form is None:
         return "continuous" if (plant.continuous and not (policy.disc_in_loop and policy.n_disc)) else "sampled"
-    if form not in ("continuous", "sampled"):
-        raise ValueError(f"unknown certificate form '{form}' (allowed: continuous, sampled)")
+    if form not in FORMS:
+        raise ValueError(f"unknown certificate form '{form}' (allowed: {', '.join(FORMS)})")
     if form == "continuous" and policy.disc_in_loop and policy.n_disc:
         raise ValueError(f"policy '{policy.name}' has a discrete LSTM state in the loop: use form='sampled'")
     if form == "continuous" and not plant.continuous:
