@@ -26,9 +26,10 @@ the largest difference of qpos/qvel over 200 steps of random controls between th
 ``jax.profiler``, read back with ``jax.profiler.ProfileData``. Every executed XLA op (on a GPU: every kernel
 on the device's streams; on the CPU: every thunk) is counted and timed, and attributed to the MJX pipeline
 stage whose named scope is innermost in the op's ``op_name`` metadata in the optimized HLO (a fusion carries
-its root's ``op_name``, so a fusion that spans two stages counts for one of them). On a GPU, XLA runs runs of
-kernels as CUDA-graph command buffers (``command_buffer_N``), which it builds after the HLO passes: they have no
-``op_name`` and are booked, one event per graph launch, as "not in the optimized HLO". Per call: ``ops``,
+its root's ``op_name``, so a fusion that spans two stages counts for one of them). On a GPU, XLA groups
+kernels into CUDA-graph command buffers (``command_buffer_N``), which it builds after the HLO passes: they have no
+``op_name`` and are booked, one event per graph launch, as "not in the optimized HLO"; instructions that
+XLA made without an ``op_name`` are booked as such. Per call: ``ops``,
 ``busy_ms`` (the sum of the ops' durations), and ``by_stage`` and ``top`` (the ten costliest ops).
 """
 
@@ -85,7 +86,7 @@ def variant(path: Path, name: str) -> mujoco.MjModel:
 
 
 def median_ms(fn, *args, reps: int) -> float:
-    jax.block_until_ready(fn(*args))  # warm-up (and compile)
+    jax.block_until_ready(fn(*args))  # warm-up (and compile, for a jitted fn)
     times = []
     for _ in range(reps):
         t0 = time.perf_counter()
@@ -94,9 +95,9 @@ def median_ms(fn, *args, reps: int) -> float:
     return 1e3 * statistics.median(times)
 
 
-def kernel_counts(fn, *args) -> dict:
+def kernel_counts(compiled) -> dict:
     """Instructions of the optimized HLO's entry computation (what the backend launches) by kind."""
-    text = fn.lower(*args).compile().as_text()
+    text = compiled.as_text()
     entry = text[text.index("ENTRY"):]
     entry = entry[:entry.index("\n}")]
     kinds = re.findall(r"=\s*\S+\s+(\w[\w-]*)\(", entry)
@@ -109,9 +110,13 @@ def kernel_counts(fn, *args) -> dict:
             "all_fusions": len(re.findall(r"\bfusion\(", text)), "hlo_chars": len(text)}
 
 
+NOT_IN_HLO = "not in the optimized HLO (command buffers)"
+
+
 def stage_of(op_name: str | None) -> str:
-    if op_name is None:  # e.g. a CUDA-graph command buffer: XLA builds it from several ops after the HLO passes
-        return "not in the optimized HLO (command buffers)"
+    """The MJX stage of an HLO instruction's ``op_name`` (None: an instruction XLA made without one)."""
+    if op_name is None:
+        return "no op_name in the optimized HLO"
     parts = re.split(r"[/()]", op_name)
     for scope, stage in SCOPES:
         if scope in parts:
@@ -119,19 +124,24 @@ def stage_of(op_name: str | None) -> str:
     return "outside the MJX stages"
 
 
-def trace(fn, *args, reps: int) -> dict:
-    """``reps`` calls of ``fn`` under the profiler: executed ops per call by MJX stage (see the docstring)."""
+def trace(compiled, *args, reps: int) -> dict:
+    """``reps`` calls of ``compiled`` (a ``jax.stages.Compiled``) under the profiler: executed ops per call by
+    MJX stage (see the docstring)."""
     from jax.profiler import ProfileData
 
-    compiled = fn.lower(*args).compile()
     text = compiled.as_text()
     module = re.match(r"HloModule\s+([\w.\-]+)", text).group(1)
     op_names = dict(re.findall(r'^\s*(?:ROOT\s+)?%?([\w.\-]+)\s*=.*?op_name="([^"]*)"', text, re.M))
-    jax.block_until_ready(fn(*args))
+    instructions = set(re.findall(r'^\s*(?:ROOT\s+)?%?([\w.\-]+)\s*=', text, re.M))
+
+    def book(op: str) -> str:  # not an instruction: a CUDA-graph command buffer, built after the HLO passes
+        return stage_of(op_names.get(op)) if op in instructions else NOT_IN_HLO
+
+    jax.block_until_ready(compiled(*args))
     with tempfile.TemporaryDirectory() as d:
         with jax.profiler.trace(d):
             for _ in range(reps):
-                jax.block_until_ready(fn(*args))
+                jax.block_until_ready(compiled(*args))
         files = sorted(Path(d).rglob("*.xplane.pb"))
         if not files:
             raise RuntimeError(f"jax.profiler wrote no .xplane.pb under {d}")
@@ -156,14 +166,14 @@ def trace(fn, *args, reps: int) -> dict:
                 lines.append({"plane": plane.name, "line": line.name, "module_ops": n})
     stages = {}
     for op, (count, ns) in ops.items():
-        s = stages.setdefault(stage_of(op_names.get(op)), {"ops": 0.0, "ms": 0.0})
+        s = stages.setdefault(book(op), {"ops": 0.0, "ms": 0.0})
         s["ops"] += count / reps
         s["ms"] += ns / reps / 1e6
     top = sorted(ops.items(), key=lambda kv: -kv[1][1])[:10]
     return {"module": module, "reps": reps, "ops": sum(c for c, _ in ops.values()) / reps,
             "busy_ms": sum(ns for _, ns in ops.values()) / reps / 1e6,
             "by_stage": dict(sorted(stages.items(), key=lambda kv: -kv[1]["ms"])),
-            "top": [{"op": op, "stage": stage_of(op_names.get(op)), "calls": c / reps, "ms": ns / reps / 1e6}
+            "top": [{"op": op, "stage": book(op), "calls": c / reps, "ms": ns / reps / 1e6}
                     for op, (c, ns) in top],
             "lines": lines}
 
@@ -191,17 +201,18 @@ def profile(path: Path, name: str, batch: int, reps: int, with_trace: bool = Fal
     key = jax.random.PRNGKey(0)
     x = jnp.asarray([-2.0, 0.0, 0.0, 0.0]) + 0.05 * jax.random.normal(key, (batch, 4))
     u = jax.random.normal(jax.random.fold_in(key, 1), (batch, 1))
-    fwd = jax.jit(jax.vmap(plant.step, in_axes=(None, 0, 0)))
+    # each program compiled once: timed, counted and traced as the same executable
+    fwd = jax.jit(jax.vmap(plant.step, in_axes=(None, 0, 0))).lower(mx, x, u).compile()
 
     def vjp(m, x, u, ct):
         _, back = jax.vjp(lambda x, u: jax.vmap(plant.step, in_axes=(None, 0, 0))(m, x, u), x, u)
         return back(ct)
 
-    bwd = jax.jit(vjp)
     ct = jnp.ones_like(x)
+    bwd = jax.jit(vjp).lower(mx, x, u, ct).compile()
     row = {"variant": name, "nbody": mj.nbody, "ngeom": mj.ngeom, "nsite": mj.nsite, "nlight": mj.nlight,
            "step_fwd_ms": median_ms(fwd, mx, x, u, reps=reps), "step_bwd_ms": median_ms(bwd, mx, x, u, ct, reps=reps),
-           "kernels_fwd": kernel_counts(fwd, mx, x, u), "kernels_bwd": kernel_counts(bwd, mx, x, u, ct)}
+           "kernels_fwd": kernel_counts(fwd), "kernels_bwd": kernel_counts(bwd)}
     if with_trace:
         row["trace"] = {"fwd": trace(fwd, mx, x, u, reps=reps), "bwd": trace(bwd, mx, x, u, ct, reps=reps)}
     # each stage of mjx.forward alone, on data that has passed through the stages before it

@@ -23,7 +23,7 @@ def test_stages_are_the_innermost_mjx_scope_of_an_op_name():
     assert prof.stage_of("jit(step)/vmap(step)/rungekutta4/_advance/vmap(_integrate_pos)/mul") == "integrate"
     assert prof.stage_of("jit(step)/vmap(step)/rungekutta4/transpose") == "rk4 (between stages)"
     assert prof.stage_of("jit(step)/vmap()/gather") == "outside the MJX stages"
-    assert prof.stage_of(None) == "not in the optimized HLO (command buffers)"
+    assert prof.stage_of(None) == "no op_name in the optimized HLO"
 
 
 def test_a_trace_counts_every_executed_op_of_the_program_and_books_it_to_its_scope():
@@ -38,11 +38,12 @@ def test_a_trace_counts_every_executed_op_of_the_program_and_books_it_to_its_sco
         return z
 
     reps = 3
-    t = prof.trace(f, jnp.ones((64, 64)), reps=reps)
+    x = jnp.ones((64, 64))
+    t = prof.trace(f.lower(x).compile(), x, reps=reps)
     assert t["module"].startswith("jit_f")
     assert t["ops"] >= 1 and (t["ops"] * reps) == round(t["ops"] * reps)
     assert abs(sum(s["ops"] for s in t["by_stage"].values()) - t["ops"]) < 1e-9
     assert abs(sum(s["ms"] for s in t["by_stage"].values()) - t["busy_ms"]) < 1e-9
     assert "fwd_acceleration" in t["by_stage"]  # the matmul
-    assert "not in the optimized HLO (command buffers)" not in t["by_stage"]  # every CPU op is in the HLO
+    assert prof.NOT_IN_HLO not in t["by_stage"]  # every CPU op is an instruction of the HLO
     assert t["top"] and all(r["calls"] > 0 for r in t["top"])
