@@ -5,8 +5,8 @@
 #                     every class in one program, cold (empty cache) and warm
 #   mjx_step          scripts/mjx_step_profile.py: one batched mjx.step forward and backward, kernel counts, time
 #                     per pipeline stage, for the MJCF and copies without its visual-only elements
-#   mjx_trace         the same for the MJCF as it is, under jax.profiler: kernels per call and device time by MJX
-#                     pipeline stage (--trace)
+#   mjx_trace         the same under jax.profiler, for the MJCF with jacobian dense and sparse (TVARIANTS): kernels
+#                     per call and device time by MJX pipeline stage (--trace)
 #   joint_mjx_short, alone_mjx_CLASS  the baseline on the same card: a compare of BEPOCHS=30 epochs and each
 #                     class by itself (youla train) for as long, both cold
 #   mismatch_joint, mismatch_identify, mismatch_alone_CLASS  youla mismatch of the first compare run there is
@@ -15,7 +15,8 @@
 #   joint_analytic_*, alone_analytic_*  the same on the analytic plant (--unroll AUNROLL=4)
 #   xla_help          the GPU backend's own list of XLA flags and their defaults (the process exits 1 after it)
 #   latency_*         the per-step latency levers at the compare's size (5 seeds x batch 16): lax.scan unroll
-#                     (--unroll K) and XLA's CUDA-graph command buffers for loops (XLA_FLAGS below)
+#                     (--unroll K), XLA's CUDA-graph command buffers for loops (XLA_FLAGS below) and, on MJX,
+#                     the MJCF with jacobian="sparse"
 #   grad_mjx          float32 vs float64 gradients through MJX on the GPU (matmul precision highest and default)
 #   cache_mjx         cold vs warm compile of the MJX training step, fresh caches (targets 30 s / 3 s)
 #   bench_mjx         youla bench, MJX plant, youla, batch 16 ... 65536 (target >= 1e7 steps/s at >= 16k, one H100)
@@ -28,7 +29,7 @@
 # command). A lent machine's command is limited to 10 minutes, so the whole benchmark takes two or three
 # calls: ONLY=part,part runs a subset, by name prefix (ONLY=horizon runs every horizon_ part); BIG, SWEEP,
 # MSWEEP and HORIZONS override the sizes, UNROLLS/MUNROLLS the latency parts' unroll factors, CMP_ARGS adds
-# flags to both compares (AUNROLL, MUNROLL: the analytic and MJX compares' --unroll, default 4 and 1); an exported XLA_FLAGS applies to every part but the latency_ ones that set their own. Results go to $WORK as they come and are packed after every part
+# flags to both compares, PVARIANTS/TVARIANTS the profile's variants (AUNROLL, MUNROLL: the analytic and MJX compares' --unroll, default 4 and 1); an exported XLA_FLAGS applies to every part but the latency_ ones that set their own. Results go to $WORK as they come and are packed after every part
 # into $OUT/gpu_bench.tgz; $OUT/summary.txt holds the parts' status and the headline numbers.
 #
 # Usage on the device machine (repository root; wheels from `python3 scripts/lock.py device-wheels` carried in .whl/):
@@ -149,9 +150,10 @@ sweeps() {  # the mismatch sweep of the first compare run there is: all classes 
   done
 }
 mjx joint_mjx && joint mjx
-part mjx_step 240 "$PY" scripts/mjx_step_profile.py --batch "${PBATCH:-560}" --reps "${PREPS:-50}" --out "$WORK/mjx_step.json"
+part mjx_step 240 "$PY" scripts/mjx_step_profile.py --batch "${PBATCH:-560}" --reps "${PREPS:-50}" \
+  --variants "${PVARIANTS:-as_is,no_light,no_visual,no_stages}" --out "$WORK/mjx_step.json"
 mjx mjx_trace && part mjx_trace 240 "$PY" scripts/mjx_step_profile.py --batch "${PBATCH:-560}" --reps "${PREPS:-50}" \
-  --variants as_is --trace --out "$WORK/mjx_trace.json"
+  --variants "${TVARIANTS:-dense,sparse}" --trace --out "$WORK/mjx_trace.json"
 mjx alone_mjx && alone mjx
 joint analytic
 alone analytic
@@ -166,9 +168,15 @@ for u in ${UNROLLS:-1 4}; do
   part "latency_analytic_cb_u$u" 120 "XLA_FLAGS=$CB" youla "${LAT[@]}" --plant analytic --unroll "$u" \
     --out "$WORK/latency_analytic_cb_u$u.json"
 done
+# the MJCF with jacobian="sparse": MJX factors the mass matrix with fused gathers and scatters instead of
+# cuSOLVER/cuBLAS calls (MJX's default for fewer than 60 dofs is dense)
+grep -q 'jacobian=' models/cartpole.xml && log "models/cartpole.xml sets a jacobian: latency_mjx_sparse is not sparse"
+sed 's/<option /<option jacobian="sparse" /' models/cartpole.xml > "$WORK/cartpole_sparse.xml"
 for u in ${MUNROLLS:-1}; do
   [[ ${SKIP_MJX:-0} == 1 ]] && break
   part "latency_mjx_u$u" 200 youla "${LAT[@]}" --plant mjx --unroll "$u" --out "$WORK/latency_mjx_u$u.json"
+  part "latency_mjx_sparse_u$u" 200 youla "${LAT[@]}" --plant mjx --unroll "$u" --model "$WORK/cartpole_sparse.xml" \
+    --out "$WORK/latency_mjx_sparse_u$u.json"
   part "latency_mjx_cb_u$u" 200 "XLA_FLAGS=$CB" youla "${LAT[@]}" --plant mjx --unroll "$u" \
     --out "$WORK/latency_mjx_cb_u$u.json"
 done
@@ -218,7 +226,7 @@ for f in sorted(w.glob("*.json")):
         else: print(f"{f.stem}: grad f32/f64 rel err highest {g['float32_highest']['rel_err']:.3e}, default {g['float32_default']['rel_err']:.3e}, cos {g['float32_default']['cosine']:.6f}")
 for r in (json.loads((w / "mjx_trace.json").read_text())["rows"] if (w / "mjx_trace.json").exists() else []):
     for k, t in r["trace"].items():
-        print(f"mjx_trace {k}: {t['ops']:.0f} kernels/call, busy {t['busy_ms']:.3f} ms, by stage "
+        print(f"mjx_trace {r['variant']} {k}: {t['ops']:.0f} kernels/call, busy {t['busy_ms']:.3f} ms, by stage "
               + ", ".join(f"{s} {v['ops']:.0f}/{v['ms']:.3f} ms" for s, v in t["by_stage"].items()))
 if (w / "mjx_step.json").exists():
     for r in json.loads((w / "mjx_step.json").read_text())["rows"]:

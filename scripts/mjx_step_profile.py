@@ -12,7 +12,12 @@ Variants of the simulated model (each compiled from the MJCF with ``mujoco.MjSpe
   the tip (the plant reads the tip length from it);
 * ``no_stages``: ``no_visual`` with the option flags that switch off pipeline stages the cart-pole does not
   use (``constraint``, ``warmstart``, ``sensor``, ``filterparent``; contacts are disabled in the MJCF
-  itself). Flags that change the physics (gravity, damper, actuation, clampctrl, ...) stay as they are.
+  itself). Flags that change the physics (gravity, damper, actuation, clampctrl, ...) stay as they are;
+* ``dense``, ``sparse``: the MJCF with ``<option jacobian="dense"/>`` or ``"sparse"``. Dense, MJX factors
+  and solves with the mass matrix through ``jax.scipy.linalg.cho_factor`` / ``cho_solve`` (LAPACK, or
+  cuSOLVER and cuBLAS: custom calls, kernels that XLA cannot fuse); sparse, with gathers and scatters that
+  XLA fuses. The models in ``models/`` leave the option at MuJoCo's default, ``auto``, which MJX resolves
+  to dense for fewer than 60 dofs (docs/benchmarks.md, "The MJX step").
 
 For each: ``step_fwd_ms`` (one batched ``MjxPlant.step``: x, u -> x'), ``step_bwd_ms`` (its VJP, as training
 differentiates it), the compiled programs' kernel counts (``fusion`` and other top-level instructions of the
@@ -22,7 +27,7 @@ the largest difference of qpos/qvel over 200 steps of random controls between th
 (MJX), and between the variant and MuJoCo C, both in float64 (the physics must not change). Medians over ``--reps`` calls after a warm-up, with
 ``block_until_ready``.
 
-``--trace`` adds ``trace`` to the ``as_is`` row: ``--reps`` calls of the forward and of the VJP under
+``--trace`` adds ``trace`` to each variant's row: ``--reps`` calls of the forward and of the VJP under
 ``jax.profiler``, read back with ``jax.profiler.ProfileData``. Every executed XLA op (on a GPU: every kernel
 on the device's streams; on the CPU: every thunk) is counted and timed, and attributed to the MJX pipeline
 stage whose named scope is innermost in the op's ``op_name`` metadata in the optimized HLO (a fusion carries
@@ -57,7 +62,7 @@ from youla_mjx.plant import MjxPlant
 STAGES = ("kinematics", "com_pos", "camlight", "crb", "factor_m", "make_constraint", "transmission",
           "com_vel", "passive", "rne", "fwd_actuation", "fwd_acceleration")
 
-VARIANTS = ("as_is", "no_light", "no_visual", "no_stages")
+VARIANTS = ("as_is", "no_light", "no_visual", "no_stages", "dense", "sparse")
 
 # MJX's named scopes (mujoco/mjx/_src/forward.py), innermost first: where a traced op's time is booked
 SCOPES = (("solve", "constraint solve"), ("_integrate_pos", "integrate"), ("_rk_correct_vel", "integrate"),
@@ -82,6 +87,8 @@ def variant(path: Path, name: str) -> mujoco.MjModel:
         bits = mujoco.mjtDisableBit
         for bit in (bits.mjDSBL_CONSTRAINT, bits.mjDSBL_WARMSTART, bits.mjDSBL_SENSOR, bits.mjDSBL_FILTERPARENT):
             spec.option.disableflags |= int(bit)
+    if name in ("dense", "sparse"):
+        spec.option.jacobian = getattr(mujoco.mjtJacobian, f"mjJAC_{name.upper()}")
     return spec.compile()
 
 
@@ -240,7 +247,7 @@ def main(argv=None) -> int:
     ap.add_argument("--reps", type=int, default=50)
     ap.add_argument("--model", type=Path, default=model_lib.DEFAULT_MODEL)
     ap.add_argument("--variants", default=",".join(VARIANTS), help="comma-separated, from " + ", ".join(VARIANTS))
-    ap.add_argument("--trace", action="store_true", help="profile the as_is forward and VJP by MJX stage")
+    ap.add_argument("--trace", action="store_true", help="profile each variant's forward and VJP by MJX stage")
     ap.add_argument("--out", type=Path, required=True)
     a = ap.parse_args(argv)
     if a.batch < 1 or a.reps < 1:
@@ -254,7 +261,7 @@ def main(argv=None) -> int:
     jax.config.update("jax_default_matmul_precision", "highest")
     rows, models = [], {}
     for name in variants:
-        row, models[name] = profile(a.model, name, a.batch, a.reps, with_trace=a.trace and name == "as_is")
+        row, models[name] = profile(a.model, name, a.batch, a.reps, with_trace=a.trace)
         rows.append(row)
         print(f"{name}: fwd {row['step_fwd_ms']:.3f} ms, bwd {row['step_bwd_ms']:.3f} ms, fusions "
               f"{row['kernels_fwd']['all_fusions']}/{row['kernels_bwd']['all_fusions']}", file=sys.stderr)
@@ -266,14 +273,18 @@ def main(argv=None) -> int:
     rng = np.random.default_rng(0)
     x0 = np.array([-2.0, 0.0, 0.0, 0.0]) + 0.05 * rng.standard_normal((4, 4))
     us = rng.standard_normal((4, 200))
-    ref, plant = None, MjxPlant(model_lib.load(a.model))
+    plant = MjxPlant(model_lib.load(a.model))
+
+    def mjx_rollout(mj):
+        mx = put_model(mj)
+        return np.asarray(jax.jit(jax.vmap(lambda x, u: jax.lax.scan(
+            lambda xk, uk: (plant.step(mx, xk, uk[None]),) * 2, x, u)[1]))(jnp.asarray(x0), jnp.asarray(us)))
+
     with dynamics.x64():  # float64, as MuJoCo C
+        ref = mjx_rollout(models.get("as_is") or variant(a.model, "as_is"))
         for row in rows:
             mj = models[row["variant"]]
-            mx = put_model(mj)
-            xs = np.asarray(jax.jit(jax.vmap(lambda x, u: jax.lax.scan(
-                lambda xk, uk: (plant.step(mx, xk, uk[None]),) * 2, x, u)[1]))(jnp.asarray(x0), jnp.asarray(us)))
-            ref = xs if ref is None else ref
+            xs = mjx_rollout(mj)
             row["agreement"] = {"max_abs_vs_as_is": float(np.max(np.abs(xs - ref))),
                                 "max_abs_vs_mujoco_c": float(np.max(np.abs(xs - c_rollout(mj, x0, us))))}
     result = {"command": " ".join(sys.argv), "batch": a.batch, "reps": a.reps, "model": str(a.model),
