@@ -293,15 +293,16 @@ def test_all_seeds_train_in_one_compiled_program(base_run, cartpole):
 
 
 def test_prepare_compiles_ahead_and_train_reuses_it(base_run, cartpole):
-    """``trainer.prepare`` compiles the chunk and the evaluator ahead; ``train(prepared=...)`` then compiles
-    neither again and computes the same."""
+    """``trainer.prepare`` compiles the chunk, the evaluator and the reference losses ahead (the last two
+    while the chunk compiles in a worker thread); ``train(prepared=...)`` then compiles none of them again
+    and computes the same."""
     with CompileLog() as log:
         prepared = trainer.prepare(BASE, cartpole)
         ahead = list(log.messages)
         res = train(BASE, cartpole, prepared=prepared)
     during = log.messages[len(ahead):]
-    assert compiled(ahead, "chunk") and compiled(ahead, "evaluate"), ahead
-    assert not compiled(during, "chunk") + compiled(during, "evaluate"), during
+    assert compiled(ahead, "chunk") and compiled(ahead, "evaluate") and compiled(ahead, "reference_losses"), ahead
+    assert not compiled(during, "chunk") + compiled(during, "evaluate") + compiled(during, "reference_losses"), during
     assert res.prepare_s > 0 and res.summary()["prepare_s"] == res.prepare_s
     assert_trees_equal(res.state, base_run["result"].state)
     assert [s.lqr_loss for s in res.seeds] == [s.lqr_loss for s in base_run["result"].seeds]

@@ -511,12 +511,12 @@ def make_evaluator(problem: Problem, statics: Mapping[str, object], n_show=4):
     return evaluate, forms
 
 
-def reference_losses(problem: Problem, policies: Sequence, epoch: int) -> np.ndarray:
-    """Loss of each of ``policies`` (no trained parameters) on each seed's training batch of ``epoch``;
-    shape ``(len(policies), S)``, float64. All of them in one loop per seed."""
+def reference_program(problem: Problem, policies: Sequence, epoch: int) -> Callable[[], jax.Array]:
+    """The jitted program of :func:`reference_losses` (no arguments; shape ``(S, len(policies))``), for a
+    caller that lowers it in one thread and compiles it in another (:meth:`Prepared.precompile`)."""
 
     @jax.jit
-    def f():
+    def reference_losses():
         def one(s):
             key = problem.seed_key(s)
             pp, axes = problem.epoch_plant_params(key, epoch)
@@ -524,6 +524,14 @@ def reference_losses(problem: Problem, policies: Sequence, epoch: int) -> np.nda
 
         return jax.vmap(one)(jnp.arange(problem.config.seeds))
 
+    return reference_losses
+
+
+def reference_losses(problem: Problem, policies: Sequence, epoch: int, program=None) -> np.ndarray:
+    """Loss of each of ``policies`` (no trained parameters) on each seed's training batch of ``epoch``;
+    shape ``(len(policies), S)``, float64. All of them in one loop per seed: :func:`reference_program`, or
+    ``program``, that program compiled already."""
+    f = program if program is not None else reference_program(problem, policies, epoch)
     return np.asarray(f(), np.float64).T
 
 
@@ -679,23 +687,32 @@ class Prepared:
         The chunk's XLA compile runs in a worker thread while this one traces, lowers and compiles the
         evaluator: XLA compiles without Python's GIL, so the two overlap (docs/benchmarks.md, "One program
         for every class of a compare"). Everything that traces stays in the calling thread, under its JAX
-        configuration (float64, matmul precision); the reference rollouts run after both compiles."""
+        configuration (float64, matmul precision). The reference losses' program is lowered here too and
+        compiled by the worker after the chunk (on the CPU the chunk's compile ends before the evaluator's);
+        it runs after both compiles."""
         t0 = time.perf_counter()
         with concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="youla-compile") as pool:
             chunk = (pool.submit(self.chunk_for(self.states).lower(self.states, jnp.int32(1)).compile)
                      if self.states else None)
+            refs = pool.submit(reference_program(self.problem, self._reference_policies(),
+                                                 self.problem.config.epochs - 1).lower().compile)
             self.evaluate.lower(self.params(self.states)).compile()
             if chunk is not None:
                 chunk.result()
-        self.references = self.compute_references()
+            program = refs.result()
+        self.references = self.compute_references(program)
         self.prepare_s += time.perf_counter() - t0
 
-    def compute_references(self) -> dict:
-        names = list(self.fixed)
-        pols = [REFERENCE(key=None)] + [eqx.combine(jax.tree.map(lambda a: a[0], self.fixed[n]),
-                                                             self.statics[n]) for n in names]
-        losses = reference_losses(self.problem, pols, self.problem.config.epochs - 1)
-        return {REFERENCE.name: losses[0], **dict(zip(names, losses[1:]))}
+    def _reference_policies(self) -> list:
+        """u = K x, then every fixed class (its first seed's parameters: a fixed class has no trained ones)."""
+        return [REFERENCE(key=None)] + [eqx.combine(jax.tree.map(lambda a: a[0], self.fixed[n]), self.statics[n])
+                                        for n in self.fixed]
+
+    def compute_references(self, program=None) -> dict:
+        """:attr:`references`, from :func:`reference_program` compiled now, or ``program`` compiled already."""
+        losses = reference_losses(self.problem, self._reference_policies(), self.problem.config.epochs - 1,
+                                  program)
+        return {REFERENCE.name: losses[0], **dict(zip(self.fixed, losses[1:]))}
 
 
 def prepare(configs: TrainConfig | Sequence[TrainConfig], model, *, n_show: int = 4,

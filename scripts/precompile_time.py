@@ -1,0 +1,60 @@
+"""How long ``Prepared.precompile`` and its reference losses take in the README's main job, cold: runs
+``youla compare --plant mjx --quick`` with an empty compilation cache of its own, prints the two times and
+stops before the first epoch (docs/benchmarks.md, "One program for every class of a compare").
+
+    python scripts/precompile_time.py [--cache-dir EMPTY_DIR] [--out RUN_DIR]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from youla_mjx import trainer
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--cache-dir", type=Path, help="an empty or new folder (default: a temporary one)")
+    ap.add_argument("--out", type=Path, help="the run folder, new (default: a temporary one)")
+    a = ap.parse_args(argv)
+    tmp = Path(tempfile.mkdtemp(prefix="precompile_time_"))
+    cache, out = a.cache_dir or tmp / "cache", a.out or tmp / "run"
+    if cache.exists() and any(cache.iterdir()):
+        ap.error(f"--cache-dir {cache}: not empty (the measurement is of a cold start)")
+    if out.exists():
+        ap.error(f"--out {out}: exists (nothing was overwritten)")
+    compute, precompile = trainer.Prepared.compute_references, trainer.Prepared.precompile
+    times = {}
+
+    def timed_references(self, *args):
+        t0 = time.perf_counter()
+        refs = compute(self, *args)
+        times["compute_references_s"] = time.perf_counter() - t0
+        return refs
+
+    def timed_precompile(self):
+        t0 = time.perf_counter()
+        precompile(self)
+        times["precompile_s"] = time.perf_counter() - t0
+        raise SystemExit(0)
+
+    trainer.Prepared.compute_references = timed_references
+    trainer.Prepared.precompile = timed_precompile
+    from youla_train import cli
+
+    try:
+        cli.main(["compare", "--plant", "mjx", "--quick", "--out", str(out), "--cache-dir", str(cache),
+                  "--no-recording", "--quiet"])
+    except SystemExit as stop:
+        if stop.code not in (0, None) or "precompile_s" not in times:
+            raise
+    print(", ".join(f"{k} {v:.1f}" for k, v in times.items()))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
