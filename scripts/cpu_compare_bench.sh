@@ -26,10 +26,12 @@ for v in dense sparse; do
   sed "s/<option /<option jacobian=\"$v\" /" models/cartpole.xml > "${MODEL[$v]}"
 done
 
+# the models in round $1's order: dense first in odd rounds, sparse first in even ones
+in_order() { if (( $1 % 2 )); then echo dense sparse; else echo sparse dense; fi; }
+
 order=1
 for ((r = 1; r <= ROUNDS; r++)); do
-  if (( r % 2 )); then variants=(dense sparse); else variants=(sparse dense); fi
-  for v in "${variants[@]}"; do
+  for v in $(in_order "$r"); do
     cache=$OUT/cache_${v}_$r
     for c in cold warm; do
       run=$OUT/${v}_${c}_$r
@@ -45,8 +47,7 @@ for ((r = 1; r <= ROUNDS; r++)); do
 done
 
 for ((r = 1; r <= ROUNDS; r++)); do
-  if (( r % 2 )); then variants=(dense sparse); else variants=(sparse dense); fi
-  for v in "${variants[@]}"; do
+  for v in $(in_order "$r"); do
     echo "cpu_compare_bench: youla bench, $v (round $r)" >&2
     "$PY" -m youla_train.cli bench --plant mjx --policy youla_mad,youla,residual_mlp,residual_lstm,mlp,lstm \
       --seeds 2 --batch 16 --epochs 10 --no-cache --model "${MODEL[$v]}" --out "$OUT/bench_${v}_$r.json" \
@@ -55,7 +56,7 @@ for ((r = 1; r <= ROUNDS; r++)); do
 done
 
 "$PY" - "$OUT" "${EXTRA[*]}" <<'PY'
-import json, pathlib, platform, sys
+import json, os, pathlib, platform, sys
 import importlib.metadata as md
 import jax
 out, extra = pathlib.Path(sys.argv[1]), sys.argv[2]
@@ -74,7 +75,7 @@ for meta in sorted(out.glob("*.meta"), key=lambda p: json.loads(p.read_text())["
 cpu = next((l.split(":", 1)[1].strip() for l in open("/proc/cpuinfo") if l.startswith("model name")), platform.processor())
 result = {"command": f"youla compare --plant mjx --quick --model MODEL --cache-dir CACHE {extra}".strip()
           + " (scripts/cpu_compare_bench.sh)",
-          "machine": f"{len(jax.devices())} device(s) {jax.devices()[0]}, {cpu}, {__import__('os').cpu_count()} cores",
+          "machine": f"{len(jax.devices())} device(s) {jax.devices()[0]}, {cpu}, {os.cpu_count()} cores",
           "versions": {p: md.version(p) for p in ("jax", "jaxlib", "mujoco-core", "mujoco-mjx", "optax", "equinox")}
           | {"python": platform.python_version()},
           "runs": runs}

@@ -281,10 +281,10 @@ def main(argv=None) -> int:
             lambda xk, uk: (plant.step(mx, xk, uk[None]),) * 2, x, u)[1]))(jnp.asarray(x0), jnp.asarray(us)))
 
     with dynamics.x64():  # float64, as MuJoCo C
-        ref = mjx_rollout(models.get("as_is") or variant(a.model, "as_is"))
+        trajs = {name: mjx_rollout(mj) for name, mj in models.items()}
+        ref = trajs["as_is"] if "as_is" in trajs else mjx_rollout(variant(a.model, "as_is"))
         for row in rows:
-            mj = models[row["variant"]]
-            xs = mjx_rollout(mj)
+            mj, xs = models[row["variant"]], trajs[row["variant"]]
             row["agreement"] = {"max_abs_vs_as_is": float(np.max(np.abs(xs - ref))),
                                 "max_abs_vs_mujoco_c": float(np.max(np.abs(xs - c_rollout(mj, x0, us))))}
     result = {"command": " ".join(sys.argv), "batch": a.batch, "reps": a.reps, "model": str(a.model),

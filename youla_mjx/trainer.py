@@ -527,12 +527,10 @@ def reference_program(problem: Problem, policies: Sequence, epoch: int) -> Calla
     return reference_losses
 
 
-def reference_losses(problem: Problem, policies: Sequence, epoch: int, program=None) -> np.ndarray:
+def reference_losses(problem: Problem, policies: Sequence, epoch: int) -> np.ndarray:
     """Loss of each of ``policies`` (no trained parameters) on each seed's training batch of ``epoch``;
-    shape ``(len(policies), S)``, float64. All of them in one loop per seed: :func:`reference_program`, or
-    ``program``, that program compiled already."""
-    f = program if program is not None else reference_program(problem, policies, epoch)
-    return np.asarray(f(), np.float64).T
+    shape ``(len(policies), S)``, float64. All of them in one loop per seed (:func:`reference_program`)."""
+    return np.asarray(reference_program(problem, policies, epoch)(), np.float64).T
 
 
 def lqr_losses(problem: Problem, epoch: int) -> np.ndarray:
@@ -694,8 +692,7 @@ class Prepared:
         with concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="youla-compile") as pool:
             chunk = (pool.submit(self.chunk_for(self.states).lower(self.states, jnp.int32(1)).compile)
                      if self.states else None)
-            refs = pool.submit(reference_program(self.problem, self._reference_policies(),
-                                                 self.problem.config.epochs - 1).lower().compile)
+            refs = pool.submit(self._reference_program().lower().compile)
             self.evaluate.lower(self.params(self.states)).compile()
             if chunk is not None:
                 chunk.result()
@@ -703,15 +700,18 @@ class Prepared:
         self.references = self.compute_references(program)
         self.prepare_s += time.perf_counter() - t0
 
-    def _reference_policies(self) -> list:
-        """u = K x, then every fixed class (its first seed's parameters: a fixed class has no trained ones)."""
-        return [REFERENCE(key=None)] + [eqx.combine(jax.tree.map(lambda a: a[0], self.fixed[n]), self.statics[n])
-                                        for n in self.fixed]
+    def _reference_program(self):
+        """:func:`reference_program` of u = K x, then every fixed class (its first seed's parameters: a fixed
+        class has no trained ones), on each seed's last training batch."""
+        policies = [REFERENCE(key=None)] + [eqx.combine(jax.tree.map(lambda a: a[0], self.fixed[n]),
+                                                        self.statics[n]) for n in self.fixed]
+        return reference_program(self.problem, policies, self.problem.config.epochs - 1)
 
     def compute_references(self, program=None) -> dict:
-        """:attr:`references`, from :func:`reference_program` compiled now, or ``program`` compiled already."""
-        losses = reference_losses(self.problem, self._reference_policies(), self.problem.config.epochs - 1,
-                                  program)
+        """:attr:`references`, from :meth:`_reference_program` compiled now, or ``program``, it compiled
+        already."""
+        f = program if program is not None else self._reference_program()
+        losses = np.asarray(f(), np.float64).T
         return {REFERENCE.name: losses[0], **dict(zip(self.fixed, losses[1:]))}
 
 
