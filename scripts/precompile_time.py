@@ -1,6 +1,7 @@
 """How long ``Prepared.precompile`` and its reference losses take in the README's main job, cold: runs
 ``youla compare --plant mjx --quick`` with an empty compilation cache of its own, prints the two times and
-stops before the first epoch (docs/benchmarks.md, "One program for every class of a compare").
+all of ``trainer.prepare``'s (``prepare_s``: building, tracing and compiling), and stops before the first
+epoch (docs/benchmarks.md, "One program for every class of a compare").
 
     python scripts/precompile_time.py [--cache-dir EMPTY_DIR] [--out RUN_DIR]
 """
@@ -40,6 +41,7 @@ def main(argv=None) -> int:
         t0 = time.perf_counter()
         precompile(self)
         times["precompile_s"] = time.perf_counter() - t0
+        times["prepare_s"] = self.prepare_s  # all of trainer.prepare's work: building, tracing, compiling
         raise SystemExit(0)
 
     trainer.Prepared.compute_references = timed_references

@@ -4,6 +4,7 @@ on changes the key; a damaged entry is replaced; what ``jax.export`` refuses run
 
 from __future__ import annotations
 
+import concurrent.futures
 import copy
 import json
 
@@ -104,13 +105,22 @@ def test_a_program_jax_export_refuses_runs_unchanged():
     np.testing.assert_array_equal(np.asarray(g(jnp.ones(2))), [2.0, 2.0])
 
 
-def test_prepared_training_from_the_store_equals_the_traced_run(cartpole, tmp_path):
+def test_prepared_training_from_the_store_equals_the_traced_run(cartpole, tmp_path, monkeypatch):
     """The trainer's chunk and evaluator through a file store: a second ``prepare`` reads both back, and the
-    run is bit-identical to one without a store."""
+    run is bit-identical to one without a store. ``precompile`` traces (and exports) the evaluator after
+    the chunk's compile went to the worker thread, so that the tracing overlaps the compile."""
     cfg = TrainConfig(policy="residual_mlp", preset="reference", seeds=2, epochs=4, batch=3, eval_batch=4,
                       eval_every=2, chunk=2, horizon_s=0.25, policy_kwargs=(("width", 8),))
     store = runio.ProgramFiles(tmp_path / "programs")
-    first = trainer.prepare(cfg, cartpole, store=store)
+    order, export, submit = [], aot.load_or_export, concurrent.futures.ThreadPoolExecutor.submit
+    monkeypatch.setattr(aot, "load_or_export", lambda *a, name, **kw: order.append(name) or export(*a, name=name, **kw))
+    monkeypatch.setattr(concurrent.futures.ThreadPoolExecutor, "submit",
+                        lambda self, *a: order.append("submit") or submit(self, *a))
+    first = trainer.prepare(cfg, cartpole, store=store, precompile=False)
+    assert first.programs == {} and order == []  # nothing traced before precompile
+    first.precompile()
+    assert order == ["train_chunk", "submit", "submit", "evaluate"], order  # chunk, references, evaluator
+    monkeypatch.undo()
     assert first.programs == {"train_chunk": "exported", "evaluate": "exported"}
     assert len(list((tmp_path / "programs").glob("*.jaxexport"))) == 2
     second = trainer.prepare(cfg, cartpole, store=store)

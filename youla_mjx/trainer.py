@@ -635,7 +635,8 @@ class Prepared:
 
     ``statics``: ``{policy: static part}`` of every class; ``fixed``: ``{policy: params}`` of the classes
     without parameters (nothing to train, ``not Policy.learnable``: ``lqr``); ``states``: ``{policy: initial TrainState}`` (placed) of
-    the others. ``evaluate`` evaluates every class in one program; :meth:`chunk_for` gives the one program
+    the others. ``evaluate`` evaluates every class in one program (through the store, if any, once
+    :meth:`evaluator` is called); :meth:`chunk_for` gives the one program
     that trains a set of classes (the set of all trained classes is made here; a resumed run whose classes
     stand at different epochs trains each set at one epoch apart). ``references``: ``{REFERENCE.name: LQR's loss on
     each seed's last training batch (the failure bar), policy: loss of each fixed class}``.
@@ -682,23 +683,32 @@ class Prepared:
         executables: the run's first calls only look them up) and compute the reference losses; the time is
         added to ``prepare_s``.
 
-        The chunk's XLA compile runs in a worker thread while this one traces, lowers and compiles the
-        evaluator: XLA compiles without Python's GIL, so the two overlap (docs/benchmarks.md, "One program
-        for every class of a compare"). Everything that traces stays in the calling thread, under its JAX
+        The chunk is traced first and its XLA compile runs in a worker thread while this one traces
+        (with a store: and exports), lowers and compiles the evaluator: XLA compiles without Python's GIL,
+        so the single-threaded tracing overlaps the compile (docs/benchmarks.md, "One program for every
+        class of a compare"). Everything that traces stays in the calling thread, under its JAX
         configuration (float64, matmul precision). The reference losses' program is lowered here too and
-        compiled by the worker after the chunk (on the CPU the chunk's compile ends before the evaluator's);
-        it runs after both compiles."""
+        compiled by the worker after the chunk; it runs after both compiles."""
         t0 = time.perf_counter()
         with concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="youla-compile") as pool:
             chunk = (pool.submit(self.chunk_for(self.states).lower(self.states, jnp.int32(1)).compile)
                      if self.states else None)
             refs = pool.submit(self._reference_program().lower().compile)
-            self.evaluate.lower(self.params(self.states)).compile()
+            self.evaluator().lower(self.params(self.states)).compile()
             if chunk is not None:
                 chunk.result()
             program = refs.result()
         self.references = self.compute_references(program)
         self.prepare_s += time.perf_counter() - t0
+
+    def evaluator(self):
+        """:attr:`evaluate`, through the store if any: exported from the traced program, or read back from
+        the store, at the first call (so :meth:`precompile` traces it while the chunk compiles)."""
+        if self.store is not None and "evaluate" not in self.programs:
+            self.evaluate, self.programs["evaluate"] = aot.load_or_export(
+                self.evaluate, (self.params(self.states),), store=self.store, name="evaluate",
+                description={**self.description(), "n_show": self.n_show})
+        return self.evaluate
 
     def _reference_program(self):
         """:func:`reference_program` of u = K x, then every fixed class (its first seed's parameters: a fixed
@@ -739,11 +749,6 @@ def prepare(configs: TrainConfig | Sequence[TrainConfig], model, *, n_show: int 
     states = {n: place(init_state(problem, p), plan) for n, p in trained.items()}
     prep = Prepared(configs, problem, n_show, statics, fixed, states, plan, store=store)
     prep.evaluate, prep.forms = make_evaluator(problem, statics, n_show)
-    params = prep.params(states)
-    if store is not None:
-        prep.evaluate, prep.programs["evaluate"] = aot.load_or_export(
-            prep.evaluate, (params,), store=store, name="evaluate",
-            description={**prep.description(), "n_show": n_show})
     prep.prepare_s = time.perf_counter() - t0
     if precompile:
         prep.precompile()
@@ -801,7 +806,7 @@ def train_classes(configs: Sequence[TrainConfig], model, *, progress_fn: Callabl
 
     def run_eval(record: Sequence[str]) -> dict:
         """Every class evaluated (one program); ``record``: the classes whose history takes it."""
-        out = jax.block_until_ready(prepared.evaluate(prepared.params(states)))
+        out = jax.block_until_ready(prepared.evaluator()(prepared.params(states)))
         recs = {}
         for n, o in out.items():
             certified, margin, map_margin, residual = certificate.verdict(
