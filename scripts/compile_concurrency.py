@@ -38,7 +38,9 @@ def main(argv=None) -> int:
     base = dataclasses.replace(cli.train_config(cli.CompareArgs(quick=True), names[0]), plant="mjx")
     model = app.load_model(None, base.analytic_model)
     prep = trainer.prepare(app.class_configs(app.resolved_config(base, model), names), model, precompile=False)
-    times = {"mode": a.mode, "device": str(jax.devices()[0]), "jax": jax.__version__}
+    from youla_train import bench_app
+
+    times = {"mode": a.mode, "device": bench_app.device_info()["device"], "jax": jax.__version__}
     t = time.perf_counter()
     lowered = {"chunk": prep.chunk_for(prep.states).lower(prep.states, jnp.int32(1))}
     times["chunk_trace_lower_s"] = time.perf_counter() - t
