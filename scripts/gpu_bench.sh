@@ -240,6 +240,8 @@ for s in sorted(w.glob("alone_*/summary.json")) + sorted(w.glob("joint_*/summary
     print(f"{s.parent.name}: app wall {d.get('wall_s', 0):.1f} s; " + ", ".join(
         f"{k} {v['final_loss']['mean']:.3f} ({v.get('wall_s', 0):.1f}s, prepared in {v.get('prepare_s', 0):.1f}s)"
         for k, v in d["policies"].items()))
+    if "prepare" in d:
+        print(f"{s.parent.name}: prepare " + ", ".join(f"{k} {v:.1f}" for k, v in d["prepare"].items()))
 PY
 grep -iE "command_buffer|while_loop|graph_min|graph_level" "$WORK/xla_help.log" > "$WORK/xla_flags_gpu.txt" 2>/dev/null
 pack

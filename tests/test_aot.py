@@ -121,6 +121,15 @@ def test_prepared_training_from_the_store_equals_the_traced_run(cartpole, tmp_pa
     first.precompile()
     assert order == ["train_chunk", "submit", "submit", "evaluate"], order  # chunk, references, evaluator
     monkeypatch.undo()
+    # the stages of this thread follow each other and add up to prepare_s; the worker's compiles lie in the
+    # time from the chunk's lowering to the end of the wait for them (to within a thread switch)
+    t = first.timings
+    here = ["build_s", "trace_chunk_s", "trace_references_s", "trace_evaluator_s", "compile_evaluator_s",
+            "wait_compiles_s", "references_s"]
+    assert set(t) == {*here, "compile_chunk_s", "compile_references_s"} and min(t.values()) >= 0, t
+    assert sum(t[k] for k in here) == pytest.approx(first.prepare_s, rel=0.01, abs=0.05), (t, first.prepare_s)
+    window = sum(t[k] for k in here[2:6])
+    assert 0 < t["compile_chunk_s"] and t["compile_chunk_s"] + t["compile_references_s"] <= window + 0.5, t
     assert first.programs == {"train_chunk": "exported", "evaluate": "exported"}
     assert len(list((tmp_path / "programs").glob("*.jaxexport"))) == 2
     second = trainer.prepare(cfg, cartpole, store=store)

@@ -438,13 +438,19 @@ def test_progress_in_a_log_is_whole_lines(capsys):
 def test_a_second_run_reads_its_traced_programs_from_the_cache(capsys, tmp_path):
     """With the persistent cache on (the default), the traced chunk and evaluator are kept beside it
     (``<cache>/youla_programs``): a second run of the same config reads them back, with the same results."""
-    argv = [a for a in TINY if a != "--no-cache"] + ["--cache-dir", str(tmp_path / "cache")]
+    argv = [a for a in TINY if a not in ("--no-cache", "--quiet")] + ["--cache-dir", str(tmp_path / "cache")]
     runs = []
     for name in ("first", "second"):
         code, _, err = run_main(capsys, ["train", "--policy", "mlp", *argv, "--no-recording", "--out",
                                          str(tmp_path / name)])
         assert code == 0, err
-        runs.append(json.loads((tmp_path / name / "summary.json").read_text())["policies"]["mlp"])
+        summary = json.loads((tmp_path / name / "summary.json").read_text())
+        runs.append(summary["policies"]["mlp"])
+        # where the preparation's time went: in summary.json and in one line on stderr
+        assert summary["prepare"]["prepare_s"] == runs[-1]["prepare_s"]
+        assert summary["prepare"]["trace_chunk_s"] > 0 and summary["prepare"]["compile_chunk_s"] > 0
+        line = f"youla: prepared in {summary['prepare']['prepare_s']:.1f} s: building "
+        assert [m for m in err.splitlines() if m.startswith(line)], err
     assert runs[0]["programs"] == {"train_chunk": "exported", "evaluate": "exported"}
     assert runs[1]["programs"] == {"train_chunk": "loaded", "evaluate": "loaded"}
     assert len(list((tmp_path / "cache" / "youla_programs").glob("*.jaxexport"))) == 2

@@ -248,6 +248,9 @@ def _run_classes(configs, cartpole, out: Path, lock, *, run_config, recording_op
                           f"of them{': up to minutes the first time, seconds once it is cached)' if store else ')'}",
                           file=sys.stderr, flush=True)
                 prepared.precompile()
+                if not quiet:
+                    print(f"youla: {prepare_line(prepared.prepare_s, prepared.timings)}", file=sys.stderr, flush=True)
+            summary["prepare"] = {"prepare_s": prepared.prepare_s, **prepared.timings}
             intr.idle = False
             results = train_all(prepared, cartpole, out, recording, intr, quiet=quiet)
         if results is None:  # interrupted: every class checkpointed at the same epoch
@@ -281,6 +284,17 @@ def _run_classes(configs, cartpole, out: Path, lock, *, run_config, recording_op
     save_rollouts(out / "rollouts.npz", rollouts)
     make_figures(out, summary, rollouts, cartpole)
     return summary
+
+
+def prepare_line(total: float, t: dict) -> str:
+    """One line of where ``trainer.Prepared.precompile``'s time went (``t``: its ``timings``)."""
+    tracing = sum(t.get(k, 0.0) for k in ("trace_chunk_s", "trace_references_s", "trace_evaluator_s"))
+    beside = [f"{name} ({t[k]:.1f} s)" for name, k in (("the chunk's", "compile_chunk_s"),
+                                                     ("the references'", "compile_references_s")) if k in t]
+    return (f"prepared in {total:.1f} s: building {t.get('build_s', 0.0):.1f} s, tracing {tracing:.1f} s, "
+            f"compiling the evaluator {t.get('compile_evaluator_s', 0.0):.1f} s, then waiting "
+            f"{t.get('wait_compiles_s', 0.0):.1f} s for {' and '.join(beside)} compile{'s' * (len(beside) > 1)} in a "
+            "second thread")
 
 
 def on_lead(fn, failure: str):

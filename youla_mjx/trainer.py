@@ -653,6 +653,7 @@ class Prepared:
     forms: dict = dataclasses.field(default_factory=dict)
     references: dict | None = None
     prepare_s: float = 0.0
+    timings: dict = dataclasses.field(default_factory=dict)  # {stage: seconds}: see :meth:`precompile`
     programs: dict = dataclasses.field(default_factory=dict)  # {program: how aot.load_or_export made it}
     store: "aot.ProgramStore | None" = None
     _chunks: dict = dataclasses.field(default_factory=dict)
@@ -688,17 +689,40 @@ class Prepared:
         so the single-threaded tracing overlaps the compile (docs/benchmarks.md, "One program for every
         class of a compare"). Everything that traces stays in the calling thread, under its JAX
         configuration (float64, matmul precision). The reference losses' program is lowered here too and
-        compiled by the worker after the chunk; it runs after both compiles."""
+        compiled by the worker after the chunk; it runs after both compiles.
+
+        :attr:`timings` gets the wall time of each stage, in seconds: ``build_s`` (:func:`prepare`: problem,
+        initial parameters and states), ``trace_chunk_s``, ``trace_references_s`` and ``trace_evaluator_s``
+        (tracing and lowering; with a store also exporting, or reading back), ``compile_evaluator_s``,
+        ``wait_compiles_s`` (this thread waiting for the worker after that) and ``references_s`` (running
+        the reference program) follow each other in this thread and add up to ``prepare_s``;
+        ``compile_chunk_s`` and ``compile_references_s`` are the worker's compiles, which overlap them."""
         t0 = time.perf_counter()
+        timings = self.timings
+
+        def timed(key, fn):
+            t = time.perf_counter()
+            out = fn()
+            timings[key] = time.perf_counter() - t
+            return out
+
         with concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="youla-compile") as pool:
-            chunk = (pool.submit(self.chunk_for(self.states).lower(self.states, jnp.int32(1)).compile)
-                     if self.states else None)
-            refs = pool.submit(self._reference_program().lower().compile)
-            self.evaluator().lower(self.params(self.states)).compile()
-            if chunk is not None:
-                chunk.result()
-            program = refs.result()
-        self.references = self.compute_references(program)
+            chunk = None
+            if self.states:
+                lowered = timed("trace_chunk_s", lambda: self.chunk_for(self.states).lower(self.states, jnp.int32(1)))
+                chunk = pool.submit(timed, "compile_chunk_s", lowered.compile)
+            lowered_refs = timed("trace_references_s", lambda: self._reference_program().lower())
+            refs = pool.submit(timed, "compile_references_s", lowered_refs.compile)
+            lowered = timed("trace_evaluator_s", lambda: self.evaluator().lower(self.params(self.states)))
+            timed("compile_evaluator_s", lowered.compile)
+
+            def wait():
+                if chunk is not None:
+                    chunk.result()
+                return refs.result()
+
+            program = timed("wait_compiles_s", wait)
+        self.references = timed("references_s", lambda: self.compute_references(program))
         self.prepare_s += time.perf_counter() - t0
 
     def evaluator(self):
@@ -749,7 +773,7 @@ def prepare(configs: TrainConfig | Sequence[TrainConfig], model, *, n_show: int 
     states = {n: place(init_state(problem, p), plan) for n, p in trained.items()}
     prep = Prepared(configs, problem, n_show, statics, fixed, states, plan, store=store)
     prep.evaluate, prep.forms = make_evaluator(problem, statics, n_show)
-    prep.prepare_s = time.perf_counter() - t0
+    prep.prepare_s = prep.timings["build_s"] = time.perf_counter() - t0
     if precompile:
         prep.precompile()
     return prep
