@@ -106,8 +106,8 @@ def test_a_program_jax_export_refuses_runs_unchanged():
 
 
 def test_prepared_training_from_the_store_equals_the_traced_run(cartpole, tmp_path, monkeypatch):
-    """The trainer's chunk and evaluator through a file store: a second ``prepare`` reads both back, and the
-    run is bit-identical to one without a store. ``precompile`` traces (and exports) the evaluator after
+    """The trainer's chunk, reference losses and evaluator through a file store: a second ``prepare`` reads
+    all three back, and the run is bit-identical to one without a store. ``precompile`` traces (and exports) the evaluator after
     the chunk's compile went to the worker thread, so that the tracing overlaps the compile."""
     cfg = TrainConfig(policy="residual_mlp", preset="reference", seeds=2, epochs=4, batch=3, eval_batch=4,
                       eval_every=2, chunk=2, horizon_s=0.25, policy_kwargs=(("width", 8),))
@@ -119,7 +119,7 @@ def test_prepared_training_from_the_store_equals_the_traced_run(cartpole, tmp_pa
     first = trainer.prepare(cfg, cartpole, store=store, precompile=False)
     assert first.programs == {} and order == []  # nothing traced before precompile
     first.precompile()
-    assert order == ["train_chunk", "submit", "submit", "evaluate"], order  # chunk, references, evaluator
+    assert order == ["train_chunk", "submit", "references", "submit", "evaluate"], order
     monkeypatch.undo()
     # the stages of this thread follow each other and add up to prepare_s; the worker's compiles lie in the
     # time from the chunk's lowering to the end of the wait for them (to within a thread switch)
@@ -130,10 +130,10 @@ def test_prepared_training_from_the_store_equals_the_traced_run(cartpole, tmp_pa
     assert sum(t[k] for k in here) == pytest.approx(first.prepare_s, rel=0.01, abs=0.05), (t, first.prepare_s)
     window = sum(t[k] for k in here[2:6])
     assert 0 < t["compile_chunk_s"] and t["compile_chunk_s"] + t["compile_references_s"] <= window + 0.5, t
-    assert first.programs == {"train_chunk": "exported", "evaluate": "exported"}
-    assert len(list((tmp_path / "programs").glob("*.jaxexport"))) == 2
+    assert first.programs == {"train_chunk": "exported", "references": "exported", "evaluate": "exported"}
+    assert len(list((tmp_path / "programs").glob("*.jaxexport"))) == 3
     second = trainer.prepare(cfg, cartpole, store=store)
-    assert second.programs == {"train_chunk": "loaded", "evaluate": "loaded"}
+    assert second.programs == {"train_chunk": "loaded", "references": "loaded", "evaluate": "loaded"}
     with CompileLog() as log:  # prepare compiled both; three chunks and two evaluations reuse them
         res = trainer.train(cfg, cartpole, prepared=second)
     assert not [m for m in log.messages if "jit(program)" in m], log.messages

@@ -451,9 +451,9 @@ def test_a_second_run_reads_its_traced_programs_from_the_cache(capsys, tmp_path)
         assert summary["prepare"]["trace_chunk_s"] > 0 and summary["prepare"]["compile_chunk_s"] > 0
         line = f"youla: prepared in {summary['prepare']['prepare_s']:.1f} s: building "
         assert [m for m in err.splitlines() if m.startswith(line)], err
-    assert runs[0]["programs"] == {"train_chunk": "exported", "evaluate": "exported"}
-    assert runs[1]["programs"] == {"train_chunk": "loaded", "evaluate": "loaded"}
-    assert len(list((tmp_path / "cache" / "youla_programs").glob("*.jaxexport"))) == 2
+    assert runs[0]["programs"] == {"train_chunk": "exported", "references": "exported", "evaluate": "exported"}
+    assert runs[1]["programs"] == {"train_chunk": "loaded", "references": "loaded", "evaluate": "loaded"}
+    assert len(list((tmp_path / "cache" / "youla_programs").glob("*.jaxexport"))) == 3
     assert [s["loss_curve"] for s in runs[0]["seeds"]] == [s["loss_curve"] for s in runs[1]["seeds"]]
 
 

@@ -135,7 +135,7 @@ def test_a_second_run_reads_its_programs_from_each_process_store(tmp_path):
     first = run("first")
     shutil.rmtree(tmp_path / "cache1" / "youla_programs")  # process 1 traces again, process 0 reads
     second = run("second")
-    assert first["programs"] == {"train_chunk": "exported", "evaluate": "exported"}
-    assert second["programs"] == {"train_chunk": "loaded", "evaluate": "loaded"}
-    assert len(list((tmp_path / "cache1" / "youla_programs").glob("*.jaxexport"))) == 2
+    assert first["programs"] == {"train_chunk": "exported", "references": "exported", "evaluate": "exported"}
+    assert second["programs"] == {"train_chunk": "loaded", "references": "loaded", "evaluate": "loaded"}
+    assert len(list((tmp_path / "cache1" / "youla_programs").glob("*.jaxexport"))) == 3
     assert [s["final_loss"] for s in second["seeds"]] == [s["final_loss"] for s in first["seeds"]]

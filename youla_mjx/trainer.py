@@ -736,10 +736,15 @@ class Prepared:
 
     def _reference_program(self):
         """:func:`reference_program` of u = K x, then every fixed class (its first seed's parameters: a fixed
-        class has no trained ones), on each seed's last training batch."""
+        class has no trained ones), on each seed's last training batch; through the store if any (the
+        configs determine all of it: the classes, their initial parameters, the batch)."""
         policies = [REFERENCE(key=None)] + [eqx.combine(jax.tree.map(lambda a: a[0], self.fixed[n]),
                                                         self.statics[n]) for n in self.fixed]
-        return reference_program(self.problem, policies, self.problem.config.epochs - 1)
+        fn = reference_program(self.problem, policies, self.problem.config.epochs - 1)
+        if self.store is not None:
+            fn, self.programs["references"] = aot.load_or_export(fn, (), store=self.store, name="references",
+                                                                 description=self.description())
+        return fn
 
     def compute_references(self, program=None) -> dict:
         """:attr:`references`, from :meth:`_reference_program` compiled now, or ``program``, it compiled
