@@ -1,11 +1,12 @@
 """Whether two XLA compiles at once beat one after the other: lowers the README's main job's three programs
 (``youla compare --plant mjx --quick``: the training chunk, the evaluator, the reference losses) and
 compiles them either one after the other (``seq``) or as ``Prepared.precompile`` does, the chunk and then
-the references in a worker thread while this one compiles the evaluator (``overlap``). Each mode runs in a
-fresh process (JAX keeps what a process compiled), without the persistent cache; prints and writes JSON
-(docs/benchmarks.md, "One program for every class of a compare").
+the references in a worker thread while this one compiles the evaluator (``overlap``); ``trace`` only
+lowers them (their tracing times). Each mode runs in a fresh process (JAX keeps what a process compiled),
+without the persistent cache or a program store; prints and writes JSON (docs/benchmarks.md, "One program
+for every class of a compare").
 
-    python scripts/compile_concurrency.py --mode seq|overlap [--out FILE.json]
+    python scripts/compile_concurrency.py --mode seq|overlap|trace [--out FILE.json]
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ from pathlib import Path
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--mode", choices=("seq", "overlap"), required=True)
+    ap.add_argument("--mode", choices=("seq", "overlap", "trace"), required=True)
     ap.add_argument("--out", type=Path, help="JSON file for the times (new)")
     a = ap.parse_args(argv)
     if a.out is not None and a.out.exists():
@@ -47,7 +48,9 @@ def main(argv=None) -> int:
     t = time.perf_counter()
     lowered["evaluate"] = prep.evaluate.lower(prep.params(prep.states))
     times["evaluate_trace_lower_s"] = time.perf_counter() - t
+    t = time.perf_counter()
     lowered["references"] = prep._reference_program().lower()
+    times["references_trace_lower_s"] = time.perf_counter() - t
 
     def timed(name):
         t0 = time.perf_counter()
@@ -58,13 +61,14 @@ def main(argv=None) -> int:
     if a.mode == "seq":
         for name in ("evaluate", "chunk", "references"):
             timed(name)
-    else:
+    elif a.mode == "overlap":
         with concurrent.futures.ThreadPoolExecutor(1) as pool:
             later = [pool.submit(timed, "chunk"), pool.submit(timed, "references")]
             timed("evaluate")
             for f in later:
                 f.result()
-    times["compiles_wall_s"] = time.perf_counter() - t
+    if a.mode != "trace":
+        times["compiles_wall_s"] = time.perf_counter() - t
     print(", ".join(f"{k} {v:.1f}" if isinstance(v, float) else f"{k} {v}" for k, v in times.items()))
     if a.out is not None:
         a.out.write_text(json.dumps({"command": "python scripts/compile_concurrency.py " + " ".join(argv or sys.argv[1:]),

@@ -329,6 +329,16 @@ class Problem:
             return trs, self.kinematic_model, None
         return trs, kin, p_axes
 
+    def _per_rollout(self, fn, trs, kin, k_axes):
+        """``fn(x, u, m)`` of one rollout, for every rollout of every class in one vmap (traced once, not once
+        per class: the tip's MJX kinematics is most of a cost's trace), as a pytree of (len(trs), B) arrays
+        (class, rollout)."""
+        C, B = len(trs), trs[0].x.shape[0]
+        kin = kin if k_axes is None else plant_lib.concat_variants([kin] * C, k_axes)
+        out = jax.vmap(fn, in_axes=(0, 0, k_axes))(jnp.concatenate([tr.x for tr in trs]),
+                                                   jnp.concatenate([tr.u for tr in trs]), kin)
+        return jax.tree.map(lambda a: a.reshape((C, B) + a.shape[1:]), out)
+
     def tip_fn(self, kin):
         """x -> the tip's (x, z) [m] on the kinematic model ``kin`` (``youla_mjx.kinematics.Tip``)."""
         return lambda x: self.tip(kin, x)
@@ -338,9 +348,9 @@ class Problem:
         gamma_T = 0); shape (len(policies),). All rollouts run in one loop (``rollout.rollouts``)."""
         trs, kin, k_axes = self._joint(policies, x0s, pparams, p_axes, self.n_steps, remat=self.config.remat)
         dt = self.plant.dt
-        cost_fn = jax.vmap(lambda x, u, m: cost.trajectory_cost(x, u, dt, self.task, self.tip_fn(m), self.weights),
-                           in_axes=(0, 0, k_axes))
-        return jnp.stack([jnp.mean(cost_fn(tr.x, tr.u, kin)) for tr in trs])
+        costs = self._per_rollout(lambda x, u, m: cost.trajectory_cost(x, u, dt, self.task, self.tip_fn(m),
+                                                                       self.weights), trs, kin, k_axes)
+        return jnp.mean(costs, axis=1)
 
     def batch_loss(self, policy, x0s, pparams, p_axes=None):
         """:meth:`batch_losses` of one policy (a scalar)."""
@@ -369,9 +379,10 @@ class Problem:
             c = cost.trajectory_cost(x[:N + 1], u[:N], dt, self.task, tip, self.weights)
             return c, cost.collision_metrics(x, self.task, tip, dt), cost.reached_goal(x, dt)
 
+        cs, cols, goals = self._per_rollout(one, trs, kin, k_axes)
         out = []
-        for tr in trs:
-            c, col, goal = jax.vmap(one, in_axes=(0, 0, k_axes))(tr.x, tr.u, kin)
+        for i, tr in enumerate(trs):
+            c, col, goal = cs[i], jax.tree.map(lambda a: a[i], cols), goals[i]
             metrics = {"cost": jnp.mean(c), "collision_rate": jnp.mean(col["collided"]),
                        "start_inside_rate": jnp.mean(col["started_inside"]),
                        "time_inside": jnp.mean(col["time_inside"]),
