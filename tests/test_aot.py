@@ -107,8 +107,9 @@ def test_a_program_jax_export_refuses_runs_unchanged():
 
 def test_prepared_training_from_the_store_equals_the_traced_run(cartpole, tmp_path, monkeypatch):
     """The trainer's chunk, reference losses and evaluator through a file store: a second ``prepare`` reads
-    all three back, and the run is bit-identical to one without a store. ``precompile`` traces (and exports) the evaluator after
-    the chunk's compile went to the worker thread, so that the tracing overlaps the compile."""
+    all three back, and the run is bit-identical to one without a store. ``precompile`` traces (and exports)
+    the evaluator after the chunk's compile went to the worker thread, so that the tracing overlaps the
+    compile."""
     cfg = TrainConfig(policy="residual_mlp", preset="reference", seeds=2, epochs=4, batch=3, eval_batch=4,
                       eval_every=2, chunk=2, horizon_s=0.25, policy_kwargs=(("width", 8),))
     store = runio.ProgramFiles(tmp_path / "programs")

@@ -436,8 +436,9 @@ def test_progress_in_a_log_is_whole_lines(capsys):
 
 
 def test_a_second_run_reads_its_traced_programs_from_the_cache(capsys, tmp_path):
-    """With the persistent cache on (the default), the traced chunk and evaluator are kept beside it
-    (``<cache>/youla_programs``): a second run of the same config reads them back, with the same results."""
+    """With the persistent cache on (the default), the traced chunk, reference losses and evaluator are kept
+    beside it (``<cache>/youla_programs``): a second run of the same config reads them back, with the same
+    results; both runs say where their preparation's time went."""
     argv = [a for a in TINY if a not in ("--no-cache", "--quiet")] + ["--cache-dir", str(tmp_path / "cache")]
     runs = []
     for name in ("first", "second"):
