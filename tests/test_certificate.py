@@ -12,6 +12,7 @@ are few (~20 s each on CPU) and their compiled functions are shared through modu
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import equinox as eqx
@@ -496,6 +497,65 @@ def test_resolve_form(cartpole, ctx, analytic_plants, mjx_plant):
     with pytest.raises(ValueError, match="LSTM state in the loop"):
         _, static = eqx.partition(make_policy("lstm", key=jax.random.PRNGKey(0)), eqx.is_inexact_array)
         certificate.jacobian_fn(static, ctx, analytic_plants["continuous"], form="continuous")
+
+
+STACKED = ("youla_mad", "residual_mlp", "lstm", "lqr")  # exogenous LSTM block; u* != 0; LSTM in the loop; no leaves
+
+
+def _loop_jacobians(pol, ctx, plant, params):
+    """The sampled-form ``(J, residual, exo_J)`` of one closed loop, straight through the true plant: one
+    ``jax.jacfwd`` of the whole one-step map per block and the map called again for the residual (the
+    reference for :func:`certificate.jacobians_stacked`, which linearizes the plant once for all loops and
+    takes each Jacobian and value from one pass)."""
+    nx, nc, nd = ctx.K.shape[-1], pol.n_cont, pol.n_disc
+    in_loop = pol.disc_in_loop and nd > 0
+    d_star = certificate._fixed_point_disc(pol, jnp.zeros(nx), nd, jnp.float64)
+
+    def step(z, d):
+        d = z[nx + nc:] if in_loop else d
+        (x1, c1, d1), _ = closed_loop_step(pol, ctx, plant, params, (z[:nx], z[nx:nx + nc], d))
+        return jnp.concatenate([x1, c1] + ([d1] if in_loop else [])), d1
+
+    z_star = jnp.concatenate([jnp.zeros(nx + nc)] + ([d_star] if in_loop else []))
+    J = jax.jacfwd(lambda z: step(z, d_star)[0])(z_star)
+    exo = jax.jacfwd(lambda d: step(z_star, d)[1])(d_star) if nd and not in_loop else jnp.zeros((0, 0))
+    return J, step(z_star, d_star)[0] - z_star, exo
+
+
+@pytest.mark.parametrize("which", ["linearized", "as_is", pytest.param("mjx", marks=pytest.mark.slow)])
+def test_stacked_jacobians_equal_each_loop_on_its_own(which, cartpole, ctx, mjx_plant, analytic_plants):
+    """``jacobians_stacked`` of four classes x two seeds (scaled wild draws: a biased residual, so u* != 0 and
+    the residual is not zero) equals every loop's Jacobian, residual and exogenous LSTM block taken on its
+    own straight through the true plant, in float64. A plant that does not run the observer's code (MJX;
+    "linearized": the analytic sampled plant flagged so, which takes MJX's path at a fraction of its compile)
+    is linearized once, vmapped over all eight (class, seed) pairs, and each loop's Jacobian is taken through
+    that linearization; "as_is": the analytic plant, differentiated as it is. The MJX case compiles for
+    ~2.5 minutes on the 2-core CPU (slow)."""
+    plant, params = {"mjx": mjx_plant, "as_is": (analytic_plants["sampled"], cartpole.phys),
+                     "linearized": (dataclasses.replace(analytic_plants["sampled"], runs_model_code=False),
+                                    cartpole.phys)}[which]
+    n = 2
+    draws = [draw(name, n, 50 + k, "scaled") for k, name in enumerate(STACKED)]
+    arrays, statics = [a for a, _ in draws], [st for _, st in draws]
+    assert not jax.tree.leaves(arrays[-1])  # lqr: the same policy n times
+
+    @jax.jit
+    def both(arrays):
+        got = certificate.jacobians_stacked(arrays, statics, ctx, plant, params, ["sampled"] * len(STACKED), n)
+        want = [jax.vmap(lambda a, st=st: _loop_jacobians(eqx.combine(a, st), ctx, plant, params))(ar)
+                if jax.tree.leaves(ar) else jax.tree.map(lambda v: jnp.stack([v] * n),
+                                                         _loop_jacobians(eqx.combine(ar, st), ctx, plant, params))
+                for ar, st in zip(arrays, statics)]
+        return got, want
+
+    got, want = both(arrays)
+    for name, g, w in zip(STACKED, got, want):
+        for part, a, b in zip(("J", "residual", "exo"), g, w):
+            assert a.shape == b.shape and a.shape[0] == n, (name, part, a.shape, b.shape)
+            np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-12 * max(1.0, float(np.max(np.abs(b), initial=0))),
+                                       err_msg=f"{name} {part}")
+    assert float(np.max(np.abs(got[1][1]))) > 1e-3   # the biased residual is off the origin: u* != 0 was used
+    assert got[0][2].shape[-1] > 0 and got[2][2].shape[-1] == 0  # youla_mad's exogenous block; lstm's in the loop
 
 
 def test_lqr_certificate_is_the_linear_design(cartpole, ctx, analytic_plants, lqr_margin):

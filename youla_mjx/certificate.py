@@ -106,10 +106,23 @@ class _Linearized:
 
 def _linearize_plant(plant, params, x_star, u_star, form: str):
     """``(f0, Px, Pu, x*, u*)``: the plant's step (sampled) or vector field (continuous) and its Jacobians in x
-    and u at (x*, u*); forward mode, n_x + n_u tangents."""
+    and u at (x*, u*); forward mode, n_x + n_u tangents, the value from the same pass (:func:`_jac_and_value`)."""
     fn = plant.vector_field if form == "continuous" else plant.step
-    px, pu = jax.jacfwd(fn, argnums=(1, 2))(params, x_star, u_star)
-    return fn(params, x_star, u_star), px, pu, x_star, u_star
+    (px, pu), f0 = _jac_and_value(lambda x, u: fn(params, x, u), (0, 1))(x_star, u_star)
+    return f0, px, pu, x_star, u_star
+
+
+def _jac_and_value(fn, argnums=0):
+    """``(jacfwd(fn, argnums), fn)`` of the same arguments, from one forward-mode pass: the value is the
+    pass's primal (``has_aux``). A second, separate call of ``fn`` for the value would trace and compile all of
+    it once more: XLA does not merge it with the tangents' batched pass, and on the MJX plant ``fn`` is the
+    whole pipeline."""
+
+    def value_twice(*args):
+        y = fn(*args)
+        return y, y
+
+    return jax.jacfwd(value_twice, argnums=argnums, has_aux=True)
 
 
 def _equilibrium(policy: Policy, ctx: Context):
@@ -140,7 +153,8 @@ def _jacobians_at(policy: Policy, ctx: Context, plant, params, form: str, disc_s
 
         z_star = jnp.zeros((nx + nc,), dtype)
         exo = jax.jacfwd(lambda d: policy.update_disc(d, x0))(disc_star) if nd else no_exo
-        return jax.jacfwd(F)(z_star), F(z_star), exo
+        J, F_star = _jac_and_value(F)(z_star)
+        return J, F_star, exo
 
     def step(z, d_exo):
         x, c = z[:nx], z[nx:nx + nc]
@@ -149,19 +163,34 @@ def _jacobians_at(policy: Policy, ctx: Context, plant, params, form: str, disc_s
         return jnp.concatenate([x1, c1] + ([d1] if in_loop else [])), d1
 
     z_star = jnp.concatenate([x0, jnp.zeros((nc,), dtype)] + ([disc_star] if in_loop else []))
-    J = jax.jacfwd(lambda z: step(z, disc_star)[0])(z_star)
-    exo = jax.jacfwd(lambda d: step(z_star, d)[1])(disc_star) if (nd and not in_loop) else no_exo
-    return J, step(z_star, disc_star)[0] - z_star, exo
+    if nd and not in_loop:  # the exogenous LSTM block d -> d1 from the same pass as the verdict block z -> z1
+        ((J, _), (_, exo)), (z1, _) = _jac_and_value(step, (0, 1))(z_star, disc_star)
+    else:
+        (J, _), (z1, _) = _jac_and_value(lambda z: step(z, disc_star))(z_star)
+        exo = no_exo
+    return J, z1 - z_star, exo
 
 
-def jacobians_many(policies: Sequence[Policy], ctx: Context, plant, params, forms: Sequence[str]) -> list:
-    """:func:`jacobians` of several policies on one true plant. A plant other than the analytic model (MJX)
-    meets the loop once per step (its sampled-data step at (x*, u*)), so it is linearized once for all of them (one batched forward-mode pass at every policy's (x*, u*)) and each closed loop's Jacobian is
-    taken through that linearization (:class:`_Linearized`): on the MJX plant, one small Jacobian of
-    ``mjx.step`` (n_x + n_u tangents per policy) instead of one per policy with as many tangents as the loop has
+def jacobians_stacked(arrays: Sequence, statics: Sequence, ctx: Context, plant, params, forms: Sequence[str],
+                      n: int) -> list:
+    """:func:`jacobians` of several classes, each with ``n`` parameter sets (seeds) on one true plant: class i
+    is ``eqx.combine(a, statics[i])`` for the slices ``a`` of ``arrays[i]`` along their leading axis of ``n``
+    (a class without array leaves is the same policy ``n`` times). Returns one ``(J, residual, exo_J)`` per
+    class, each with that leading axis.
+
+    A plant other than the analytic model (MJX) meets the loop once per step (its sampled-data step at
+    (x*, u*)), so it is linearized once for all of them: one forward-mode pass, vmapped over every (class,
+    seed) pair's (x*, u*) at once -- one batching level, not one for the seeds and another for the classes:
+    every level is one more pass over the MJX pipeline's Jacobian when it is traced -- and each closed loop's
+    Jacobian is taken through that linearization (:class:`_Linearized`): on the MJX plant, one small Jacobian
+    of ``mjx.step`` (n_x + n_u tangents per pair) instead of one per pair with as many tangents as the loop has
     states."""
-    eqs = [_equilibrium(p, ctx) for p in policies]
-    out = [None] * len(policies)
+
+    def over(fn, *trees):  # fn mapped over the leading axis of n (a class may have no leaf to map)
+        return jax.vmap(lambda _, *t: fn(*t))(jnp.arange(n), *trees)
+
+    eqs = [over(lambda a, st=st: _equilibrium(eqx.combine(a, st), ctx), ar) for ar, st in zip(arrays, statics)]
+    out = [None] * len(statics)
     linear = _Linearized(plant.dt, plant.continuous, plant.name)
     for form in dict.fromkeys(forms):
         idx = [i for i, f in enumerate(forms) if f == form]
@@ -171,12 +200,15 @@ def jacobians_many(policies: Sequence[Policy], ctx: Context, plant, params, form
             # one-step map of the RK4 neural ODE meets the plant at four stages, off (x*, u*) when the origin
             # is no equilibrium.
             for i in idx:
-                out[i] = _jacobians_at(policies[i], ctx, plant, params, form, eqs[i][1])
+                out[i] = over(lambda a, d, i=i: _jacobians_at(eqx.combine(a, statics[i]), ctx, plant, params, form,
+                                                              d), arrays[i], eqs[i][1])
             continue
-        u_stars = jnp.stack([eqs[i][2] for i in idx])
-        batch = jax.vmap(lambda u: _linearize_plant(plant, params, eqs[idx[0]][0], u, form))(u_stars)
+        u_stars = jnp.concatenate([eqs[i][2] for i in idx])  # (len(idx) * n, n_u): class-major
+        batch = jax.vmap(lambda u: _linearize_plant(plant, params, eqs[idx[0]][0][0], u, form))(u_stars)
         for k, i in enumerate(idx):
-            out[i] = _jacobians_at(policies[i], ctx, linear, jax.tree.map(lambda a: a[k], batch), form, eqs[i][1])
+            lin = jax.tree.map(lambda a: a[k * n:(k + 1) * n], batch)
+            out[i] = over(lambda a, li, d, i=i: _jacobians_at(eqx.combine(a, statics[i]), ctx, linear, li, form, d),
+                          arrays[i], lin, eqs[i][1])
     return out
 
 
@@ -185,9 +217,11 @@ def jacobians(policy: Policy, ctx: Context, plant, params, form: str):
 
     Returns ``(J, residual, exo_J)``: ``J`` the verdict block (n_z, n_z); ``residual`` F(z*) (continuous) or
     z+ - z* (sampled) on the verdict block; ``exo_J`` the exogenous LSTM block's Jacobian ((0, 0) if none).
-    The true plant enters through its linearization at the equilibrium (:func:`jacobians_many`).
+    The true plant enters through its linearization at the equilibrium (:func:`jacobians_stacked`).
     """
-    return jacobians_many([policy], ctx, plant, params, [form])[0]
+    arrays, static = eqx.partition(policy, eqx.is_array)
+    out = jacobians_stacked([jax.tree.map(lambda a: a[None], arrays)], [static], ctx, plant, params, [form], 1)
+    return jax.tree.map(lambda a: a[0], out[0])
 
 
 _jacobians_jit = eqx.filter_jit(jacobians)

@@ -12,7 +12,7 @@ or another MJCF altogether (the structural variant ``models/cartpole_rigid_pole.
 For every (variant, seed) one compiled program computes, on the held-out initial states of the run
 (``Problem.eval_x0``, rollouts of ``goal_factor`` x the training horizon):
 
-* the certificate of the *true* closed loop (:func:`youla_mjx.certificate.jacobians_many`, sampled form, the
+* the certificate of the *true* closed loop (:func:`youla_mjx.certificate.jacobians_stacked`, sampled form, the
   variant model as plant parameters; eigenvalues on the host, :func:`youla_mjx.certificate.verdict`): ``stability_margin`` = log(spectral radius of the one-step map)/dt
   [1/s], negative is stable; ``certified`` = margin < 0 and the origin is an equilibrium of the loop
   (residual <= ``certificate.EQUILIBRIUM_TOL``);
@@ -254,16 +254,17 @@ class Sweep:
         ctx = self.problem.ctx if observer is None else Context(observer[0], observer[1], self.problem.ctx.dt)
 
         def seed(ps, s):
-            policies = [eqx.combine(ps[n], self.statics[n]) for n in names]
-            jacs = certificate.jacobians_many(policies, ctx, self.plant, pp, [self.forms[n] for n in names])
-            evals = self.problem.evaluate(policies, pparams=pp, n_show=0, ctx=ctx)
-            return {n: {"jacobian": J, "residual": res, "eval_cost": m["cost"],
-                        **{k: m[k] for k in ("collision_rate", "time_inside", "max_penetration", "goal_rate",
-                                             "diverged_rate")}}
-                    for n, (m, _), (J, res, _) in zip(names, evals, jacs)}
+            return self.problem.evaluate([eqx.combine(ps[n], self.statics[n]) for n in names], pparams=pp,
+                                         n_show=0, ctx=ctx)
 
         in_axes = ({n: 0 if jax.tree.leaves(params[n]) else None for n in names}, 0)
-        return jax.vmap(seed, in_axes=in_axes)(params, jnp.arange(n_seeds))
+        evals = jax.vmap(seed, in_axes=in_axes)(params, jnp.arange(n_seeds))
+        jacs = certificate.jacobians_stacked([params[n] for n in names], [self.statics[n] for n in names], ctx,
+                                             self.plant, pp, [self.forms[n] for n in names], n_seeds)
+        return {n: {"jacobian": J, "residual": res, "eval_cost": m["cost"],
+                    **{k: m[k] for k in ("collision_rate", "time_inside", "max_penetration", "goal_rate",
+                                         "diverged_rate")}}
+                for n, (m, _), (J, res, _) in zip(names, evals, jacs)}
 
     def _fn(self, in_axes, n_seeds: int, args: tuple, observer: bool = False):
         """The compiled program for ``in_axes`` (``observer``: with a ``(K, phys)`` argument batched along the

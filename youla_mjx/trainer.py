@@ -501,23 +501,24 @@ def make_evaluator(problem: Problem, statics: Mapping[str, object], n_show=4):
     for every class of ``statics`` (``params``: ``{policy: arrays stacked over seeds}``; a class without
     parameters evaluates the same on every seed), and ``{policy: certificate form}``.
 
-    One program for all classes: their held-out rollouts share one loop (``Problem.evaluate``) and each
-    seed's closed loops are linearized at the origin (``certificate.jacobians_many``: the true plant once). The eigenvalues are left to
-    the host (``certificate.verdict``, LAPACK in float64), as ``youla certify`` computes them."""
+    One program for all classes: their held-out rollouts share one loop per seed (``Problem.evaluate``) and
+    every class's and seed's closed loop is linearized at the origin (``certificate.jacobians_stacked``: the
+    true plant once for all of them). The eigenvalues are left to the host (``certificate.verdict``, LAPACK in
+    float64), as ``youla certify`` computes them."""
     names = tuple(statics)
     forms = {n: certificate.resolve_form(statics[n], problem.plant) for n in names}
-    seeds = jnp.arange(problem.config.seeds)
+    S = problem.config.seeds
 
     @jax.jit
     def evaluate(params):
         def one(ps, s):
-            policies = [eqx.combine(ps[n], statics[n]) for n in names]
-            jacs = certificate.jacobians_many(policies, problem.ctx, problem.plant, problem.nominal_params,
-                                              [forms[n] for n in names])
-            return {n: {"metrics": m, "show": show, "jacobian": J, "residual": res}
-                    for n, (m, show), (J, res, _) in zip(names, problem.evaluate(policies, n_show=n_show), jacs)}
+            return problem.evaluate([eqx.combine(ps[n], statics[n]) for n in names], n_show=n_show)
 
-        return jax.vmap(one)(params, seeds)
+        evals = jax.vmap(one)(params, jnp.arange(S))
+        jacs = certificate.jacobians_stacked([params[n] for n in names], [statics[n] for n in names], problem.ctx,
+                                             problem.plant, problem.nominal_params, [forms[n] for n in names], S)
+        return {n: {"metrics": m, "show": show, "jacobian": J, "residual": res}
+                for n, (m, show), (J, res, _) in zip(names, evals, jacs)}
 
     return evaluate, forms
 
