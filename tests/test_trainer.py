@@ -239,6 +239,30 @@ def test_initial_state_batches(cartpole):
     assert not np.any(np.isin(np.asarray(ref.eval_x0), np.asarray(ref.epoch_x0(k0, 0))))
 
 
+@pytest.mark.parametrize("name", ["youla_mad", "residual_lstm", "lqr"])
+def test_initial_parameters_equal_the_vmapped_initialization(name, cartpole):
+    """``init_policies`` builds the seeds one after the other and stacks their arrays: the same parameters,
+    bit for bit and dtype for dtype, and the same static part as ``eqx.filter_vmap`` of the constructor over
+    the seeds (which compiles a batched program for every operation of the initializers). ``init_state``
+    starts every seed's optimizer at zero moments and the curves at NaN."""
+    problem = trainer.Problem(BASE, cartpole)
+    sy = problem.system
+    params, static = trainer.init_policies(problem, policy=name)
+    vmapped = eqx.filter_vmap(lambda s: make_policy(name, key=jax.random.fold_in(problem.seed_key(s), 0),
+                                                    n_x=sy.n_x, n_u=sy.n_u))(jnp.arange(BASE.seeds))
+    want, want_static = eqx.partition(vmapped, eqx.is_inexact_array)
+    want = jax.tree.map(lambda a: a.astype(problem.dtype), want)
+    assert jax.tree.structure(params) == jax.tree.structure(want)
+    assert jax.tree.structure(static) == jax.tree.structure(want_static)
+    for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(want)):
+        assert a.shape[0] == BASE.seeds and a.dtype == b.dtype and np.array_equal(a, b)
+    if jax.tree.leaves(params):
+        st = trainer.init_state(problem, params)
+        moments = [a for a in jax.tree.leaves(st.opt_state) if a.dtype == problem.dtype]
+        assert moments and all(a.shape[0] == BASE.seeds and not np.any(a) for a in moments)
+        assert st.loss.shape == (BASE.epochs, BASE.seeds) and np.all(np.isnan(st.loss)) and int(st.epoch) == 0
+
+
 def test_the_analytic_plants_sampled_form_is_the_loop_mjx_runs(cartpole):
     """``analytic_form="sampled"``: the analytic plant holds u over each step, so a batch loss equals the MJX
     plant's (float64; the cart-pole's MJCF is the analytic model to ~1e-12 a step), the certificate takes the

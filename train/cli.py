@@ -94,7 +94,7 @@ def setup_jax(*, cache: Cache, matmul_precision: str, x64: bool = False, distrib
     folder = usable_cache(cache.cache_dir) if cache.cache else None
     if folder is not None:
         jax.config.update("jax_compilation_cache_dir", str(folder))
-        # every program, the small ones of eager setup included: a warm start then reads the ~185 op
+        # every program, the small ones of eager setup included: a warm start then reads the ~100 op
         # programs that building a problem and its initial parameters compile instead of compiling them
         # again (docs/benchmarks.md, "Compile time and warm starts")
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)

@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import concurrent.futures
 import dataclasses
+import functools
 import math
 import time
 from typing import Callable, Mapping, NamedTuple, Sequence
@@ -409,30 +410,40 @@ def init_policies(problem: Problem, n_seeds: int | None = None, policy: str | No
                   policy_kwargs: tuple | None = None):
     """Per-seed policies of class ``policy`` (default ``problem.config.policy``) stacked along a leading axis:
     ``(params, static)`` from ``eqx.partition``. Seed s is initialized from ``fold_in(seed_key(s), 0)``, the
-    same key for every class. A class without parameters (``lqr``) gets ``params`` without array leaves."""
+    same key for every class. A class without parameters (``lqr``) gets ``params`` without array leaves.
+
+    The seeds are built one after the other, eagerly, and their arrays stacked: the same values as
+    ``eqx.filter_vmap`` over the seeds (bit for bit), which compiles a batched program for every operation of
+    the initializers, a longer cold start (docs/benchmarks.md); eagerly, each operation's program is compiled
+    once and reused by every later seed and class."""
     cfg = problem.config
     S = n_seeds or cfg.seeds
     name = policy or cfg.policy
     kwargs = dict(cfg.policy_kwargs if policy_kwargs is None else policy_kwargs)
 
     sy = problem.system
-
-    def make(s):
-        return make_policy(name, key=jax.random.fold_in(problem.seed_key(s), 0), n_x=sy.n_x, n_u=sy.n_u, **kwargs)
-
-    stacked = eqx.filter_vmap(make)(jnp.arange(S))
+    pols = [make_policy(name, key=jax.random.fold_in(problem.seed_key(s), 0), n_x=sy.n_x, n_u=sy.n_u, **kwargs)
+            for s in range(S)]
+    arrays = jax.tree.map(lambda *a: jnp.stack(a), *[eqx.filter(p, eqx.is_array) for p in pols])
+    stacked = eqx.combine(arrays, eqx.filter(pols[0], eqx.is_array, inverse=True))
     params, static = eqx.partition(stacked, eqx.is_inexact_array)
     params = jax.tree.map(lambda a: a.astype(problem.dtype), params)
     return params, static
 
 
 def init_state(problem: Problem, params) -> TrainState:
+    """The TrainState of a class before its first epoch (``params`` stacked over seeds): one small compiled
+    program, not a dozen eager operations per parameter leaf."""
     cfg = problem.config
-    opt = make_optimizer(cfg.lr, cfg.clip_norm)
-    opt_state = jax.vmap(opt.init)(params)
-    E, S = cfg.epochs, cfg.seeds
-    nan = jnp.full((E, S), jnp.nan, problem.dtype)
-    return TrainState(params, opt_state, jnp.zeros((), jnp.int32), nan, nan, jnp.zeros((E, S), bool))
+    return _init_state(params, lr=cfg.lr, clip_norm=cfg.clip_norm, epochs=cfg.epochs, seeds=cfg.seeds,
+                       dtype=jnp.dtype(problem.dtype).name)
+
+
+@functools.partial(jax.jit, static_argnames=("lr", "clip_norm", "epochs", "seeds", "dtype"))
+def _init_state(params, *, lr, clip_norm, epochs, seeds, dtype) -> TrainState:
+    nan = jnp.full((epochs, seeds), jnp.nan, dtype)
+    return TrainState(params, jax.vmap(make_optimizer(lr, clip_norm).init)(params), jnp.zeros((), jnp.int32), nan,
+                      nan, jnp.zeros((epochs, seeds), bool))
 
 
 def make_train_chunk(problem: Problem, statics: Mapping[str, object], plan: "sharding.Plan | None" = None):
