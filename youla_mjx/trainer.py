@@ -433,7 +433,7 @@ def init_policies(problem: Problem, n_seeds: int | None = None, policy: str | No
 
 def init_state(problem: Problem, params) -> TrainState:
     """The TrainState of a class before its first epoch (``params`` stacked over seeds): one small compiled
-    program, not a dozen eager operations per parameter leaf."""
+    program (per set of shapes and settings), not eager batched operations for every parameter leaf."""
     cfg = problem.config
     return _init_state(params, lr=cfg.lr, clip_norm=cfg.clip_norm, epochs=cfg.epochs, seeds=cfg.seeds,
                        dtype=jnp.dtype(problem.dtype).name)
