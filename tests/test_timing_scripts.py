@@ -26,6 +26,10 @@ def test_compile_concurrency_keeps_an_existing_output(tmp_path, capsys):
     with pytest.raises(SystemExit):
         load("compile_concurrency").main(["--mode", "both"])
     assert "invalid choice: 'both'" in capsys.readouterr().err
+    for args in (["--mode", "part"], ["--mode", "seq", "--part", "plant"]):
+        with pytest.raises(SystemExit):
+            load("compile_concurrency").main(args)
+        assert "--part goes with --mode part" in capsys.readouterr().err
 
 
 def test_precompile_time_refuses_a_warm_cache_and_an_existing_run(tmp_path, capsys):
