@@ -7,6 +7,9 @@
 #                     per pipeline stage, for the MJCF and copies without its visual-only elements
 #   mjx_trace         the same under jax.profiler, for the MJCF with jacobian dense and sparse (TVARIANTS): kernels
 #                     per call and device time by MJX pipeline stage (--trace)
+#   compile_seq, compile_part_PART  scripts/compile_concurrency.py on this card: the README's main job's three programs
+#                     (training chunk, evaluator, reference losses) compiled one after the other, then the
+#                     evaluator's pieces alone (evaluate, rollouts, certificate, plant), each in a fresh process
 #   joint_mjx_short, alone_mjx_CLASS  the baseline on the same card: a compare of BEPOCHS=30 epochs and each
 #                     class by itself (youla train) for as long, both cold
 #   mismatch_joint, mismatch_identify, mismatch_alone_CLASS  youla mismatch of the first compare run there is
@@ -154,6 +157,11 @@ part mjx_step 240 "$PY" scripts/mjx_step_profile.py --batch "${PBATCH:-560}" --r
   --variants "${PVARIANTS:-as_is,no_light,no_visual,no_stages}" --out "$WORK/mjx_step.json"
 mjx mjx_trace && part mjx_trace 240 "$PY" scripts/mjx_step_profile.py --batch "${PBATCH:-560}" --reps "${PREPS:-50}" \
   --variants "${TVARIANTS:-dense,sparse}" --trace --out "$WORK/mjx_trace.json"
+mjx compile_seq && part compile_seq 300 "$PY" scripts/compile_concurrency.py --mode seq --out "$WORK/compile_seq.json"
+for p in evaluate rollouts certificate plant; do
+  mjx "compile_part_$p" && part "compile_part_$p" 150 "$PY" scripts/compile_concurrency.py --mode part --part "$p" \
+    --out "$WORK/compile_part_$p.json"
+done
 mjx alone_mjx && alone mjx
 joint analytic
 alone analytic
@@ -207,6 +215,8 @@ for f in sorted(w.glob("*.json")):
     if f.name in ("mjx_step.json", "mjx_trace.json"):
         continue
     d = json.loads(f.read_text())
+    if f.stem.startswith("compile_"):
+        print(f"{f.stem}: " + ", ".join(f"{k} {v:.1f}" for k, v in d.items() if k.endswith("_s")))
     for r in d.get("rows", []):
         if "error" in r:
             print(f"{f.stem}: batch {r['batch']}: {r['error'][:200]}")
