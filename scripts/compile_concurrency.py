@@ -92,7 +92,6 @@ def _report(times, out, argv):
 def _evaluator_parts(prep):
     """The evaluator of ``prep`` and its pieces as jitted functions of its parameters (``trainer.make_evaluator``
     is the first; the others take its two halves apart, with the same arguments)."""
-    import equinox as eqx
     import jax
     import jax.numpy as jnp
 
@@ -106,8 +105,7 @@ def _evaluator_parts(prep):
     dtype = problem.ctx.K.dtype
 
     def rollouts(params):
-        return jax.vmap(lambda ps, s: problem.evaluate([eqx.combine(ps[n], st) for n, st in zip(names, statics)]))(
-            params, jnp.arange(S))
+        return problem.evaluate_stacked(prep.statics, params, S)
 
     def certificate_(params):
         return certificate.jacobians_stacked(arrays(params), statics, problem.ctx, problem.plant,

@@ -54,7 +54,6 @@ import dataclasses
 import math
 from typing import Callable, Mapping, Sequence
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import mujoco
@@ -253,12 +252,7 @@ class Sweep:
         names = list(self.statics)
         ctx = self.problem.ctx if observer is None else Context(observer[0], observer[1], self.problem.ctx.dt)
 
-        def seed(ps, s):
-            return self.problem.evaluate([eqx.combine(ps[n], self.statics[n]) for n in names], pparams=pp,
-                                         n_show=0, ctx=ctx)
-
-        in_axes = ({n: 0 if jax.tree.leaves(params[n]) else None for n in names}, 0)
-        evals = jax.vmap(seed, in_axes=in_axes)(params, jnp.arange(n_seeds))
+        evals = self.problem.evaluate_stacked(self.statics, params, n_seeds, pparams=pp, n_show=0, ctx=ctx)
         jacs = certificate.jacobians_stacked([params[n] for n in names], [self.statics[n] for n in names], ctx,
                                              self.plant, pp, [self.forms[n] for n in names], n_seeds)
         return {n: {"jacobian": J, "residual": res, "eval_cost": m["cost"],

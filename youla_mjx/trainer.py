@@ -392,6 +392,18 @@ class Problem:
             out.append((metrics, {"x": tr.x[:n_show], "u": tr.u[:n_show], "xhat": tr.xhat[:n_show]}))
         return out
 
+    def evaluate_stacked(self, statics: Mapping[str, object], params, n: int, **kw):
+        """:meth:`evaluate` of every class of ``statics`` for each of the ``n`` parameter sets (seeds) stacked
+        in ``params`` (``{policy: arrays with a leading axis of n}``; a class without array leaves is the same
+        policy n times), vmapped over them; ``kw`` as for :meth:`evaluate`. One ``(metrics, show)`` per class,
+        each with that leading axis."""
+        names = tuple(statics)
+
+        def one(ps, _):
+            return self.evaluate([eqx.combine(ps[k], statics[k]) for k in names], **kw)
+
+        return jax.vmap(one)(params, jnp.arange(n))
+
 
 # optax >= 0.2.5 names it optax.tree.norm (optax.global_norm warns there); older releases only have the latter
 _tree_norm = getattr(getattr(optax, "tree", None), "norm", None) or optax.global_norm
@@ -522,10 +534,7 @@ def make_evaluator(problem: Problem, statics: Mapping[str, object], n_show=4):
 
     @jax.jit
     def evaluate(params):
-        def one(ps, s):
-            return problem.evaluate([eqx.combine(ps[n], statics[n]) for n in names], n_show=n_show)
-
-        evals = jax.vmap(one)(params, jnp.arange(S))
+        evals = problem.evaluate_stacked(statics, params, S, n_show=n_show)
         jacs = certificate.jacobians_stacked([params[n] for n in names], [statics[n] for n in names], problem.ctx,
                                              problem.plant, problem.nominal_params, [forms[n] for n in names], S)
         return {n: {"metrics": m, "show": show, "jacobian": J, "residual": res}
