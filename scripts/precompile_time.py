@@ -42,6 +42,7 @@ def main(argv=None) -> int:
         precompile(self)
         times["precompile_s"] = time.perf_counter() - t0
         times["prepare_s"] = self.prepare_s  # all of trainer.prepare's work: building, tracing, compiling
+        times.update(self.timings)           # its stages (Prepared.precompile)
         raise SystemExit(0)
 
     trainer.Prepared.compute_references = timed_references

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import concurrent.futures
 import copy
+import dataclasses
 import json
 
 import jax
@@ -122,15 +123,7 @@ def test_prepared_training_from_the_store_equals_the_traced_run(cartpole, tmp_pa
     first.precompile()
     assert order == ["train_chunk", "submit", "references", "submit", "evaluate"], order
     monkeypatch.undo()
-    # the stages of this thread follow each other and add up to prepare_s; the worker's compiles lie in the
-    # time from the chunk's lowering to the end of the wait for them (to within a thread switch)
-    t = first.timings
-    here = ["build_s", "trace_chunk_s", "trace_references_s", "trace_evaluator_s", "compile_evaluator_s",
-            "wait_compiles_s", "references_s"]
-    assert set(t) == {*here, "compile_chunk_s", "compile_references_s"} and min(t.values()) >= 0, t
-    assert sum(t[k] for k in here) == pytest.approx(first.prepare_s, rel=0.01, abs=0.05), (t, first.prepare_s)
-    window = sum(t[k] for k in here[2:6])
-    assert 0 < t["compile_chunk_s"] and t["compile_chunk_s"] + t["compile_references_s"] <= window + 0.5, t
+    check_timings(first)
     assert first.programs == {"train_chunk": "exported", "references": "exported", "evaluate": "exported"}
     assert len(list((tmp_path / "programs").glob("*.jaxexport"))) == 3
     second = trainer.prepare(cfg, cartpole, store=store)
@@ -144,6 +137,63 @@ def test_prepared_training_from_the_store_equals_the_traced_run(cartpole, tmp_pa
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     assert json.dumps(res.summary()["programs"])
     assert [s.eval_cost for s in res.seeds] == [s.eval_cost for s in ref.seeds]
+
+
+def check_timings(prepared) -> str:
+    """The stages of the calling thread follow each other and add up to ``prepare_s``; the worker's compiles
+    lie in the time from the chunk's lowering to the end of the wait for them (to within a thread switch).
+    Returns which thread compiled the reference losses ("worker" or "caller")."""
+    t = prepared.timings
+    here = ["build_s", "trace_chunk_s", "trace_references_s", "trace_evaluator_s", "compile_evaluator_s",
+            "wait_compiles_s", "references_s"]
+    worker = ["compile_chunk_s"]
+    by = "caller" if "compile_references_here_s" in t else "worker"
+    (here if by == "caller" else worker).append("compile_references_here_s" if by == "caller" else
+                                                "compile_references_s")
+    assert set(t) == {*here, *worker} and min(t.values()) >= 0, t
+    assert sum(t[k] for k in here) == pytest.approx(prepared.prepare_s, rel=0.01, abs=0.05), (t, prepared.prepare_s)
+    window = sum(t[k] for k in here[2:]) - t["references_s"]
+    assert 0 < t["compile_chunk_s"] and sum(t[k] for k in worker) <= window + 0.5, t
+    return by
+
+
+@pytest.mark.parametrize("first_free", ["worker", "caller"])
+def test_the_first_free_thread_compiles_the_reference_losses(cartpole, monkeypatch, first_free):
+    """``precompile`` queues the reference losses' compile for the worker, behind the chunk's; when the calling
+    thread has compiled the evaluator while the worker is still at the chunk (as on a GPU, where the chunk's
+    compile is the longest), the calling thread compiles them instead of waiting idle. Either way they are
+    the same losses. The slow thread is held back here until the other has done its part."""
+    import time
+
+    cfg = TrainConfig(policy="residual_mlp", preset="reference", seeds=2, epochs=2, batch=3, eval_batch=4,
+                      eval_every=2, chunk=2, horizon_s=0.25, policy_kwargs=(("width", 8),))
+    configs = [cfg, dataclasses.replace(cfg, policy="lqr", policy_kwargs=())]
+    prepared = trainer.prepare(configs, cartpole, precompile=False)
+    timings, submit = prepared.timings, concurrent.futures.ThreadPoolExecutor.submit
+
+    def until(key):
+        t0 = time.perf_counter()
+        while key not in timings:
+            assert time.perf_counter() - t0 < 120, f"{key} never came"
+            time.sleep(0.01)
+
+    def held_chunk(self, fn, *a):
+        if a and a[0] == "compile_chunk_s":
+            return submit(self, lambda *b: until("compile_evaluator_s") or fn(*b), *a)
+        return submit(self, fn, *a)
+
+    if first_free == "caller":  # the chunk's compile starts once the evaluator's is done
+        monkeypatch.setattr(concurrent.futures.ThreadPoolExecutor, "submit", held_chunk)
+    else:  # the evaluator is traced once the worker has compiled the chunk and the references
+        evaluator = prepared.evaluator
+        monkeypatch.setattr(prepared, "evaluator", lambda: until("compile_references_s") or evaluator())
+    prepared.precompile()
+    monkeypatch.undo()
+    assert check_timings(prepared) == first_free
+    expected = trainer.prepare(configs, cartpole, precompile=False).compute_references()
+    assert prepared.references.keys() == expected.keys() == {trainer.REFERENCE.name, "lqr"}
+    for k in expected:
+        np.testing.assert_array_equal(prepared.references[k], expected[k])
 
 
 def test_an_unwritable_store_warns_once_and_training_goes_on(tmp_path, capsys):

@@ -292,8 +292,10 @@ def prepare_line(total: float, t: dict) -> str:
     tracing = sum(t.get(k, 0.0) for k in ("trace_chunk_s", "trace_references_s", "trace_evaluator_s"))
     beside = [f"{name} ({t[k]:.1f} s)" for name, k in (("the chunk's", "compile_chunk_s"),
                                                      ("the references'", "compile_references_s")) if k in t]
+    here = (f" and the references {t['compile_references_here_s']:.1f} s" if "compile_references_here_s" in t
+            else "")
     return (f"prepared in {total:.1f} s: building {t.get('build_s', 0.0):.1f} s, tracing {tracing:.1f} s, "
-            f"compiling the evaluator {t.get('compile_evaluator_s', 0.0):.1f} s, then waiting "
+            f"compiling the evaluator {t.get('compile_evaluator_s', 0.0):.1f} s{here}, then waiting "
             f"{t.get('wait_compiles_s', 0.0):.1f} s for {' and '.join(beside)} compile{'s' * (len(beside) > 1)} in a "
             "second thread")
 

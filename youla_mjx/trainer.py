@@ -746,14 +746,19 @@ class Prepared:
         so the single-threaded tracing overlaps the compile (docs/benchmarks.md, "One program for every
         class of a compare"). Everything that traces stays in the calling thread, under its JAX
         configuration (float64, matmul precision). The reference losses' program is lowered here too and
-        compiled by the worker after the chunk; it runs after both compiles.
+        queued for the worker after the chunk; if this thread has compiled the evaluator while the worker is
+        still at the chunk, it takes the references' compile back and compiles it itself rather than wait idle
+        (on a GPU the chunk's compile can outlast the evaluator's by a minute: docs/benchmarks.md). The
+        reference program runs after both compiles.
 
         :attr:`timings` gets the wall time of each stage, in seconds: ``build_s`` (:func:`prepare`: problem,
         initial parameters and states), ``trace_chunk_s``, ``trace_references_s`` and ``trace_evaluator_s``
         (tracing and lowering; with a store also exporting, or reading back), ``compile_evaluator_s``,
-        ``wait_compiles_s`` (this thread waiting for the worker after that) and ``references_s`` (running
-        the reference program) follow each other in this thread and add up to ``prepare_s``;
-        ``compile_chunk_s`` and ``compile_references_s`` are the worker's compiles, which overlap them."""
+        ``compile_references_here_s`` (when this thread compiled the references), ``wait_compiles_s`` (this
+        thread waiting for the worker after that) and ``references_s`` (running the reference program)
+        follow each other in this thread and add up to ``prepare_s``; ``compile_chunk_s`` and
+        ``compile_references_s`` (when the worker compiled the references) are the worker's compiles, which
+        overlap them."""
         t0 = time.perf_counter()
         timings = self.timings
 
@@ -772,11 +777,13 @@ class Prepared:
             refs = pool.submit(timed, "compile_references_s", lowered_refs.compile)
             lowered = timed("trace_evaluator_s", lambda: self.evaluator().lower(self.params(self.states)))
             timed("compile_evaluator_s", lowered.compile)
+            # still queued behind the chunk: compile it here rather than wait idle for the worker
+            here = timed("compile_references_here_s", lowered_refs.compile) if refs.cancel() else None
 
             def wait():
                 if chunk is not None:
                     chunk.result()
-                return refs.result()
+                return here if here is not None else refs.result()
 
             program = timed("wait_compiles_s", wait)
         self.references = timed("references_s", lambda: self.compute_references(program))
