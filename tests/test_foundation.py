@@ -353,6 +353,28 @@ def test_linearization_jacfwd_equals_closed_form(cartpole):
         np.testing.assert_allclose(B, B_cf, rtol=1e-12, atol=1e-12)
 
 
+def test_linearization_is_one_program_with_the_values_of_op_by_op(cartpole):
+    """``dynamics.linearize`` runs one compiled program on the CPU device, and gives bit for bit what
+    ``jax.jacfwd`` computed operation by operation there (how it was computed before)."""
+    from _util import CompileLog
+
+    cpu = jax.devices("cpu")[0]
+    rng = np.random.default_rng(5)
+    for phys in [cartpole.phys] + [model.PhysParams(*(float(v) * s for v, s in zip(cartpole.phys,
+                                                                                    rng.uniform(0.3, 3.0, 6))))
+                                   for _ in range(5)]:
+        with CompileLog() as log:
+            A, B = dynamics.linearize(phys)
+        assert len(log.messages) <= 1, log.messages
+        with dynamics.x64(), jax.default_device(cpu):
+            p64 = model.PhysParams(*(jnp.float64(v) for v in phys))
+            A_op = np.asarray(jax.jacfwd(dynamics.drift)(jnp.zeros(4, jnp.float64), p64))
+            B_op = np.asarray(dynamics.input_gain(jnp.zeros(4, jnp.float64), p64))
+        assert A.dtype == B.dtype == np.float64
+        np.testing.assert_array_equal(A, A_op)
+        np.testing.assert_array_equal(B, B_op)
+
+
 def test_linearization_matches_mujoco(cartpole):
     """Central differences of MuJoCo's accelerations at the upright give the same (A, B)."""
     mj, cp = cartpole.mj, cartpole

@@ -316,6 +316,24 @@ def test_all_seeds_train_in_one_compiled_program(base_run, cartpole):
     assert [int(c[0].epoch) for c in base_run["ckpts"]] == [3, 6]
 
 
+def test_the_initial_states_of_all_classes_are_one_program_with_each_class_alone(cartpole):
+    """``prepare`` makes every trained class's initial TrainState in one compiled program, equal bit for bit
+    to ``init_state`` of each class alone; the seeds' parameters are stacked on the host (no program per
+    parameter shape)."""
+    configs = [dataclasses.replace(BASE, policy=p, epochs=5) for p in ("mlp", "residual_mlp", "lqr")]
+    with CompileLog() as log:
+        prep = trainer.prepare(configs, cartpole, precompile=False)
+    assert log.count("_init_states") == 1 and not log.count("stack"), log.names
+    assert list(prep.states) == ["mlp", "residual_mlp"] and list(prep.fixed) == ["lqr"]
+    problem = trainer.Problem(configs[0], cartpole)
+    for c in configs[:2]:
+        params, _ = trainer.init_policies(problem, policy=c.policy)
+        alone = trainer.init_state(problem, params)
+        for a, b in zip(jax.tree.leaves(prep.states[c.policy]), jax.tree.leaves(alone), strict=True):
+            assert a.dtype == b.dtype
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
 def test_prepare_compiles_ahead_and_train_reuses_it(base_run, cartpole):
     """``trainer.prepare`` compiles the chunk, the evaluator and the reference losses ahead (the last two
     while the chunk compiles in a worker thread); ``train(prepared=...)`` then compiles none of them again

@@ -79,12 +79,20 @@ def tip_position(x, tip_length):
 
 
 def linearize(phys: PhysParams):
-    """(A, B) = (df/dx at 0, g(0)) by ``jax.jacfwd``; numpy float64 arrays of shape (4, 4) and (4, 1)."""
+    """(A, B) = (df/dx at 0, g(0)) by ``jax.jacfwd``; numpy float64 arrays of shape (4, 4) and (4, 1).
+
+    One compiled program on the CPU device, whatever the default platform: the same values on every
+    machine, and one compile instead of one per operation run eagerly (a cold start's tens of them)."""
     with x64():
-        p64 = PhysParams(*(jnp.float64(v) for v in phys))
-        A = jax.jacfwd(drift)(jnp.zeros(4, jnp.float64), p64)
-        B = input_gain(jnp.zeros(4, jnp.float64), p64)
+        cpu = jax.devices("cpu")[0]
+        A, B = _linearization(jax.device_put(PhysParams(*(np.float64(v) for v in phys)), cpu))
         return np.asarray(A), np.asarray(B)
+
+
+@jax.jit
+def _linearization(phys: PhysParams):
+    zero = jnp.zeros(4, jnp.float64)
+    return jax.jacfwd(drift)(zero, phys), input_gain(zero, phys)
 
 
 def linearization_closed_form(phys: PhysParams):

@@ -449,10 +449,12 @@ def init_policies(problem: Problem, n_seeds: int | None = None, policy: str | No
     ``(params, static)`` from ``eqx.partition``. Seed s is initialized from ``fold_in(seed_key(s), 0)``, the
     same key for every class. A class without parameters (``lqr``) gets ``params`` without array leaves.
 
-    The seeds are built one after the other, eagerly, and their arrays stacked: the same values as
-    ``eqx.filter_vmap`` over the seeds (bit for bit), which compiles a batched program for every operation of
-    the initializers, a longer cold start (docs/benchmarks.md); eagerly, each operation's program is compiled
-    once and reused by every later seed and class."""
+    The seeds are built one after the other, eagerly, and their arrays stacked on the host: the same values
+    as ``eqx.filter_vmap`` over the seeds (bit for bit), which compiles a batched program for every operation
+    of the initializers, a longer cold start (docs/benchmarks.md); eagerly, each operation's program is
+    compiled once and reused by every later seed and class. One jitted initializer per class would compile
+    fewer programs but not give the same values (XLA fuses the initializers' arithmetic), and stacking with
+    ``jnp.stack`` would compile one more program for every parameter shape."""
     cfg = problem.config
     S = n_seeds or cfg.seeds
     name = policy or cfg.policy
@@ -461,26 +463,37 @@ def init_policies(problem: Problem, n_seeds: int | None = None, policy: str | No
     sy = problem.system
     pols = [make_policy(name, key=jax.random.fold_in(problem.seed_key(s), 0), n_x=sy.n_x, n_u=sy.n_u, **kwargs)
             for s in range(S)]
-    arrays = jax.tree.map(lambda *a: jnp.stack(a), *[eqx.filter(p, eqx.is_array) for p in pols])
+    dtype = np.dtype(problem.dtype)
+
+    def stack(*seeds):  # on the host (numpy's stack and cast are XLA's, bit for bit), then one transfer each
+        a = np.stack([np.asarray(x) for x in seeds])
+        return jax.device_put(a.astype(dtype) if np.issubdtype(a.dtype, np.inexact) else a)
+
+    arrays = jax.tree.map(stack, *[eqx.filter(p, eqx.is_array) for p in pols])
     stacked = eqx.combine(arrays, eqx.filter(pols[0], eqx.is_array, inverse=True))
-    params, static = eqx.partition(stacked, eqx.is_inexact_array)
-    params = jax.tree.map(lambda a: a.astype(problem.dtype), params)
-    return params, static
+    return eqx.partition(stacked, eqx.is_inexact_array)
 
 
 def init_state(problem: Problem, params) -> TrainState:
     """The TrainState of a class before its first epoch (``params`` stacked over seeds): one small compiled
     program (per set of shapes and settings), not eager batched operations for every parameter leaf."""
+    return init_states(problem, {"": params})[""]
+
+
+def init_states(problem: Problem, params: Mapping) -> dict:
+    """:func:`init_state` of every class of ``params`` (``{policy: params}``), in one compiled program."""
     cfg = problem.config
-    return _init_state(params, lr=cfg.lr, clip_norm=cfg.clip_norm, epochs=cfg.epochs, seeds=cfg.seeds,
-                       dtype=jnp.dtype(problem.dtype).name)
+    return _init_states(dict(params), lr=cfg.lr, clip_norm=cfg.clip_norm, epochs=cfg.epochs, seeds=cfg.seeds,
+                        dtype=jnp.dtype(problem.dtype).name)
 
 
 @functools.partial(jax.jit, static_argnames=("lr", "clip_norm", "epochs", "seeds", "dtype"))
-def _init_state(params, *, lr, clip_norm, epochs, seeds, dtype) -> TrainState:
-    nan = jnp.full((epochs, seeds), jnp.nan, dtype)
-    return TrainState(params, jax.vmap(make_optimizer(lr, clip_norm).init)(params), jnp.zeros((), jnp.int32), nan,
-                      nan, jnp.zeros((epochs, seeds), bool))
+def _init_states(params, *, lr, clip_norm, epochs, seeds, dtype) -> dict:
+    def one(p):
+        nan = jnp.full((epochs, seeds), jnp.nan, dtype)
+        return TrainState(p, jax.vmap(make_optimizer(lr, clip_norm).init)(p), jnp.zeros((), jnp.int32), nan, nan,
+                          jnp.zeros((epochs, seeds), bool))
+    return {n: one(p) for n, p in params.items()}
 
 
 def make_train_chunk(problem: Problem, statics: Mapping[str, object], plan: "sharding.Plan | None" = None):
@@ -839,7 +852,7 @@ def prepare(configs: TrainConfig | Sequence[TrainConfig], model, *, n_show: int 
         params, statics[c.policy] = init_policies(problem, policy=c.policy, policy_kwargs=c.policy_kwargs)
         (trained if jax.tree.leaves(params) else fixed)[c.policy] = params
     plan = sharding.plan(cfg.seeds, cfg.batch) if trained else None  # None on one device
-    states = {n: place(init_state(problem, p), plan) for n, p in trained.items()}
+    states = {n: place(st, plan) for n, st in init_states(problem, trained).items()}
     prep = Prepared(configs, problem, n_show, statics, fixed, states, plan, store=store)
     prep.evaluate, prep.forms = make_evaluator(problem, statics, n_show)
     prep.prepare_s = prep.timings["build_s"] = time.perf_counter() - t0
