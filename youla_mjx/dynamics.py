@@ -82,17 +82,19 @@ def linearize(phys: PhysParams):
     """(A, B) = (df/dx at 0, g(0)) by ``jax.jacfwd``; numpy float64 arrays of shape (4, 4) and (4, 1).
 
     One compiled program on the CPU device, whatever the default platform: the same values on every
-    machine, and one compile instead of one per operation run eagerly (a cold start's tens of them)."""
+    machine, and one program to compile (and a few constants while tracing it) instead of one for each of
+    the forty-odd operations run eagerly."""
     with x64():
         cpu = jax.devices("cpu")[0]
-        A, B = _linearization(jax.device_put(PhysParams(*(np.float64(v) for v in phys)), cpu))
+        # the state too is an argument: operations on a constant would run eagerly while tracing
+        x0, p64 = jax.device_put((np.zeros(4), PhysParams(*(np.float64(v) for v in phys))), cpu)
+        A, B = _linearization(x0, p64)
         return np.asarray(A), np.asarray(B)
 
 
 @jax.jit
-def _linearization(phys: PhysParams):
-    zero = jnp.zeros(4, jnp.float64)
-    return jax.jacfwd(drift)(zero, phys), input_gain(zero, phys)
+def _linearization(x0, phys: PhysParams):
+    return jax.jacfwd(drift)(x0, phys), input_gain(x0, phys)
 
 
 def linearization_closed_form(phys: PhysParams):
