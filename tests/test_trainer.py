@@ -26,7 +26,7 @@ from _util import CompileLog, compiled, session_compilation_cache
 
 from youla_train import runio
 from youla_mjx import certificate, cost, dynamics, trainer
-from youla_mjx.policies import make_policy
+from youla_mjx.policies import count_params, make_policy
 from youla_mjx.rollout import rollout
 from youla_mjx.trainer import TrainConfig, train
 
@@ -399,8 +399,15 @@ def test_classes_trained_together_equal_each_class_trained_alone(together, alone
     for r in res:
         assert_results_close(r, alone[r.policy])
     assert res[2].state is None and res[2].n_params == 0 and res[2].eval_history == {"epochs": [0]}
+    for r, c in zip(res, CLASSES):  # from the shapes: that of the policy as trained
+        assert r.n_params == count_params(trainer.trained_policy(c, r, seed=1)), r.policy
     chunks, evals = compiled(together["compiles"], "chunk"), compiled(together["compiles"], "evaluate")
     assert len(chunks) == 1 and len(evals) == 1, (chunks, evals)  # one training and one evaluation program
+    # after the programs, nothing indexes device arrays op by op (a program per parameter shape or chunk length)
+    log = together["compiles"]
+    last = max(i for i, m in enumerate(log) if compiled([m], "chunk") or compiled([m], "evaluate"))
+    eager = [m for m in log[last + 1:] if m.split()[1] in ("jit(dynamic_slice)", "jit(squeeze)")]
+    assert not eager, eager
     # progress per class, chunk by chunk; checkpoints of the trained classes at every evaluation
     for name in ("mlp", "residual_mlp"):
         ev = [e for e in together["events"] if e["kind"] == "train" and e["policy"] == name]
