@@ -85,7 +85,7 @@ def linearize(phys: PhysParams):
     machine, and one program to compile (and a few constants while tracing it) instead of one for each of
     the forty-odd operations run eagerly."""
     with x64():
-        cpu = jax.devices("cpu")[0]
+        cpu = jax.local_devices(backend="cpu")[0]   # this process's own (with several, devices() lists all)
         # the state too is an argument: operations on a constant would run eagerly while tracing
         x0, p64 = jax.device_put((np.zeros(4), PhysParams(*(np.float64(v) for v in phys))), cpu)
         A, B = _linearization(x0, p64)

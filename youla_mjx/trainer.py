@@ -466,8 +466,10 @@ def init_policies(problem: Problem, n_seeds: int | None = None, policy: str | No
     dtype = np.dtype(problem.dtype)
 
     def stack(*seeds):  # on the host (numpy's stack and cast are XLA's, bit for bit), then one transfer each
-        a = np.stack([np.asarray(x) for x in seeds])
-        return jax.device_put(a.astype(dtype) if np.issubdtype(a.dtype, np.inexact) else a)
+        traced = any(isinstance(x, jax.core.Tracer) for x in seeds)  # e.g. under jax.eval_shape
+        a = jnp.stack(seeds) if traced else np.stack([np.asarray(x) for x in seeds])
+        a = a.astype(dtype) if jnp.issubdtype(a.dtype, jnp.inexact) else a
+        return a if traced else jax.device_put(a)
 
     arrays = jax.tree.map(stack, *[eqx.filter(p, eqx.is_array) for p in pols])
     stacked = eqx.combine(arrays, eqx.filter(pols[0], eqx.is_array, inverse=True))
