@@ -332,6 +332,13 @@ def test_the_initial_states_of_all_classes_are_one_program_with_each_class_alone
         for a, b in zip(jax.tree.leaves(prep.states[c.policy]), jax.tree.leaves(alone), strict=True):
             assert a.dtype == b.dtype
             np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+        # the seeds stacked on the device, as a program, give the same parameters
+        pols = [make_policy(c.policy, key=jax.random.fold_in(problem.seed_key(s), 0), n_x=4, n_u=1)
+                for s in range(c.seeds)]
+        on_device = jax.tree.map(lambda *a: jnp.stack(a), *[eqx.filter(p, eqx.is_inexact_array) for p in pols])
+        for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(on_device), strict=True):
+            assert a.dtype == b.dtype
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
 def test_prepare_compiles_ahead_and_train_reuses_it(base_run, cartpole):
