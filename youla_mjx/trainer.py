@@ -43,7 +43,7 @@ import optax
 from youla_mjx import aot, certificate, cost, model as model_lib, plant as plant_lib, sharding, sizes
 from youla_mjx import system as system_lib
 from youla_mjx.cost import CostWeights
-from youla_mjx.policies import POLICIES, REFERENCE, Context, make_context, make_policy, count_params
+from youla_mjx.policies import POLICIES, REFERENCE, Context, make_context, make_policy
 from youla_mjx.rollout import DIVERGENCE_BOUND, diverged, rollout, rollouts
 
 EVAL_KEY_OFFSET = 1_000_003
