@@ -466,8 +466,10 @@ def init_policies(problem: Problem, n_seeds: int | None = None, policy: str | No
     dtype = np.dtype(problem.dtype)
 
     def stack(*seeds):  # on the host (numpy's stack and cast are XLA's, bit for bit), then one transfer each
-        traced = any(isinstance(x, jax.core.Tracer) for x in seeds)  # e.g. under jax.eval_shape
-        a = jnp.stack(seeds) if traced else np.stack([np.asarray(x) for x in seeds])
+        try:
+            a, traced = np.stack([np.asarray(x) for x in seeds]), False
+        except jax.errors.TracerArrayConversionError:  # traced, e.g. under jax.eval_shape: as a program
+            a, traced = jnp.stack(seeds), True
         a = a.astype(dtype) if jnp.issubdtype(a.dtype, jnp.inexact) else a
         return a if traced else jax.device_put(a)
 
