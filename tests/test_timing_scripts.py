@@ -1,7 +1,12 @@
 """The compile-timing scripts (scripts/precompile_time.py, scripts/compile_concurrency.py) refuse what would
-spoil or overwrite a measurement before any JAX work: an existing output, a cache that is not empty."""
+spoil or overwrite a measurement before any JAX work: an existing output, a cache that is not empty; and
+``precompile_time.py --build-only`` counts the start's compiles."""
 
 import importlib.util
+import os
+import re
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -46,3 +51,18 @@ def test_precompile_time_refuses_a_warm_cache_and_an_existing_run(tmp_path, caps
         script.main(["--out", str(run), "--cache-dir", str(tmp_path / "new")])
     assert "exists (nothing was overwritten)" in capsys.readouterr().err
     assert list(run.iterdir()) == [] and not (tmp_path / "new").exists()
+
+
+def test_precompile_time_build_only_counts_the_compiles_of_the_start(tmp_path):
+    """In a process of its own: the script patches ``trainer.Prepared`` for the run it measures."""
+    root = SCRIPTS.parent
+    env = {**os.environ, "PYTHONPATH": f"{root}{os.pathsep}{os.environ.get('PYTHONPATH', '')}"}
+    done = subprocess.run([sys.executable, str(SCRIPTS / "precompile_time.py"), "--build-only", "--cache-dir",
+                           str(tmp_path / "cache"), "--out", str(tmp_path / "run")], cwd=root, env=env,
+                          capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    got = dict(re.findall(r"(\w+) ([\d.]+)", done.stdout.strip().splitlines()[-1]))
+    assert set(got) == {"build_s", "compiles_before_precompile", "process_to_here_s"}, done.stdout
+    assert 0 < float(got["build_s"]) <= float(got["process_to_here_s"])
+    assert int(got["compiles_before_precompile"]) > 0   # the initializers' programs, at least
+    assert not (tmp_path / "run" / "summary.json").exists()   # stopped before training
