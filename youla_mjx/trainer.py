@@ -43,7 +43,7 @@ import optax
 from youla_mjx import aot, certificate, cost, model as model_lib, plant as plant_lib, sharding, sizes
 from youla_mjx import system as system_lib
 from youla_mjx.cost import CostWeights
-from youla_mjx.policies import POLICIES, REFERENCE, Context, make_context, make_policy
+from youla_mjx.policies import POLICIES, REFERENCE, Context, make_context, make_policy, count_params
 from youla_mjx.rollout import DIVERGENCE_BOUND, diverged, rollout, rollouts
 
 EVAL_KEY_OFFSET = 1_000_003
@@ -958,11 +958,10 @@ def train_classes(configs: Sequence[TrainConfig], model, *, progress_fn: Callabl
             new_epoch = int(states[group[0]].epoch)
             for g in group:
                 st = states[g]
-                # sliced on the host: slicing the device arrays would compile a program per chunk length
-                skipped = np.asarray(st.skipped)[epoch:new_epoch]
+                skipped = np.asarray(st.skipped[epoch:new_epoch])
                 emit({"kind": "train", "policy": g, "epochs": np.arange(epoch + 1, new_epoch + 1),
-                      "loss": np.asarray(st.loss)[epoch:new_epoch],
-                      "grad_norm": np.asarray(st.grad_norm)[epoch:new_epoch], "skipped": skipped})
+                      "loss": np.asarray(st.loss[epoch:new_epoch]), "grad_norm": np.asarray(st.grad_norm[epoch:new_epoch]),
+                      "skipped": skipped})
                 if cfg.debug_nans:
                     for s in np.flatnonzero(skipped.any(0)):
                         d = nonfinite_diagnostics(problem, prepared.statics[g],
@@ -1034,10 +1033,10 @@ def train_classes(configs: Sequence[TrainConfig], model, *, progress_fn: Callabl
 
 
 def _n_params(prepared: Prepared, name: str, states) -> int:
-    """:func:`count_params` of one seed of class ``name``, from the shapes (indexing each stacked leaf on the
-    device would compile a program per shape)."""
+    """:func:`count_params` of one seed of class ``name``: of all seeds' stacked leaves, divided by the seeds
+    (indexing each stacked leaf on the device would compile a program per shape)."""
     params = states[name].params if name in states else prepared.fixed[name]
-    return int(sum(math.prod(a.shape[1:]) for a in jax.tree.leaves(params) if eqx.is_inexact_array(a)))
+    return count_params(params) // prepared.problem.config.seeds
 
 
 def trained_policy(config: TrainConfig, result: TrainResult, seed: int = 0):
