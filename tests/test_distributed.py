@@ -1,11 +1,11 @@
-"""Several processes (`youla train --distributed`): two CPU processes of one device each, started as a cluster
+"""Several processes (`youla train --distributed`): two CPU processes of two devices each, started as a cluster
 would start them (JAX_COORDINATOR_ADDRESS, YOULA_NUM_PROCESSES, YOULA_PROCESS_ID), train one run together.
 
 Checked: the losses equal a one-process run's; process 0 alone writes --out (process 1 is given another
 --out, which must stay absent); a re-run resumes from process 0's checkpoint, which process 0 sends to the
 others; a stop signal on process 1 alone stops both at the same chunk boundary, and process 0 saves the
-checkpoint. (Two forced CPU devices per process hang jaxlib 0.10.2's CPU client inside our evaluator, so
-each process has one device here.)
+checkpoint. Each process has two forced CPU devices, so the mesh spans both processes (batch layout: two
+seeds on four devices).
 """
 
 import json
@@ -20,6 +20,7 @@ import pytest
 
 ARGS = ["train", "--policy", "residual_mlp", "--seeds", "2", "--batch", "4", "--horizon-s", "0.25",
         "--eval-batch", "4", "--no-recording", "--no-cache", "--quiet"]
+DEVICES = 2  # forced CPU devices per process: the mesh spans both processes' devices
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
@@ -29,9 +30,10 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _env(**extra):
+def _env(devices=DEVICES, **extra):
     env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "JAX_PLATFORMS")}
-    env.update(PYTHONPATH=ROOT + os.pathsep + env.get("PYTHONPATH", ""), JAX_PLATFORMS="cpu", **extra)
+    env.update(PYTHONPATH=ROOT + os.pathsep + env.get("PYTHONPATH", ""), JAX_PLATFORMS="cpu",
+               XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}", **extra)
     return env
 
 
@@ -70,7 +72,7 @@ def _final_losses(out):
 def test_two_processes_train_like_one_and_only_process_0_writes(tmp_path):
     args = ARGS + ["--epochs", "4", "--eval-every", "2"]
     single = subprocess.run([sys.executable, "-m", "youla_train.cli", *args, "--out", str(tmp_path / "single")],
-                            cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=300)
+                            cwd=ROOT, env=_env(devices=1), capture_output=True, text=True, timeout=300)
     assert single.returncode == 0, single.stderr[-2000:]
     a, b = tmp_path / "a", tmp_path / "b"
     codes, logs = _wait(_start([a, b], args, tmp_path), tmp_path)
@@ -81,6 +83,8 @@ def test_two_processes_train_like_one_and_only_process_0_writes(tmp_path):
     got = _final_losses(a)
     assert len(got) == 2 and all(abs(g - w) <= 1e-5 * abs(w) for g, w in zip(got, want)), (got, want)
     assert "results written by process 0" in logs[1]
+    devices = json.loads((a / "summary.json").read_text())["versions"]["devices"]
+    assert len(devices) == 2 * DEVICES, devices  # one mesh over both processes' devices
 
     # Re-run: process 0 resumes from its checkpoint (the run is finished) and sends it to process 1,
     # whose own --out holds nothing; both then agree (a mismatch would hang or fail the evaluation).
