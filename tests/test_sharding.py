@@ -50,6 +50,9 @@ SCRIPT = textwrap.dedent(r"""
             "shard_rows": sorted({s.data.shape[0] for s in leaf.addressable_shards}),
             "loss_devices": sharding.n_devices_of(sharded["mlp"].loss),
             "all_reduce": "all-reduce" in hlo,
+            # collectives that move data between devices (an all-reduce only sums the gradient)
+            "moves": sorted({op for op in ("all-gather", "all-to-all", "collective-permute", "reduce-scatter")
+                             if op + "(" in hlo or op + "-start(" in hlo}),
             "programs": chunk._cache_size(),
             "stored": [how for _, how in stored],
             "store_loss": loss(from_store),
@@ -107,7 +110,7 @@ def test_seed_sharding_matches_single_device(result):
     r = result["seeds"]
     assert r["params_devices"] == 4 and r["loss_devices"] == 4
     assert r["shard_rows"] == [1]  # 4 seeds over 4 devices: one seed each
-    assert not r["all_reduce"]  # seeds are independent: no communication inside an epoch
+    assert not r["all_reduce"] and r["moves"] == []  # seeds are independent: no communication in an epoch
     import numpy as np
 
     np.testing.assert_allclose(r["loss_sharded"], r["loss_one"], rtol=1e-5, atol=1e-6)
@@ -120,6 +123,9 @@ def test_batch_sharding_matches_single_device(result):
     assert r["loss_devices"] == 4  # the state is replicated over the 4 devices; the batch is split
     assert r["shard_rows"] == [4]  # every device holds all 4 seeds' parameters
     assert r["all_reduce"]  # the batch-mean loss and gradient are summed across the devices
+    # the two classes' rollouts are stacked with each class's batch inner, split like the batch: no data
+    # moves between devices (concatenated, they did so at every step)
+    assert r["moves"] == []
     import numpy as np
 
     np.testing.assert_allclose(r["loss_sharded"], r["loss_one"], rtol=1e-5, atol=1e-6)

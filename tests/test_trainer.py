@@ -428,7 +428,7 @@ def test_classes_trained_together_equal_each_class_trained_alone(together, alone
 @pytest.mark.parametrize("with_grad", [False, pytest.param(True, marks=pytest.mark.slow)])
 def test_one_loop_on_randomized_mjx_plants_gives_each_class_its_own_loss_and_gradient(cartpole, with_grad):
     """``Problem.batch_losses`` of two classes in one loop (``mjx.step`` once per step for both, each rollout on
-    its own variant of a randomized pool: the batched model fields concatenated per class) gives each class the
+    its own variant of a randomized pool, rollout b of both classes on variant b) gives each class the
     value of its ``batch_loss`` alone, and in the slow suite the gradient too (float64, 3 steps; the default
     suite compiles forward programs only, since each MJX backward compile costs about a minute on 2 CPU cores;
     the full trainer's equality of gradients is above on the analytic plant, on MJX in the slow suite)."""
@@ -457,8 +457,8 @@ def test_one_loop_on_randomized_mjx_plants_gives_each_class_its_own_loss_and_gra
     else:
         losses = jax.jit(joint)(params)[1]
     assert np.all(np.isfinite(losses)) and losses[0] != losses[1]
-    # each class: its rollouts are its part of the loop, on its own copy of the variants (the default suite
-    # checks the second class, whose rollouts and variants start at an offset)
+    # each class: its rollouts are its part of the loop, on the same variants (the default suite checks the
+    # second class, the second entry of the stacked loop)
     for i, (p, (_, st)) in enumerate(zip(params, parts)):
         if i == 0 and not with_grad:
             continue
@@ -469,6 +469,29 @@ def test_one_loop_on_randomized_mjx_plants_gives_each_class_its_own_loss_and_gra
         np.testing.assert_allclose(losses[i], loss, rtol=1e-12)
         for a, b in zip(jax.tree.leaves(grads[i]), jax.tree.leaves(grad)):
             np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-12)
+
+
+def test_groups_of_different_sizes_share_one_loop_and_batched_plants_need_one_size(cartpole):
+    """``rollout.rollouts`` of groups with different numbers of rollouts (concatenated, not stacked) gives each
+    group its own rollouts alone (float64, analytic plant); batched plant parameters with such groups are
+    refused with the sizes named."""
+    from youla_mjx.rollout import rollouts
+
+    cfg = TrainConfig(policy="mlp", seeds=1, batch=3, horizon_s=4 * cartpole.dt)
+    problem = trainer.Problem(cfg, cartpole)
+    x0 = problem.epoch_x0(problem.seed_key(0), 0)
+    pols = [eqx.combine(jax.tree.map(lambda a: a[0], p), st)
+            for p, st in (trainer.init_policies(problem, policy=n) for n in ("mlp", "youla"))]
+    groups = [(pols[0], x0), (pols[1], x0[:2])]
+    run = lambda gs: rollouts(gs, problem.ctx, problem.plant, problem.nominal_params, 4)
+    together = eqx.filter_jit(run)(groups)
+    for g, tr in zip(groups, together):
+        (alone,) = eqx.filter_jit(run)([g])
+        assert tr.x.shape == alone.x.shape == (g[1].shape[0], 5, 4)
+        for a, b in zip(tr, alone):
+            np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-14)
+    with pytest.raises(ValueError, match=r"groups of one size, got \[3, 2\]"):
+        rollouts(groups, problem.ctx, problem.plant, problem.nominal_params, 4, p_axes=0)
 
 
 @pytest.mark.slow

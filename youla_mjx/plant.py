@@ -160,13 +160,6 @@ def index_variants(model, in_axes, idx):
                         is_leaf=lambda x: x is None)
 
 
-def concat_variants(models, in_axes):
-    """Stacked models (same ``in_axes``) one after the other: the batched leaves concatenated, the others
-    taken from the first (they are the same in all)."""
-    return jax.tree.map(lambda ax, *leaves: leaves[0] if ax is None else jnp.concatenate(leaves), in_axes,
-                        *models, is_leaf=lambda x: x is None)
-
-
 @runtime_checkable
 class Plant(Protocol):
     """What the rollout, trainer, certificate and mismatch sweep ask of a plant (module docstring); both

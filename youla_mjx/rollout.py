@@ -7,8 +7,9 @@
 
 Many policies share one loop (:func:`rollouts`): a *group* is one policy with its own batch of initial
 states, and at every step -- at every RK stage on the analytic plant -- the plant runs once, vmapped over the
-concatenated states of every group's rollouts (``mjx.step``, or the vector field), while each group's policy
-computes its controls on its own slice. Every rollout's arithmetic is its own (the plant and the policies
+states of every group's rollouts (``mjx.step``, or the vector field; groups of one size stacked, rollouts
+inner, so a device layout that splits each group's rollouts splits them all alike), while each group's
+policy computes its controls on its own part. Every rollout's arithmetic is its own (the plant and the policies
 are vmapped, so nothing mixes across rollouts), so a group computes what it would alone; on a GPU, whose
 steps are bound by kernel-launch latency, one loop for all groups costs about what one group does.
 
@@ -64,19 +65,30 @@ def diverged(tr: Trajectory, bound: float = DIVERGENCE_BOUND):
 
 
 def _plant_map(fn, params, p_axes, xs: Sequence, us: Sequence) -> list:
-    """``fn(params, x, u)`` once, vmapped over the rollouts of every group (concatenated); split back."""
+    """``fn(params, x, u)`` once, vmapped over the rollouts of every group; split back into the groups.
+
+    Groups of one size are stacked on a new leading axis (vmapped twice, ``params`` shared by the groups):
+    the rollout axis stays the inner one, so a layout that splits each group's rollouts over devices
+    (``youla_mjx.sharding``, batch) splits the stack the same way, with no data moved between devices. Groups
+    of different sizes are concatenated (only with shared ``params``: :func:`rollouts` checks)."""
+    one = jax.vmap(fn, in_axes=(p_axes, 0, 0))
+    if len(xs) == 1:
+        return [one(params, xs[0], us[0])]
+    if len({x.shape[0] for x in xs}) == 1:
+        out = jax.vmap(one, in_axes=(None, 0, 0))(params, jnp.stack(xs), jnp.stack(us))
+        return [out[i] for i in range(len(xs))]
     sizes = [x.shape[0] for x in xs]
-    out = jax.vmap(fn, in_axes=(p_axes, 0, 0))(params, jnp.concatenate(xs), jnp.concatenate(us))
-    cuts = [sum(sizes[:i + 1]) for i in range(len(sizes) - 1)]
-    return jnp.split(out, cuts)
+    out = one(params, jnp.concatenate(xs), jnp.concatenate(us))
+    return jnp.split(out, [sum(sizes[:i + 1]) for i in range(len(sizes) - 1)])
 
 
 def joint_step(policies: Sequence[Policy], ctx: Context, plant, params, carries, *, p_axes=None):
     """One control step of several closed loops at once.
 
     ``carries``: one ``(x (B, n_x), cont (B, n_cont), disc_prev (B, n_disc))`` per policy (its B rollouts);
-    ``params``: the true plant's parameters, shared (``p_axes=None``) or batched over the concatenated
-    rollouts of all policies (``p_axes``: their ``in_axes`` tree). Returns ``(carries', [(u, D)])``.
+    ``params``: the true plant's parameters, shared (``p_axes=None``) or batched over the B rollouts of a
+    policy, the same B plants for every policy (``p_axes``: their ``in_axes`` tree; rollout b of every
+    policy runs on plant b). Returns ``(carries', [(u, D)])``.
     """
     xs = [c[0] for c in carries]
     conts = [c[1] for c in carries]
@@ -133,6 +145,9 @@ def rollouts(groups: Sequence[tuple[Policy, jnp.ndarray]], ctx: Context, plant, 
     compile). ``bound``: the divergence guard (module docstring); ``float('inf')`` still freezes at the first
     non-finite state, ``None`` turns the guard off (the raw dynamics, for diagnostics)."""
     policies = [pol for pol, _ in groups]
+    if p_axes is not None and len({x0.shape[0] for _, x0 in groups}) > 1:
+        raise ValueError("rollouts: batched plant parameters (p_axes) need groups of one size, got "
+                         f"{[x0.shape[0] for _, x0 in groups]} rollouts")
     init = []
     for pol, x0 in groups:
         st = jax.vmap(lambda x, p=pol: p.init_state(x, ctx))(x0)

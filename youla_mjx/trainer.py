@@ -346,9 +346,7 @@ class Problem:
         ``pparams`` (batched over B along ``p_axes``, or shared), with ``ctx`` (default ``self.ctx``);
         returns ``(trajectories, kinematic models, their in_axes)``: the ``mjx.Model`` placing each rollout's
         tip (the plant's own, ``Plant.kinematics``, else the system's nominal one)."""
-        C = len(policies)
-        joint = pparams if p_axes is None else plant_lib.concat_variants([pparams] * C, p_axes)
-        trs = rollouts([(p, x0s) for p in policies], self.ctx if ctx is None else ctx, self.plant, joint, n_steps, p_axes=p_axes,
+        trs = rollouts([(p, x0s) for p in policies], self.ctx if ctx is None else ctx, self.plant, pparams, n_steps, p_axes=p_axes,
                        bound=self.config.divergence_bound, unroll=self.unroll, **kw)
         kin = self.plant.kinematics(pparams)
         if kin is None:
@@ -358,12 +356,13 @@ class Problem:
     def _per_rollout(self, fn, trs, kin, k_axes):
         """``fn(x, u, m)`` of one rollout, for every rollout of every class in one vmap (traced once, not once
         per class: the tip's MJX kinematics is most of a cost's trace), as a pytree of (len(trs), B) arrays
-        (class, rollout)."""
-        C, B = len(trs), trs[0].x.shape[0]
-        kin = kin if k_axes is None else plant_lib.concat_variants([kin] * C, k_axes)
-        out = jax.vmap(fn, in_axes=(0, 0, k_axes))(jnp.concatenate([tr.x for tr in trs]),
-                                                   jnp.concatenate([tr.u for tr in trs]), kin)
-        return jax.tree.map(lambda a: a.reshape((C, B) + a.shape[1:]), out)
+        (class, rollout). The classes' trajectories are stacked, rollouts inner, as in the rollout loop
+        (``rollout._plant_map``)."""
+        one = jax.vmap(fn, in_axes=(0, 0, k_axes))
+        if len(trs) == 1:
+            return jax.tree.map(lambda a: a[None], one(trs[0].x, trs[0].u, kin))
+        return jax.vmap(one, in_axes=(0, 0, None))(jnp.stack([tr.x for tr in trs]), jnp.stack([tr.u for tr in trs]),
+                                                   kin)
 
     def tip_fn(self, kin):
         """x -> the tip's (x, z) [m] on the kinematic model ``kin`` (``youla_mjx.kinematics.Tip``)."""
