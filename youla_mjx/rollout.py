@@ -72,12 +72,12 @@ def _plant_map(fn, params, p_axes, xs: Sequence, us: Sequence) -> list:
     (``youla_mjx.sharding``, batch) splits the stack the same way, with no data moved between devices. Groups
     of different sizes are concatenated (only with shared ``params``: :func:`rollouts` checks)."""
     one = jax.vmap(fn, in_axes=(p_axes, 0, 0))
+    sizes = [x.shape[0] for x in xs]
     if len(xs) == 1:
         return [one(params, xs[0], us[0])]
-    if len({x.shape[0] for x in xs}) == 1:
+    if len(set(sizes)) == 1:
         out = jax.vmap(one, in_axes=(None, 0, 0))(params, jnp.stack(xs), jnp.stack(us))
         return [out[i] for i in range(len(xs))]
-    sizes = [x.shape[0] for x in xs]
     out = one(params, jnp.concatenate(xs), jnp.concatenate(us))
     return jnp.split(out, [sum(sizes[:i + 1]) for i in range(len(sizes) - 1)])
 
