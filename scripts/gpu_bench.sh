@@ -195,10 +195,11 @@ done
 
 # XLA:GPU compile-time flags: each a cold compile (its own empty cache) of the compare-size program of each plant
 # in CPLANTS ("analytic mjx" pairs the flags on the quicker analytic compile first), at that plant's compare
-# --unroll (AUNROLL, MUNROLL). CFLAGS: a ;-separated list of XLA_FLAGS values, "none" for no flag. XLA:GPU
-# compiles its LLVM module on one thread unless the first flag is set; the second skips autotuning; the third
-# gives every dot to cuBLAS instead of Triton GEMM fusions, whose tiling configurations are autotuned one by one.
-IFS=';' read -ra CFL <<< "${CFLAGS:-none;--xla_gpu_enable_llvm_module_compilation_parallelism=true;--xla_gpu_autotune_level=0;--xla_gpu_enable_triton_gemm=false}"
+# --unroll (AUNROLL, MUNROLL). CFLAGS: a ;-separated list of XLA_FLAGS values, "none" for no flag. The first
+# flag skips autotuning; the second gives every dot to cuBLAS instead of Triton GEMM fusions, whose tiling
+# configurations are autotuned one by one. (jaxlib 0.11.2's XLA aborts on an unknown flag, as it does on
+# --xla_gpu_enable_llvm_module_compilation_parallelism.)
+IFS=';' read -ra CFL <<< "${CFLAGS:-none;--xla_gpu_autotune_level=0;--xla_gpu_enable_triton_gemm=false}"
 for plant in ${CPLANTS:-mjx}; do
   [[ $plant == mjx && ${SKIP_MJX:-0} == 1 ]] && continue
   for i in "${!CFL[@]}"; do
