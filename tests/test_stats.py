@@ -31,6 +31,10 @@ def test_class_stats_count_never_reached_and_diverged_seeds_as_the_worst():
     assert stats.class_stats([2.4], [None], [1.0])["final_loss_ci95"] is None
     assert stats.class_stats([3.0, 3.0], [None, None], [1.0, 1.0])["final_loss_ci95"] == [3.0, 3.0]
     assert stats.class_stats([3.0, 3.0], [None, None], [1.0, 1.0])["epochs_to_3_median"] is None
+    # a quartile between a seed that got there and one that never did is "never", on either side of the midpoint
+    assert stats.class_stats([2.0] * 3, [10, 20, None], [1.0] * 3)["epochs_to_3_iqr"] == [15.0, None]
+    assert stats.class_stats([2.0] * 4, [10, 20, 30, None], [1.0] * 4)["epochs_to_3_iqr"] == [17.5, None]
+    assert stats.class_stats([2.0] * 6, [10, 20, 30, 40, None, None], [1.0] * 6)["epochs_to_3_iqr"] == [22.5, None]
 
 
 def test_mann_whitney_below_is_one_sided_with_the_probability_of_ending_below():

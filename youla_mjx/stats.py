@@ -62,13 +62,18 @@ def mean_ci(values: Sequence[float], confidence: float = CONFIDENCE) -> tuple[fl
 
 
 def _quantile(x: np.ndarray, q: float) -> float:
-    """numpy's linear quantile, +inf where it interpolates toward a +inf entry. Where the linear rule is NaN
-    (inf times a zero weight, or inf - inf) the quantile sits on its lower neighbour exactly."""
+    """numpy's linear quantile of finite and +inf entries, +inf where it sits on or interpolates toward a
+    +inf entry (numpy's own rule gives NaN there: inf - inf, or inf times a zero weight)."""
     if x.size == 0:
         return float("nan")
-    with np.errstate(invalid="ignore"):
-        v = float(np.quantile(x, q))
-    return float(np.quantile(x, q, method="lower")) if math.isnan(v) else v
+    s = np.sort(x)
+    h = (s.size - 1) * q
+    lo = int(math.floor(h))
+    if h == lo or math.isinf(s[lo]):
+        return float(s[lo])
+    if math.isinf(s[lo + 1]):
+        return math.inf
+    return float(np.quantile(s, q))
 
 
 def class_stats(final_losses: Sequence[float], epochs_to_3: Sequence[int | None],
