@@ -24,9 +24,14 @@ def test_class_stats_count_never_reached_and_diverged_seeds_as_the_worst():
     want = sps.bootstrap((np.array([2.4, 2.5, 2.3, 2.6, 2.45]),), np.mean, n_resamples=stats.N_RESAMPLES,
                          method="BCa", **{stats._RNG_ARG: np.random.default_rng(stats.BOOTSTRAP_SEED)})
     assert [lo, hi] == [want.confidence_interval.low, want.confidence_interval.high]
-    # a diverged seed: no mean, no interval (never a mean of the survivors)
+    assert st["final_loss_median"] == 2.45 and st["final_loss_iqr"] == [2.4, 2.5]
+    # a diverged seed: no mean, no interval (never a mean of the survivors); it ranks last for the quartiles
     st = stats.class_stats([2.4, float("nan"), 2.5], [3, 4, 5], [1.0, 0.0, 1.0])
     assert st["final_loss_mean"] is None and st["final_loss_ci95"] is None
+    assert st["final_loss_median"] == 2.5 and st["final_loss_iqr"] == [2.45, None]
+    # a seed that left the basin with a finite loss carries the mean, not the median
+    st = stats.class_stats([2.4, 2.5, 3.55e5, 2.3, 2.45], [3, 4, 5, 6, 7], [1.0] * 5)
+    assert st["final_loss_mean"] > 7e4 and st["final_loss_median"] == 2.45 and st["final_loss_iqr"] == [2.4, 2.5]
     # one seed: no interval; seeds that agree: a point interval
     assert stats.class_stats([2.4], [None], [1.0])["final_loss_ci95"] is None
     assert stats.class_stats([3.0, 3.0], [None, None], [1.0, 1.0])["final_loss_ci95"] == [3.0, 3.0]
@@ -80,7 +85,17 @@ def test_summary_statistics_are_reproducible_from_the_per_seed_numbers():
     assert c["effect_size"] == pytest.approx(1 - want.statistic / 36)
     assert by["youla_mad", "lqr", "epochs_to_3"]["effect_size"] == 1.0  # LQR's seeds never train below 3
     md = app.table({**summary, "wall_s": 1.0})
-    assert "final loss mean [95 % CI]" in md and "| lqr | 19.000 [19.000, 19.000] | never (never-never) | 0/6 |" in md
+    assert "final loss mean [95 % CI] | final loss median (IQR)" in md
+    assert "| lqr | 19.000 [19.000, 19.000] | 19.000 (19.000-19.000) | never (never-never) | 0/6 |" in md
+    st = summary["policies"]["youla_mad"]["stats"]
+    f25, f75 = st["final_loss_iqr"]
+    assert f"| youla_mad | {st['final_loss_mean']:.3f} [" in md
+    assert f"| {st['final_loss_median']:.3f} ({f25:.3f}-{f75:.3f}) | 55 (" in md
+    # a seed whose final loss is not finite ranks last: the upper quartile falls on it
+    summary["policies"]["lqr"]["seeds"][0]["final_loss"] = None
+    summary["policies"]["lqr"]["seeds"][1]["final_loss"] = None
+    md = app.table({**app.add_statistics(summary), "wall_s": 1.0})
+    assert "| lqr | — [—] | 19.000 (19.000-failed) | never (never-never) | 0/6 |" in md
     assert f"| residual_lstm | {c['p_value']:.3g} ({c['effect_size']:.2f}) |" in md
 
 

@@ -587,20 +587,25 @@ def add_statistics(summary: dict) -> dict:
 
 def statistics_table(summary: dict) -> list[str]:
     """Markdown lines: per class the mean final loss with its 95 % bootstrap interval, the median and IQR of
-    epochs to < 3 (seeds that never get there rank last) and the goal rate; then the one-sided Mann-Whitney
+    the final loss (diverged seeds rank last) and of epochs to < 3 (seeds that never get there rank last)
+    and the goal rate; then the one-sided Mann-Whitney
     tests of the first class against every other (``summary["comparisons"]``)."""
     num = lambda v, spec: "never" if v is None else format(v, spec)
+    loss = lambda v: "failed" if v is None else format(v, ".3f")  # a quartile on seeds whose loss is not finite
     lines = ["", "Statistics over seeds (`stats` and `comparisons` in summary.json):", "",
-             "| policy | final loss mean [95 % CI] | epochs to < 3 median (IQR) | seeds below 3 | goal rate |",
-             "|---|---|---|---|---|"]
+             "| policy | final loss mean [95 % CI] | final loss median (IQR) | epochs to < 3 median (IQR) | "
+             "seeds below 3 | goal rate |",
+             "|---|---|---|---|---|---|"]
     for name, p in summary["policies"].items():
         st = p.get("stats")
         if st is None:
             continue
         ci = st["final_loss_ci95"]
+        f25, f75 = st["final_loss_iqr"]
         lo, hi = st["epochs_to_3_iqr"]
         lines.append(f"| {name} | {_fmt(st['final_loss_mean'], '.3f')} "
                      f"[{'—' if ci is None else f'{ci[0]:.3f}, {ci[1]:.3f}'}] | "
+                     f"{loss(st['final_loss_median'])} ({loss(f25)}-{loss(f75)}) | "
                      f"{num(st['epochs_to_3_median'], '.0f')} ({num(lo, '.0f')}-{num(hi, '.0f')}) | "
                      f"{st['epochs_to_3_reached']}/{st['n_seeds']} | {_fmt(st['goal_rate_mean'], '.2f')} |")
     diverged = [(name, s) for name, p in summary["policies"].items() for s in p["seeds"] if s.get("divergence")]

@@ -1,12 +1,14 @@
-"""Statistics of a comparison over seeds: per class a bootstrap confidence interval of the mean final loss and
-the median and IQR of epochs to a loss threshold; per pair of classes a one-sided Mann-Whitney U test.
+"""Statistics of a comparison over seeds: per class a bootstrap confidence interval of the mean final loss, the
+median and IQR of the final loss and of epochs to a loss threshold; per pair of classes a one-sided
+Mann-Whitney U test.
 
 Everything is computed from the per-seed numbers alone (scipy.stats: ``bootstrap``, ``mannwhitneyu``), so a
 reader can recompute it from ``summary.json``. Two conventions make diverged and slow seeds count as what they
 are, rather than drop out:
 
-* a non-finite final loss (a diverged seed) ranks as +inf: worse than every finite loss in the U test, and
-  it makes the mean and its interval non-finite (reported as missing);
+* a non-finite final loss (a diverged seed) ranks as +inf: worse than every finite loss in the U test and
+  the quartiles (a quartile that falls on such seeds is reported as missing), and it makes the mean and its
+  interval non-finite (reported as missing);
 * a seed that never gets below the threshold has epochs-to-threshold +inf: it ranks after every seed that
   does, and a median or quartile that falls on such seeds is +inf (reported as missing, with the count of
   seeds that got there beside it).
@@ -79,12 +81,18 @@ def _quantile(x: np.ndarray, q: float) -> float:
 def class_stats(final_losses: Sequence[float], epochs_to_3: Sequence[int | None],
                 goal_rates: Sequence[float]) -> dict:
     """Per-class statistics over its seeds: ``final_loss_mean``, ``final_loss_ci95`` ([lo, hi]),
-    ``epochs_to_3_median``, ``epochs_to_3_iqr`` ([q25, q75]; an entry is None where it falls on seeds that
-    never got below 3), ``epochs_to_3_reached`` (how many did), ``goal_rate_mean`` and ``n_seeds``."""
+    ``final_loss_median`` and ``final_loss_iqr`` ([q25, q75]; a diverged seed ranks as +inf, and an entry
+    that falls on such seeds is None), ``epochs_to_3_median``, ``epochs_to_3_iqr`` (the same, for seeds that
+    never got below 3), ``epochs_to_3_reached`` (how many did), ``goal_rate_mean`` and ``n_seeds``.
+
+    The median and quartiles of the final loss are what one seed that leaves the basin cannot move: its loss
+    can be 1e5 times the others' and carries the mean with it."""
     mean, ci = mean_ci(final_losses)
+    f25, fmed, f75 = (_finite_or_none(_quantile(as_ranked(final_losses), q)) for q in (0.25, 0.5, 0.75))
     e3 = as_ranked(epochs_to_3)
     q25, med, q75 = (_quantile(e3, q) for q in (0.25, 0.5, 0.75))
     return {"n_seeds": len(final_losses), "final_loss_mean": mean, "final_loss_ci95": ci,
+            "final_loss_median": fmed, "final_loss_iqr": [f25, f75],
             "epochs_to_3_median": _finite_or_none(med),
             "epochs_to_3_iqr": [_finite_or_none(q25), _finite_or_none(q75)],
             "epochs_to_3_reached": int(np.sum(np.isfinite(e3))),
