@@ -587,7 +587,7 @@ def add_statistics(summary: dict) -> dict:
 
 def statistics_table(summary: dict) -> list[str]:
     """Markdown lines: per class the mean final loss with its 95 % bootstrap interval, the median and IQR of
-    the final loss (diverged seeds rank last) and of epochs to < 3 (seeds that never get there rank last)
+    the final loss (seeds whose loss is not finite rank last) and of epochs to < 3 (seeds that never get there rank last)
     and the goal rate; then the one-sided Mann-Whitney
     tests of the first class against every other (``summary["comparisons"]``)."""
     num = lambda v, spec: "never" if v is None else format(v, spec)

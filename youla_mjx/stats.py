@@ -85,8 +85,8 @@ def class_stats(final_losses: Sequence[float], epochs_to_3: Sequence[int | None]
     that falls on such seeds is None), ``epochs_to_3_median``, ``epochs_to_3_iqr`` (the same, for seeds that
     never got below 3), ``epochs_to_3_reached`` (how many did), ``goal_rate_mean`` and ``n_seeds``.
 
-    The median and quartiles of the final loss are what one seed that leaves the basin cannot move: its loss
-    can be 1e5 times the others' and carries the mean with it."""
+    One seed that leaves the basin can end at 1e5 times the others' loss and carry the mean with it; the
+    median and quartiles move at most to a neighbouring seed's value."""
     mean, ci = mean_ci(final_losses)
     f25, fmed, f75 = (_finite_or_none(_quantile(as_ranked(final_losses), q)) for q in (0.25, 0.5, 0.75))
     e3 = as_ranked(epochs_to_3)
