@@ -78,6 +78,12 @@ def _quantile(x: np.ndarray, q: float) -> float:
     return float(np.quantile(s, q))
 
 
+def _quartiles(values: Sequence) -> tuple[float | None, float | None, float | None]:
+    """(q25, median, q75) of ``values`` ranked as :func:`as_ranked`; None where one falls on a +inf entry."""
+    x = as_ranked(values)
+    return tuple(_finite_or_none(_quantile(x, q)) for q in (0.25, 0.5, 0.75))
+
+
 def class_stats(final_losses: Sequence[float], epochs_to_3: Sequence[int | None],
                 goal_rates: Sequence[float]) -> dict:
     """Per-class statistics over its seeds: ``final_loss_mean``, ``final_loss_ci95`` ([lo, hi]),
@@ -88,14 +94,12 @@ def class_stats(final_losses: Sequence[float], epochs_to_3: Sequence[int | None]
     One seed that leaves the basin can end at 1e5 times the others' loss and carry the mean with it; the
     median and quartiles move at most to a neighbouring seed's value."""
     mean, ci = mean_ci(final_losses)
-    f25, fmed, f75 = (_finite_or_none(_quantile(as_ranked(final_losses), q)) for q in (0.25, 0.5, 0.75))
-    e3 = as_ranked(epochs_to_3)
-    q25, med, q75 = (_quantile(e3, q) for q in (0.25, 0.5, 0.75))
+    f25, fmed, f75 = _quartiles(final_losses)
+    q25, med, q75 = _quartiles(epochs_to_3)
     return {"n_seeds": len(final_losses), "final_loss_mean": mean, "final_loss_ci95": ci,
             "final_loss_median": fmed, "final_loss_iqr": [f25, f75],
-            "epochs_to_3_median": _finite_or_none(med),
-            "epochs_to_3_iqr": [_finite_or_none(q25), _finite_or_none(q75)],
-            "epochs_to_3_reached": int(np.sum(np.isfinite(e3))),
+            "epochs_to_3_median": med, "epochs_to_3_iqr": [q25, q75],
+            "epochs_to_3_reached": int(np.sum(np.isfinite(as_ranked(epochs_to_3)))),
             "goal_rate_mean": _finite_or_none(float(np.mean(goal_rates))) if len(goal_rates) else None}
 
 
