@@ -92,6 +92,11 @@ part() {
   timeout -k 10 "$limit" env "${envs[@]}" "$@" > "$WORK/$name.log" 2>&1
   local rc=$? ms=$(( ($(date +%s%N) - t0) / 1000000 ))
   log "$name: rc=$rc wall=$(( ms / 1000 )).$(printf '%03d' $(( ms % 1000 )))s (limit ${limit}s)$( (( rc == 124 || rc == 137 )) && echo ' TIMED OUT')"
+  if grep -q "GpuCompiler::RunHloPasses" "$WORK/$name.log"; then  # XLA's timers (COMPILE_LOG=1): the compile's
+    rm -f "$WORK/$name.stages.json"                                # stages, then the log without them (MBs)
+    "$PY" scripts/compile_stages.py "$WORK/$name.log" --out "$WORK/$name.stages.json" 2>&1 | tee -a "$SUMMARY"
+    grep -vE "^[IW][0-9]{4} |^$" "$WORK/$name.log" > "$WORK/$name.log.tmp"; mv "$WORK/$name.log.tmp" "$WORK/$name.log"
+  fi
   pack
 }
 
@@ -199,13 +204,20 @@ done
 # flag skips autotuning; the second gives every dot to cuBLAS instead of Triton GEMM fusions, whose tiling
 # configurations are autotuned one by one. (jaxlib 0.11.2's XLA aborts on an unknown flag, as it does on
 # --xla_gpu_enable_llvm_module_compilation_parallelism.)
+# "none" runs with the CLI's own XLA flags only (youla_train.cli.DEFAULT_XLA_FLAGS); a flag given here
+# replaces the CLI's value of the same flag. CPOLICY: the classes of that program (default youla; "youla_mad,youla,residual_mlp,residual_lstm,mlp,lstm" is the
+# compare's training chunk). COMPILE_LOG=1 adds XLA's own timers of the compile's stages to each part's log (HLO
+# passes, LLVM to PTX per module, PTX to cubin: VLOG 1 of gpu_compiler.cc and nvptx_compiler.cc).
 IFS=';' read -ra CFL <<< "${CFLAGS:-none;--xla_gpu_autotune_level=0;--xla_gpu_enable_triton_gemm=false}"
+CLOG=(); [[ ${COMPILE_LOG:-0} == 1 ]] && CLOG=(TF_CPP_MIN_LOG_LEVEL=0 TF_CPP_VMODULE=gpu_compiler=1,nvptx_compiler=1)
+CLAT=(bench --policy "${CPOLICY:-youla}" --seeds "${LSEEDS:-5}" --batch "$SMALL" --epochs "${CEPOCHS:-$EPOCHS}" "${H[@]}")
 for plant in ${CPLANTS:-mjx}; do
   [[ $plant == mjx && ${SKIP_MJX:-0} == 1 ]] && continue
   for i in "${!CFL[@]}"; do
     f=${CFL[$i]}; [[ $f == none ]] && f=""
-    part "compile_flags_${plant}_$i" 200 "XLA_FLAGS=$f" "YOULA_CACHE_DIR=$WORK/cache_flags_${plant}_$i" youla \
-      "${LAT[@]}" --plant "$plant" --unroll "$(unroll_of "$plant")" --out "$WORK/compile_flags_${plant}_$i.json"
+    part "compile_flags_${plant}_$i" "${CLIMIT:-200}" "XLA_FLAGS=$f" "YOULA_CACHE_DIR=$WORK/cache_flags_${plant}_$i" \
+      "${CLOG[@]}" youla "${CLAT[@]}" --plant "$plant" --unroll "$(unroll_of "$plant")" \
+      --out "$WORK/compile_flags_${plant}_$i.json"
   done
 done
 

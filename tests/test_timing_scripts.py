@@ -1,8 +1,10 @@
 """The compile-timing scripts (scripts/precompile_time.py, scripts/compile_concurrency.py) refuse what would
 spoil or overwrite a measurement before any JAX work: an existing output, a cache that is not empty; and
-``precompile_time.py --build-only`` counts the start's compiles."""
+``precompile_time.py --build-only`` counts the start's compiles. scripts/compile_stages.py reads XLA's
+compile timers from a log."""
 
 import importlib.util
+import json
 import os
 import re
 import subprocess
@@ -66,3 +68,35 @@ def test_precompile_time_build_only_counts_the_compiles_of_the_start(tmp_path):
     assert 0 < float(got["build_s"]) <= float(got["process_to_here_s"])
     assert int(got["compiles_before_precompile"]) > 0   # the initializers' programs, at least
     assert not (tmp_path / "run" / "summary.json").exists()   # stopped before training
+
+
+def test_compile_stages_sums_xlas_timers_per_program_and_keeps_an_existing_output(tmp_path, capsys):
+    """scripts/compile_stages.py: XLA:GPU's VLOG timer lines (the format of gpu_compiler.cc and
+    nvptx_compiler.cc) summed per program, modules counted, small programs left out; --out refuses a file."""
+    pre = "I1225 02:54:41.226770    5295 "
+    lines = [
+        pre + "gpu_compiler.cc:1] GpuCompiler::RunHloPasses for jit_chunk time: 1.05 min (63274378 us) "
+              "(cumulative: 1.1 min, max: 1.05 min, #called: 1)",
+        pre + "nvptx_compiler.cc:2] NVPTXCompiler::CompileTargetBinary - CompileToPtx for jit_chunk time: "
+              "1.5 s (1500000 us) (cumulative: 2 s, max: 1.5 s, #called: 3)",
+        pre + "nvptx_compiler.cc:3] NVPTXCompiler::CompileTargetBinary - PtxToCubin for jit_chunk time: "
+              "2 s (2000000 us) (cumulative: 3 s, max: 2 s, #called: 3)",
+        pre + "nvptx_compiler.cc:3] NVPTXCompiler::CompileTargetBinary - PtxToCubin for jit_chunk time: "
+              "500 ms (500000 us) (cumulative: 3.5 s, max: 2 s, #called: 4)",
+        pre + "gpu_compiler.cc:4] GpuCompiler::RunBackend for jit_chunk time: 29.1 s (29120278 us) (cumulative: x)",
+        pre + "gpu_compiler.cc:1] GpuCompiler::RunHloPasses for jit_multiply time: 20 ms (20000 us) (cumulative: x)",
+        "youla bench: a line of the program's own",
+    ]
+    log = tmp_path / "run.log"
+    log.write_text("\n".join(lines) + "\n")
+    out = tmp_path / "stages.json"
+    assert load("compile_stages").main([str(log), "--out", str(out)]) == 0
+    got = json.loads(out.read_text())["run.log"]
+    assert list(got) == ["jit_chunk"]      # jit_multiply: 0.02 s, under --min-s 1
+    assert got["jit_chunk"] == {"hlo_passes_s": 63.274, "backend_s": 29.12, "llvm_to_ptx_s": 1.5,
+                                "ptx_to_cubin_s": 2.5, "modules": 2}
+    assert "jit_chunk: HLO passes 63.3 s, backend 29.1 s (2 modules" in capsys.readouterr().out
+    with pytest.raises(SystemExit) as stop:
+        load("compile_stages").main([str(log), "--out", str(out)])
+    assert stop.value.code == 2 and "exists (nothing was overwritten)" in capsys.readouterr().err
+    assert json.loads(out.read_text())["run.log"] == got
