@@ -494,6 +494,42 @@ def test_the_cache_size_limit_evicts_old_entries_of_an_unlimited_cache(tmp_path)
     assert user_file.read_text() == "not a cache entry"
 
 
+def test_default_xla_flags_are_added_and_a_users_own_value_wins():
+    """The CLI's XLA flags come after the user's and never replace a flag the user gave (any value)."""
+    from youla_train.cli import DEFAULT_XLA_FLAGS, with_default_xla_flags
+
+    (mode,) = DEFAULT_XLA_FLAGS
+    assert mode == "--xla_gpu_command_buffer_scheduling_mode=CONCURRENT"
+    assert with_default_xla_flags("") == mode
+    assert with_default_xla_flags("  --xla_force_host_platform_device_count=4 ") == \
+        f"--xla_force_host_platform_device_count=4 {mode}"
+    own = "--xla_dump_to=/tmp/d --xla_gpu_command_buffer_scheduling_mode=LHS"
+    assert with_default_xla_flags(own) == own
+    assert with_default_xla_flags(mode) == mode      # applied twice: once
+
+
+def test_setup_jax_sets_the_xla_flags_before_the_backend_starts():
+    """In a fresh process: setup_jax puts the default flags into XLA_FLAGS beside the user's, reports them, and
+    the CPU backend starts and compiles with them (it ignores the GPU flag); the user's device count applies."""
+    import os
+    import subprocess
+    import sys
+
+    code = ("import os, jax, jax.numpy as jnp\n"
+            "from youla_train.cli import Cache, setup_jax\n"
+            "info = setup_jax(cache=Cache(cache=False), matmul_precision='highest')\n"
+            "assert info['xla_flags'] == os.environ['XLA_FLAGS'], info\n"
+            "print(os.environ['XLA_FLAGS'], len(jax.devices()), float(jax.jit(lambda x: x * 3.0)(1.0)))\n")
+    root = Path(__file__).resolve().parents[1]
+    env = {**os.environ, "PYTHONPATH": str(root), "JAX_PLATFORMS": "cpu",
+           "XLA_FLAGS": "--xla_force_host_platform_device_count=3"}
+    res = subprocess.run([sys.executable, "-c", code], cwd=root, env=env, capture_output=True, text=True,
+                         timeout=300)
+    assert res.returncode == 0, res.stderr
+    assert res.stdout.split() == ["--xla_force_host_platform_device_count=3",
+                                  "--xla_gpu_command_buffer_scheduling_mode=CONCURRENT", "3", "3.0"], res.stdout
+
+
 def test_cache_limit_without_filelock_is_reported_as_it_applies(tmp_path):
     """Without ``filelock`` XLA's cache cannot be size-limited: one warning, and the run's record says
     ``xla_cache_limited: False`` (the program store keeps ``cache_max_mb``)."""

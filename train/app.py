@@ -30,7 +30,7 @@ from youla_mjx.trainer import TrainConfig, TrainResult, prepare, train_classes
 
 def versions() -> dict:
     return {"python": platform.python_version(), **aot.library_versions(),
-            "devices": [str(d) for d in jax.devices()]}
+            "devices": [str(d) for d in jax.devices()], "xla_flags": os.environ.get("XLA_FLAGS", "")}
 
 
 def _say(line: str) -> None:
