@@ -44,6 +44,7 @@ DEVICE_OWN = ("jax", "jaxlib", "numpy", "scipy", "ml-dtypes", "opt-einsum")
 # OpenGL bindings (its renderer and GL contexts are imported only if they are installed; device runs render
 # nothing).
 DEVICE_SKIP = ("pyopengl",)
+DEVICE_CARRY_MIB = 64  # a device call's working tree: the tracked files and the carried wheels together
 DEVICE_PLATFORMS = ("manylinux_2_28_x86_64", "manylinux_2_27_x86_64", "manylinux_2_17_x86_64",
                     "manylinux2014_x86_64", "manylinux1_x86_64")
 HEADER = """\
@@ -186,6 +187,15 @@ def check(args, constraints: dict[str, str] | None) -> int:
             shutil.rmtree(py.parent.parent.parent, ignore_errors=True)
 
 
+def tracked_mib() -> float | None:
+    """The size of the files git tracks in this checkout, in MiB (None outside a git checkout)."""
+    res = subprocess.run(["git", "ls-files", "-z"], cwd=ROOT, capture_output=True)
+    if res.returncode:
+        return None
+    paths = [ROOT / p for p in res.stdout.decode().split("\0") if p]
+    return sum(p.stat().st_size for p in paths if p.is_file()) / 2**20
+
+
 def device_wheels(args) -> int:
     if not LOCK.exists():
         raise SystemExit(f"lock.py: {LOCK} is missing; run 'python3 scripts/lock.py newest --write' first")
@@ -219,6 +229,15 @@ def device_wheels(args) -> int:
     size = sum(w.stat().st_size for w in kept) / 2**20
     print(f"lock.py: {len(kept)} wheels ({size:.1f} MiB) in {dest}, at the versions of {LOCK.name}; "
           f"left out (the device's own install, or not needed there): {', '.join(sorted(dropped))}")
+    tracked = tracked_mib()
+    if tracked is not None:
+        total = tracked + size
+        print(f"lock.py: with the tracked files ({tracked:.1f} MiB) a device call carries {total:.1f} of its "
+              f"{DEVICE_CARRY_MIB} MiB")
+        if total > DEVICE_CARRY_MIB:
+            print(f"lock.py: over the {DEVICE_CARRY_MIB} MiB a device call carries: the call would be refused",
+                  file=sys.stderr)
+            return 1
     print(f"In each device run: carry [\"{args.dest}\"] and start the command with:")
     print(f"python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target /tmp/site "
           f"{args.dest}/*.whl && export PYTHONPATH=/tmp/site:$PYTHONPATH || exit;")
