@@ -133,6 +133,43 @@ def closed_loop_step(policy: Policy, ctx: Context, plant, params, carry):
     return jax.tree.map(lambda a: a[0], tuple(new)), (u[0], gate[0])
 
 
+@jax.custom_jvp
+def _depends_on(x, p):
+    """``x``; differentiated, its tangent is ``x``'s plus ``0 * sum(p's tangent)``: a genuine tangent even where
+    ``x``'s is a symbolic zero. (A tangent made of constants alone JAX treats as zero again.)"""
+    return x
+
+
+@_depends_on.defjvp
+def _depends_on_jvp(primals, tangents):
+    x, _ = primals
+    t_x, t_p = tangents
+    zero = 0.0 * sum(jnp.sum(t) for t in jax.tree.leaves(t_p))
+    return x, jax.tree.map(lambda t: t + zero.astype(t.dtype), t_x)
+
+
+def _tangent_seeded(carry, policy: Policy):
+    """The rollout loop's initial ``carry``, its floating leaves marked as depending on one of ``policy``'s
+    floating arrays (its parameters when it is differentiated; the values are unchanged).
+
+    Differentiating ``lax.scan`` linearizes its body for the carries whose tangents are nonzero, and again
+    as long as a carry's tangent turns nonzero in the body: the initial state, the policy's and the
+    observer's states start with zero tangents (nothing in them depends on the parameters) and have nonzero
+    ones after one step, so without the mark JAX linearizes the whole closed-loop step twice. With it, once:
+    tracing the main job's training chunk takes 23 % less time (docs/benchmarks.md, "Where the preparation
+    goes"). The gradient is the same function; the extra term is ``0 *`` the initial carry's cotangent, and
+    float32 results differ from the unmarked program's in the last bits only, as between any two programs
+    of other shapes."""
+    like = [a for a in jax.tree.leaves(policy) if isinstance(a, jax.Array) and jnp.issubdtype(a.dtype, jnp.inexact)]
+    if not like:
+        return carry
+    flat, tree = jax.tree.flatten(carry)
+    idx = [i for i, a in enumerate(flat) if jnp.issubdtype(a.dtype, jnp.inexact)]
+    for i, a in zip(idx, _depends_on([flat[i] for i in idx], like[0])):
+        flat[i] = a
+    return jax.tree.unflatten(tree, flat)
+
+
 def rollouts(groups: Sequence[tuple[Policy, jnp.ndarray]], ctx: Context, plant, params, n_steps: int, *,
              p_axes=None, remat: bool = False, bound: float | None = DIVERGENCE_BOUND,
              unroll: int = 1) -> list[Trajectory]:
@@ -151,7 +188,7 @@ def rollouts(groups: Sequence[tuple[Policy, jnp.ndarray]], ctx: Context, plant, 
     init = []
     for pol, x0 in groups:
         st = jax.vmap(lambda x, p=pol: p.init_state(x, ctx))(x0)
-        init.append((x0, st.cont, st.disc))
+        init.append(_tangent_seeded((x0, st.cont, st.disc), pol))
 
     def body(carries, _):
         new, outs = joint_step(policies, ctx, plant, params, carries, p_axes=p_axes)
