@@ -31,6 +31,7 @@ from __future__ import annotations
 
 from typing import NamedTuple, Sequence
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 
@@ -135,8 +136,9 @@ def closed_loop_step(policy: Policy, ctx: Context, plant, params, carry):
 
 @jax.custom_jvp
 def _depends_on(x, p):
-    """``x``; differentiated, its tangent is ``x``'s plus ``0 * sum(p's tangent)``: a genuine tangent even where
-    ``x``'s is a symbolic zero. (A tangent made of constants alone JAX treats as zero again.)"""
+    """``x`` (a pytree); differentiated, its tangent is ``x``'s plus ``0 * sum(p's tangent)`` (``p``: one array):
+    a genuine tangent even where ``x``'s is a symbolic zero. (A tangent made of constants alone JAX treats as
+    zero again.)"""
     return x
 
 
@@ -144,7 +146,7 @@ def _depends_on(x, p):
 def _depends_on_jvp(primals, tangents):
     x, _ = primals
     t_x, t_p = tangents
-    zero = 0.0 * sum(jnp.sum(t) for t in jax.tree.leaves(t_p))
+    zero = 0.0 * jnp.sum(t_p)
     return x, jax.tree.map(lambda t: t + zero.astype(t.dtype), t_x)
 
 
@@ -160,14 +162,11 @@ def _tangent_seeded(carry, policy: Policy):
     goes"). The gradient is the same function; the extra term is ``0 *`` the initial carry's cotangent, and
     float32 results differ from the unmarked program's in the last bits only, as between any two programs
     of other shapes."""
-    like = [a for a in jax.tree.leaves(policy) if isinstance(a, jax.Array) and jnp.issubdtype(a.dtype, jnp.inexact)]
+    like = jax.tree.leaves(eqx.filter(policy, eqx.is_inexact_array))  # what the trainer differentiates
     if not like:
         return carry
-    flat, tree = jax.tree.flatten(carry)
-    idx = [i for i, a in enumerate(flat) if jnp.issubdtype(a.dtype, jnp.inexact)]
-    for i, a in zip(idx, _depends_on([flat[i] for i in idx], like[0])):
-        flat[i] = a
-    return jax.tree.unflatten(tree, flat)
+    floating, rest = eqx.partition(carry, eqx.is_inexact_array)
+    return eqx.combine(_depends_on(floating, like[0]), rest)
 
 
 def rollouts(groups: Sequence[tuple[Policy, jnp.ndarray]], ctx: Context, plant, params, n_steps: int, *,
