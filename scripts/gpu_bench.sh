@@ -204,15 +204,15 @@ done
 
 # XLA:GPU compile-time flags: each a cold compile (its own empty cache) of the compare-size program of each plant
 # in CPLANTS ("analytic mjx" pairs the flags on the quicker analytic compile first), at that plant's compare
-# --unroll (AUNROLL, MUNROLL). CFLAGS: a ;-separated list of XLA_FLAGS values, "none" for no flag. The first
-# flag skips autotuning; the second gives every dot to cuBLAS instead of Triton GEMM fusions, whose tiling
-# configurations are autotuned one by one. (jaxlib 0.11.2's XLA aborts on an unknown flag, as it does on
+# --unroll (AUNROLL, MUNROLL). CFLAGS: a ;-separated list of XLA_FLAGS values, "none" for no flag. The CLI
+# skips autotuning (--xla_gpu_autotune_level=0); the first flag restores XLA's own level; the second gives
+# every dot to cuBLAS instead of Triton GEMM fusions, whose tiling configurations XLA would autotune. (jaxlib 0.11.2's XLA aborts on an unknown flag, as it does on
 # --xla_gpu_enable_llvm_module_compilation_parallelism.)
 # "none" runs with the CLI's own XLA flags only (youla_train.cli.DEFAULT_XLA_FLAGS); a flag given here
 # replaces the CLI's value of the same flag. CPOLICY: the classes of that program (default youla; "youla_mad,youla,residual_mlp,residual_lstm,mlp,lstm" is the
 # compare's training chunk). COMPILE_LOG=1 adds XLA's own timers of the compile's stages to each part's log (HLO
 # passes, LLVM to PTX per module, PTX to cubin: VLOG 1 of gpu_compiler.cc and nvptx_compiler.cc).
-IFS=';' read -ra CFL <<< "${CFLAGS:-none;--xla_gpu_autotune_level=0;--xla_gpu_enable_triton_gemm=false}"
+IFS=';' read -ra CFL <<< "${CFLAGS:-none;--xla_gpu_autotune_level=4;--xla_gpu_enable_triton_gemm=false}"
 CLOG=(); [[ ${COMPILE_LOG:-0} == 1 ]] && CLOG=(TF_CPP_MIN_LOG_LEVEL=0 TF_CPP_VMODULE=gpu_compiler=1,nvptx_compiler=1)
 CLAT=(bench --policy "${CPOLICY:-youla}" --seeds "${LSEEDS:-5}" --batch "$SMALL" --epochs "${CEPOCHS:-$EPOCHS}" "${H[@]}")
 for plant in ${CPLANTS:-mjx}; do
@@ -241,8 +241,9 @@ done
 # for the CLI's own flags only), two youla bench runs of the compare's training chunk (TRAINED, 5 seeds x batch 16,
 # REPOCHS timed epochs), each in an empty cache of its own; the summary says whether their final losses are
 # bit-identical. Within one compile a warm run reads the cold run's executable, so only a fresh compile can
-# differ (XLA's autotuner times kernels while it compiles); --xla_gpu_autotune_level=0 picks without timing.
-IFS=';' read -ra RFL <<< "${RFLAGS:-none;--xla_gpu_autotune_level=0}"
+# differ. The CLI's --xla_gpu_autotune_level=0 picks kernels without timing them; the default's second value
+# restores XLA's own level, 4, whose autotuner times candidates on the card while it compiles.
+IFS=';' read -ra RFL <<< "${RFLAGS:-none;--xla_gpu_autotune_level=4}"
 for plant in ${REPRO_PLANTS:-mjx}; do
   [[ $plant == mjx && ${SKIP_MJX:-0} == 1 ]] && continue
   for i in "${!RFL[@]}"; do

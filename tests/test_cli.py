@@ -498,14 +498,18 @@ def test_default_xla_flags_are_added_and_a_users_own_value_wins():
     """The CLI's XLA flags come after the user's and never replace a flag the user gave (any value)."""
     from youla_train.cli import DEFAULT_XLA_FLAGS, with_default_xla_flags
 
-    (mode,) = DEFAULT_XLA_FLAGS
+    mode, tune = DEFAULT_XLA_FLAGS
     assert mode == "--xla_gpu_command_buffer_scheduling_mode=CONCURRENT"
-    assert with_default_xla_flags("") == mode
+    assert tune == "--xla_gpu_autotune_level=0"
+    assert with_default_xla_flags("") == f"{mode} {tune}"
     assert with_default_xla_flags("  --xla_force_host_platform_device_count=4 ") == \
-        f"--xla_force_host_platform_device_count=4 {mode}"
+        f"--xla_force_host_platform_device_count=4 {mode} {tune}"
     own = "--xla_dump_to=/tmp/d --xla_gpu_command_buffer_scheduling_mode=LHS"
+    assert with_default_xla_flags(own) == f"{own} {tune}"   # the user's mode kept, the other default added
+    own = "--xla_gpu_autotune_level=4 --xla_gpu_command_buffer_scheduling_mode=LHS"
     assert with_default_xla_flags(own) == own
-    assert with_default_xla_flags(mode) == mode      # applied twice: once
+    both = with_default_xla_flags("")
+    assert with_default_xla_flags(both) == both      # applied twice: once
 
 
 def test_setup_jax_sets_the_xla_flags_before_the_backend_starts():
@@ -527,7 +531,8 @@ def test_setup_jax_sets_the_xla_flags_before_the_backend_starts():
                          timeout=300)
     assert res.returncode == 0, res.stderr
     assert res.stdout.split() == ["--xla_force_host_platform_device_count=3",
-                                  "--xla_gpu_command_buffer_scheduling_mode=CONCURRENT", "3", "3.0"], res.stdout
+                                  "--xla_gpu_command_buffer_scheduling_mode=CONCURRENT",
+                                  "--xla_gpu_autotune_level=0", "3", "3.0"], res.stdout
 
 
 def test_cache_limit_without_filelock_is_reported_as_it_applies(tmp_path):

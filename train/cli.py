@@ -74,14 +74,18 @@ def usable_cache(cache_dir: Optional[Path]) -> Optional[Path]:
 # writes); XLA's default, LHS, runs them in the order of its schedule. Every class's policy and every seed's
 # rollouts are such independent chains, so on an H200 the compare's training epoch takes 2.3x (analytic) and
 # 1.8x (MJX) less time, with bit-identical training and 27-43 % more device memory (docs/benchmarks.md, "GPU
-# (one H200): command buffers in concurrent mode"). The CPU backend ignores it.
-DEFAULT_XLA_FLAGS = ("--xla_gpu_command_buffer_scheduling_mode=CONCURRENT",)
+# (one H200): command buffers in concurrent mode"). autotune_level=0: XLA:GPU picks each fusion's kernel
+# configuration without timing candidates on the card. Timed, the pick changes from one compile to the next, and
+# with it the rounding: two cold compiles of the compare's training chunk on one H100 trained to final losses up
+# to 54 % apart; with this flag they trained bit-identically, the epoch 4 % slower on the analytic plant and no
+# slower on MJX (docs/benchmarks.md, "GPU (one H100): reproducible compiles"). The CPU backend ignores both.
+DEFAULT_XLA_FLAGS = ("--xla_gpu_command_buffer_scheduling_mode=CONCURRENT", "--xla_gpu_autotune_level=0")
 
 
 def with_default_xla_flags(flags: str) -> str:
     """``flags`` (an ``XLA_FLAGS`` value) with each of :data:`DEFAULT_XLA_FLAGS` that it does not set appended:
     a flag given in ``XLA_FLAGS`` keeps its value (``--xla_gpu_command_buffer_scheduling_mode=LHS`` restores
-    XLA's own scheduling)."""
+    XLA's own scheduling, ``--xla_gpu_autotune_level=4`` its autotuning)."""
     given = {f.split("=", 1)[0] for f in flags.split()}
     extra = [f for f in DEFAULT_XLA_FLAGS if f.split("=", 1)[0] not in given]
     return " ".join([flags.strip(), *extra]).strip()
