@@ -63,10 +63,10 @@ SUMMARY=$OUT/summary.txt
 if [[ ${SMOKE:-0} == 1 ]]; then   # tiny sizes: the script's plumbing on a CPU
   D_BIG=4,8; D_SWEEP=2,4; D_MSWEEP=2,4; SMALL=2; EPOCHS=2; CMP=(--seeds 2 --epochs 4 --eval-every 2 --eval-batch 8
     --batch 4 --horizon-s 0.25); GB=4; H=(--horizon-s 0.25); D_HORIZONS="0.25 0.5"; D_FBATCH=2,4
-  CLASSES=${CLASSES:-"youla residual_mlp lqr"}
+  CLASSES=${CLASSES:-"youla residual_mlp lqr"}; D_TRAINED=youla,residual_mlp
 else
   D_BIG=16384,65536; D_SWEEP=16,256,4096,16384,65536; D_MSWEEP=16,4096,16384,65536; SMALL=16; EPOCHS=5; CMP=()
-  GB=256; H=(); D_HORIZONS="5 20"; D_FBATCH=4096,16384,32768,49152
+  GB=256; H=(); D_HORIZONS="5 20"; D_FBATCH=4096,16384,32768,49152; D_TRAINED=youla_mad,youla,residual_mlp,residual_lstm,mlp,lstm
 fi
 read -ra CMP_EXTRA <<< "${CMP_ARGS:-}"   # extra flags for both compares, e.g. CMP_ARGS="--unroll 4"
 CMP+=("${CMP_EXTRA[@]}")
@@ -229,7 +229,7 @@ done
 # spends its compile: youla bench --cache-test --profile-compile, a cold compile and a warm one (the program
 # store's export read back, XLA's executable read from the cache), each under jax.profiler (host events by
 # name: XLA's HLO passes and backend stages, JAX's Python frames), for each plant in PROF_PLANTS
-TRAINED=${TRAINED:-youla_mad,youla,residual_mlp,residual_lstm,mlp,lstm}
+TRAINED=${TRAINED:-$D_TRAINED}
 for plant in ${PROF_PLANTS:-mjx analytic}; do
   [[ $plant == mjx && ${SKIP_MJX:-0} == 1 ]] && continue
   part "compile_profile_$plant" "${PLIMIT:-400}" youla bench --plant "$plant" --policy "$TRAINED" --seeds "${LSEEDS:-5}" \
