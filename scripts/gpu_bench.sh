@@ -206,7 +206,8 @@ done
 # in CPLANTS ("analytic mjx" pairs the flags on the quicker analytic compile first), at that plant's compare
 # --unroll (AUNROLL, MUNROLL). CFLAGS: a ;-separated list of XLA_FLAGS values, "none" for no flag. The CLI
 # skips autotuning (--xla_gpu_autotune_level=0); the first flag restores XLA's own level; the second gives
-# every dot to cuBLAS instead of Triton GEMM fusions, whose tiling configurations XLA would autotune. (jaxlib 0.11.2's XLA aborts on an unknown flag, as it does on
+# every dot to cuBLAS instead of Triton GEMM fusions, whose tiling configurations XLA would autotune.
+# (jaxlib 0.11.2's XLA aborts on an unknown flag, as it does on
 # --xla_gpu_enable_llvm_module_compilation_parallelism.)
 # "none" runs with the CLI's own XLA flags only (youla_train.cli.DEFAULT_XLA_FLAGS); a flag given here
 # replaces the CLI's value of the same flag. CPOLICY: the classes of that program (default youla; "youla_mad,youla,residual_mlp,residual_lstm,mlp,lstm" is the

@@ -76,9 +76,10 @@ def usable_cache(cache_dir: Optional[Path]) -> Optional[Path]:
 # 1.8x (MJX) less time, with bit-identical training and 27-43 % more device memory (docs/benchmarks.md, "GPU
 # (one H200): command buffers in concurrent mode"). autotune_level=0: XLA:GPU picks each fusion's kernel
 # configuration without timing candidates on the card. Timed, the pick changes from one compile to the next, and
-# with it the rounding: two cold compiles of the compare's training chunk on one H100 trained to final losses up
-# to 54 % apart; with this flag they trained bit-identically, the epoch 4 % slower on the analytic plant and no
-# slower on MJX (docs/benchmarks.md, "GPU (one H100): reproducible compiles"). The CPU backend ignores both.
+# with it the rounding: two cold compiles of the analytic compare's training chunk on one H100 trained to final
+# losses up to 54 % apart; with this flag they trained bit-identically, the epoch 3-5 % slower on the analytic
+# plant and no slower on MJX (docs/benchmarks.md, "GPU (one H100): reproducible compiles"). The CPU backend
+# ignores both.
 DEFAULT_XLA_FLAGS = ("--xla_gpu_command_buffer_scheduling_mode=CONCURRENT", "--xla_gpu_autotune_level=0")
 
 
